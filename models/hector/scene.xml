@@ -1,0 +1,27 @@
+<!-- HECTOR on flat ground. The box of a scenario is added by kinopush.models.build_scene
+     (mujoco.MjSpec), so its size, mass and friction come from the scenario file. -->
+<mujoco model="hector scene">
+  <include file="hector.xml"/>
+
+  <statistic center="0.3 0 0.4" extent="1.6"/>
+
+  <visual>
+    <headlight diffuse="0.6 0.6 0.6" ambient="0.3 0.3 0.3" specular="0 0 0"/>
+    <rgba haze="0.15 0.25 0.35 1"/>
+    <global azimuth="120" elevation="-20" offwidth="1280" offheight="960"/>
+  </visual>
+
+  <asset>
+    <texture type="skybox" builtin="gradient" rgb1="0.3 0.5 0.7" rgb2="0 0 0" width="512" height="3072"/>
+    <texture type="2d" name="groundplane" builtin="checker" mark="edge" rgb1="0.2 0.3 0.4" rgb2="0.1 0.2 0.3"
+      markrgb="0.8 0.8 0.8" width="300" height="300"/>
+    <material name="groundplane" texture="groundplane" texuniform="true" texrepeat="5 5" reflectance="0.2"/>
+  </asset>
+
+  <worldbody>
+    <light pos="0 0 1.5" dir="0 0 -1" directional="true"/>
+    <!-- Floor friction is the robot's foot-ground coefficient (reference simulation: 1.0).
+         Box-ground friction is set on an explicit contact pair by build_scene. -->
+    <geom name="floor" size="0 0 0.05" type="plane" material="groundplane" friction="1.0 0.02 0.001"/>
+  </worldbody>
+</mujoco>

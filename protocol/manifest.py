@@ -1,0 +1,77 @@
+"""Load ``manifest.toml``: keys, publishers, rates and message schemas."""
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+MANIFEST_PATH = Path(__file__).resolve().parent / "manifest.toml"
+
+
+@dataclass(frozen=True, kw_only=True)
+class KeySpec:
+    key: str          #: key expression template with ``{run}``
+    type: str         #: message type name
+    publisher: str    #: service name, "supervisor" (the launcher) or "any"
+    rate_hz: float    #: nominal rate; 0 for latched one-shot messages
+    latched: bool     #: also served by a queryable so late joiners can fetch it
+
+    @property
+    def service(self) -> str:
+        return self.key.split("/")[2]
+
+    @property
+    def signal(self) -> str:
+        return self.key.split("/")[3]
+
+    def expr(self, run: str) -> str:
+        return self.key.format(run=run)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Manifest:
+    wire_version: int
+    key_prefix: str
+    liveliness: str
+    services: tuple[str, ...]
+    messages: dict
+    keys: tuple[KeySpec, ...]
+
+    def key(self, service: str, signal: str) -> KeySpec:
+        for k in self.keys:
+            if k.service == service and k.signal == signal:
+                return k
+        for k in self.keys:  # wildcard publisher (status)
+            if k.service == "*" and k.signal == signal:
+                return k
+        raise KeyError(f"no key {service}/{signal} in the manifest")
+
+    def expr(self, service: str, signal: str, *, run: str) -> str:
+        spec = self.key(service, signal)
+        return spec.key.replace("*", service).format(run=run)
+
+    def alive_expr(self, service: str, *, run: str) -> str:
+        return self.liveliness.format(run=run, service=service)
+
+    def type_for_expr(self, expr: str) -> str | None:
+        """Message type of a concrete key expression (``kinopush/<run>/<service>/<signal>``)."""
+        parts = expr.split("/")
+        if len(parts) != 4:
+            return None
+        for k in self.keys:
+            kp = k.key.split("/")
+            if all(a == b or a in ("*", "{run}") for a, b in zip(kp, parts)):
+                return k.type
+        return None
+
+
+@lru_cache(maxsize=4)
+def load_manifest(path: Path = MANIFEST_PATH) -> Manifest:
+    data = tomllib.loads(Path(path).read_text())
+    keys = tuple(KeySpec(key=k["key"], type=k["type"], publisher=k["publisher"],
+                         rate_hz=float(k["rate_hz"]), latched=bool(k.get("latched", False)))
+                 for k in data["keys"])
+    return Manifest(wire_version=int(data["wire_version"]), key_prefix=data["key_prefix"],
+                    liveliness=data["liveliness"], services=tuple(data["services"]),
+                    messages=data["messages"], keys=keys)

@@ -1,0 +1,281 @@
+"""Scenario files (TOML): typed, validated, reject unknown keys.
+
+Every error is a :class:`ScenarioError` naming the field (dotted path), the value and the
+allowed range; the CLI turns it into exit code 2 before any process starts.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+MODES = ("stand", "walk_in_place", "walk", "push")
+APPROACHES = ("loco_manip+pose", "loco_manip", "locomotion+pose", "locomotion")
+TIMINGS = ("lockstep", "realtime")
+FRICTIONS = ("mujoco", "fmu")
+
+
+class ScenarioError(ValueError):
+    """Invalid scenario input. Attributes: field (dotted path), value, allowed."""
+
+    def __init__(self, field: str, value: Any, allowed: str):
+        super().__init__(f"scenario field '{field}' = {value!r}: allowed {allowed}")
+        self.field = field
+        self.value = value
+        self.allowed = allowed
+
+
+def _f(default, *, lo=None, hi=None, lo_open=False, choices=None, length=None, doc=""):
+    return field(default=default, metadata=dict(lo=lo, hi=hi, lo_open=lo_open, choices=choices,
+                                                 length=length, doc=doc))
+
+
+@dataclass(frozen=True, kw_only=True)
+class RunConfig:
+    name: str = _f("run", doc="run id used in the Zenoh keys")
+    duration: float = _f(10.0, lo=0.0, hi=3600.0, lo_open=True, doc="simulated time, s")
+    timing: str = _f("lockstep", choices=TIMINGS)
+    seed: int = _f(0, lo=0, hi=2**31 - 1)
+    timeout: float = _f(2.0, lo=0.05, hi=60.0, doc="lockstep: max wait for a service, s")
+    startup_timeout: float = _f(60.0, lo=1.0, hi=600.0, doc="max wait for services to join, s")
+
+
+@dataclass(frozen=True, kw_only=True)
+class BoxConfig:
+    size: tuple = _f((0.5, 0.5, 0.5), lo=0.05, hi=3.0, length=3, doc="l, w, h, m")
+    mass: float = _f(10.0, lo=0.0, hi=200.0, lo_open=True, doc="kg")
+    mu_ground: float = _f(0.5, lo=0.0, hi=2.0, lo_open=True)
+    mu_hand: float = _f(0.8, lo=0.0, hi=2.0, lo_open=True)
+    position: tuple = _f((0.8, 0.0), lo=-50.0, hi=50.0, length=2, doc="centre x, y in W, m")
+    yaw: float = _f(0.0, lo=-math.pi, hi=math.pi, doc="rad")
+    enabled: bool = _f(True)
+
+
+@dataclass(frozen=True, kw_only=True)
+class RobotConfig:
+    mu_foot: float = _f(1.0, lo=0.0, hi=2.0, lo_open=True)
+
+
+@dataclass(frozen=True, kw_only=True)
+class CommandConfig:
+    mode: str = _f("stand", choices=MODES)
+    approach: str = _f("loco_manip+pose", choices=APPROACHES)
+    velocity: tuple = _f((0.0, 0.0, 0.0), lo=-2.0, hi=2.0, length=3,
+                         doc="forward m/s, lateral m/s, yaw rate rad/s (trunk frame)")
+    start_time: float = _f(0.5, lo=0.0, hi=3600.0)
+    yaw_waypoints: tuple = _f((), doc="list of [t_s, yaw_rad]")
+
+
+@dataclass(frozen=True, kw_only=True)
+class Disturbance:
+    force: tuple = _f((0.0, 0.0, 0.0), lo=-2000.0, hi=2000.0, length=3, doc="N, world frame, on the box CoM")
+    start: float = _f(0.0, lo=0.0, hi=3600.0, doc="s")
+    duration: float = _f(0.1, lo=0.0, hi=3600.0, lo_open=True, doc="s")
+
+
+@dataclass(frozen=True, kw_only=True)
+class PlantConfig:
+    dt: float = _f(0.001, lo=1e-4, hi=0.005, doc="control tick, s")
+    substeps: int = _f(1, lo=1, hi=20, doc="physics steps per tick")
+    friction: str = _f("mujoco", choices=FRICTIONS)
+    fmu: str = _f("", doc="path of a friction FMU ('' = the project's built-in BoxFriction FMU)")
+    mu_static: float = _f(0.0, lo=0.0, hi=2.0, doc="FMU static coefficient; 0 = 1.2 x mu_ground")
+    v_stribeck: float = _f(0.05, lo=0.0, hi=10.0, lo_open=True, doc="FMU Stribeck velocity, m/s")
+    c_viscous: float = _f(0.0, lo=0.0, hi=1000.0, doc="FMU viscous coefficient, N s/m")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ControllerConfig:
+    rate_hz: float = _f(25.0, lo=1.0, hi=500.0)
+    horizon: int = _f(10, lo=1, hi=50)
+
+
+@dataclass(frozen=True, kw_only=True)
+class Scenario:
+    run: RunConfig = field(default_factory=RunConfig)
+    box: BoxConfig = field(default_factory=BoxConfig)
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    command: CommandConfig = field(default_factory=CommandConfig)
+    disturbance: tuple = field(default=())  # tuple[Disturbance, ...]
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    controller: ControllerConfig = field(default_factory=ControllerConfig)
+    source: str = field(default="", compare=False)
+
+    @property
+    def decimation(self) -> int:
+        """Plant ticks per controller update."""
+        return max(1, int(round(1.0 / (self.controller.rate_hz * self.plant.dt))))
+
+    @property
+    def n_ticks(self) -> int:
+        return int(round(self.run.duration / self.plant.dt))
+
+    def with_overrides(self, **sections) -> "Scenario":
+        """Copy with fields replaced, e.g. ``with_overrides(run={"duration": 2.0})``."""
+        d = to_dict(self)
+        for sec, vals in sections.items():
+            if isinstance(vals, dict):
+                d.setdefault(sec, {}).update(vals)
+            else:
+                d[sec] = vals
+        return from_dict(d, source=self.source)
+
+
+_SECTIONS = {"run": RunConfig, "box": BoxConfig, "robot": RobotConfig, "command": CommandConfig,
+             "plant": PlantConfig, "controller": ControllerConfig}
+
+
+def _check_number(path: str, v: Any, md: dict, want_int: bool) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ScenarioError(path, v, f"a number{_range_text(md)}")
+    if want_int and not isinstance(v, int):
+        raise ScenarioError(path, v, f"an integer{_range_text(md)}")
+    if isinstance(v, float) and not math.isfinite(v):
+        raise ScenarioError(path, v, f"a finite number{_range_text(md)}")
+    lo, hi = md.get("lo"), md.get("hi")
+    if lo is not None and (v < lo or (md.get("lo_open") and v <= lo)):
+        raise ScenarioError(path, v, _range_text(md).strip(" ,") or "in range")
+    if hi is not None and v > hi:
+        raise ScenarioError(path, v, _range_text(md).strip(" ,") or "in range")
+    return v
+
+
+def _range_text(md: dict) -> str:
+    lo, hi = md.get("lo"), md.get("hi")
+    if lo is None and hi is None:
+        return ""
+    left = "(" if md.get("lo_open") else "["
+    return f" in {left}{lo}, {hi}]"
+
+
+def _build(cls, data: Any, path: str):
+    if not isinstance(data, dict):
+        raise ScenarioError(path, data, "a table")
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    for k in data:
+        if k not in known:
+            raise ScenarioError(f"{path}.{k}", data[k], f"one of the keys {sorted(known)} (unknown key)")
+    kwargs = {}
+    for name, f in known.items():
+        if name not in data:
+            continue
+        v, md, p = data[name], f.metadata, f"{path}.{name}"
+        default = f.default
+        if md.get("choices"):
+            if v not in md["choices"]:
+                raise ScenarioError(p, v, f"one of {list(md['choices'])}")
+        elif isinstance(default, bool):
+            if not isinstance(v, bool):
+                raise ScenarioError(p, v, "true or false")
+        elif isinstance(default, str):
+            if not isinstance(v, str):
+                raise ScenarioError(p, v, "a string")
+        elif name == "yaw_waypoints":
+            if not isinstance(v, list) or not all(
+                    isinstance(w, list) and len(w) == 2 and all(
+                        isinstance(x, (int, float)) and not isinstance(x, bool) for x in w) for w in v):
+                raise ScenarioError(p, v, "a list of [t_s, yaw_rad] pairs")
+            v = tuple((float(a), float(b)) for a, b in v)
+            ts = [w[0] for w in v]
+            if ts != sorted(ts) or any(t < 0 for t in ts):
+                raise ScenarioError(p, v, "waypoint times >= 0 and increasing")
+        elif isinstance(default, tuple):
+            n = md.get("length")
+            if not isinstance(v, list) or len(v) != n:
+                raise ScenarioError(p, v, f"a list of {n} numbers{_range_text(md)}")
+            v = tuple(float(_check_number(f"{p}[{i}]", x, md, False)) for i, x in enumerate(v))
+        elif isinstance(default, int):
+            v = int(_check_number(p, v, md, True))
+        else:
+            v = float(_check_number(p, v, md, False))
+        kwargs[name] = v
+    return cls(**kwargs)
+
+
+def from_dict(data: dict, *, source: str = "") -> Scenario:
+    if not isinstance(data, dict):
+        raise ScenarioError("<root>", data, "a TOML table")
+    allowed = set(_SECTIONS) | {"disturbance"}
+    for k in data:
+        if k not in allowed:
+            raise ScenarioError(k, data[k], f"one of the sections {sorted(allowed)} (unknown key)")
+    kwargs = {sec: _build(cls, data[sec], sec) for sec, cls in _SECTIONS.items() if sec in data}
+    dist = data.get("disturbance", [])
+    if not isinstance(dist, list):
+        raise ScenarioError("disturbance", dist, "an array of tables [[disturbance]]")
+    kwargs["disturbance"] = tuple(_build(Disturbance, d, f"disturbance[{i}]") for i, d in enumerate(dist))
+    sc = Scenario(**kwargs, source=source)
+    _cross_checks(sc)
+    return sc
+
+
+def _cross_checks(sc: Scenario) -> None:
+    l, w, h = sc.box.size
+    if sc.box.enabled:
+        gap = sc.box.position[0] - l / 2
+        if math.hypot(*sc.box.position) < 0.2 + max(l, w) / 2:
+            raise ScenarioError("box.position", list(sc.box.position),
+                                "a box that does not overlap the robot (centre >= 0.2 m + half side from the origin)")
+        del gap
+    if sc.plant.friction == "fmu" and sc.plant.mu_static and sc.plant.mu_static < sc.box.mu_ground:
+        raise ScenarioError("plant.mu_static", sc.plant.mu_static,
+                            f">= box.mu_ground ({sc.box.mu_ground}) or 0 for the default")
+    for i, d in enumerate(sc.disturbance):
+        if d.start >= sc.run.duration:
+            raise ScenarioError(f"disturbance[{i}].start", d.start, f"< run.duration ({sc.run.duration})")
+    if sc.decimation * sc.plant.dt * sc.controller.rate_hz > 1.0 + 1e-9 and sc.decimation < 1:
+        raise ScenarioError("controller.rate_hz", sc.controller.rate_hz, "<= 1/plant.dt")
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    p = Path(path)
+    if not p.is_file():
+        raise ScenarioError("<file>", str(p), "an existing scenario file (not found)")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError("<file>", str(p), f"valid TOML ({exc})") from None
+    except UnicodeDecodeError:
+        raise ScenarioError("<file>", str(p), "a UTF-8 text file") from None
+    sc = from_dict(data, source=str(p.resolve()))
+    if sc.run.name == "run":
+        sc = dataclasses.replace(sc, run=dataclasses.replace(sc.run, name=p.stem.replace(".", "_")))
+    return sc
+
+
+def to_dict(sc: Scenario) -> dict:
+    d = {}
+    for sec in _SECTIONS:
+        obj = getattr(sc, sec)
+        d[sec] = {f.name: (list(map(list, v)) if f.name == "yaw_waypoints" else list(v) if isinstance(v, tuple) else v)
+                  for f in dataclasses.fields(obj) for v in [getattr(obj, f.name)]}
+    d["disturbance"] = [{f.name: (list(getattr(x, f.name)) if isinstance(getattr(x, f.name), tuple)
+                                  else getattr(x, f.name)) for f in dataclasses.fields(x)}
+                        for x in sc.disturbance]
+    return d
+
+
+def to_toml(sc: Scenario) -> str:
+    """Serialise (for the run directory) without a TOML-writer dependency."""
+    def val(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(val(x) for x in v) + "]"
+        return repr(v)
+    d = to_dict(sc)
+    lines = []
+    for sec in _SECTIONS:
+        lines.append(f"[{sec}]")
+        lines += [f"{k} = {val(v)}" for k, v in d[sec].items()]
+        lines.append("")
+    for dist in d["disturbance"]:
+        lines.append("[[disturbance]]")
+        lines += [f"{k} = {val(v)}" for k, v in dist.items()]
+        lines.append("")
+    return "\n".join(lines)

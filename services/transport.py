@@ -1,0 +1,203 @@
+"""Transports that bind service cores to keys: Zenoh (real) and in-memory (tests).
+
+A transport moves opaque payloads (bytes, encoded by ``kinopush.protocol``) between keys, and
+tracks liveliness. Services never import zenoh directly; only :class:`ZenohTransport` does.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+from collections import defaultdict
+from typing import Callable
+
+log = logging.getLogger("kinopush.transport")
+
+Callback = Callable[[str, bytes], None]
+AliveCallback = Callable[[str, bool], None]
+
+
+class Transport:
+    """Interface. ``key`` arguments are concrete key expressions (``kinopush/<run>/...``)."""
+
+    def publish(self, key: str, payload: bytes) -> None: ...
+    def subscribe(self, key: str, callback: Callback) -> None: ...
+    def declare_alive(self, key: str) -> None: ...
+    def watch_alive(self, pattern: str, callback: AliveCallback) -> None: ...
+    def serve_latched(self, key: str, get: Callable[[], bytes | None]) -> None: ...
+    def fetch_latched(self, key: str, *, timeout: float) -> bytes | None: ...
+    def close(self) -> None: ...
+
+
+def zenoh_config(*, mode: str, connect: list[str] | None = None, listen: list[str] | None = None):
+    """A Zenoh config with multicast scouting off and explicit endpoints (see FACTS)."""
+    import json
+
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    if listen is not None:
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    return conf
+
+
+class ZenohTransport(Transport):
+    """Zenoh 1.x session (client of a router by default). Publishers are express + reliable +
+    blocking congestion control, so lockstep never loses a tick to batching or dropping."""
+
+    def __init__(self, *, connect: list[str] | None = None, mode: str = "client",
+                 listen: list[str] | None = None):
+        import zenoh
+
+        self._z = zenoh
+        self.session = zenoh.open(zenoh_config(mode=mode, connect=connect, listen=listen))
+        self._pubs: dict[str, object] = {}
+        self._keep: list[object] = []  # subscribers, tokens, queryables must stay referenced
+        self._lock = threading.Lock()
+
+    def publish(self, key: str, payload: bytes) -> None:
+        pub = self._pubs.get(key)
+        if pub is None:
+            z = self._z
+            pub = self.session.declare_publisher(
+                key, express=True, congestion_control=z.CongestionControl.BLOCK,
+                reliability=z.Reliability.RELIABLE)
+            self._pubs[key] = pub
+        pub.put(payload)
+
+    def subscribe(self, key: str, callback: Callback) -> None:
+        def _cb(sample):
+            try:
+                callback(str(sample.key_expr), sample.payload.to_bytes())
+            except Exception:  # a bad message must never kill the session thread
+                log.exception("subscriber callback on %s failed", key)
+        self._keep.append(self.session.declare_subscriber(key, _cb))
+
+    def declare_alive(self, key: str) -> None:
+        self._keep.append(self.session.liveliness().declare_token(key))
+
+    def watch_alive(self, pattern: str, callback: AliveCallback) -> None:
+        z = self._z
+
+        def _cb(sample):
+            callback(str(sample.key_expr), sample.kind == z.SampleKind.PUT)
+        self._keep.append(self.session.liveliness().declare_subscriber(pattern, _cb, history=True))
+
+    def serve_latched(self, key: str, get: Callable[[], bytes | None]) -> None:
+        def _q(query):
+            payload = get()
+            if payload is not None:
+                query.reply(key, payload)
+        self._keep.append(self.session.declare_queryable(key, _q))
+
+    def fetch_latched(self, key: str, *, timeout: float) -> bytes | None:
+        for reply in self.session.get(key, timeout=timeout):
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+        return None
+
+    def close(self) -> None:
+        for obj in self._keep:
+            try:
+                obj.undeclare()
+            except Exception:
+                pass
+        self._keep.clear()
+        for p in self._pubs.values():
+            try:
+                p.undeclare()
+            except Exception:
+                pass
+        self._pubs.clear()
+        try:
+            self.session.close()
+        except Exception:
+            pass
+
+
+def open_router(*, listen: str):
+    """A Zenoh router session in this process (no zenohd binary needed)."""
+    import zenoh
+
+    return zenoh.open(zenoh_config(mode="router", listen=[listen]))
+
+
+def _match(pattern: str, key: str) -> bool:
+    """Zenoh-style match for the wildcards we use: ``*`` (one chunk) and ``**`` (rest)."""
+    pp, kk = pattern.split("/"), key.split("/")
+    for i, p in enumerate(pp):
+        if p == "**":
+            return True
+        if i >= len(kk) or (p != "*" and p != kk[i]):
+            return False
+    return len(pp) == len(kk)
+
+
+class InMemoryBus:
+    """A process-local bus shared by :class:`InMemoryTransport` endpoints (fake transport).
+
+    Delivery is synchronous, in subscription order, on the publisher's thread.
+    """
+
+    def __init__(self):
+        self.subs: list[tuple[str, Callback]] = []
+        self.alive: set[str] = set()
+        self.alive_watchers: list[tuple[str, AliveCallback]] = []
+        self.latched: dict[str, Callable[[], bytes | None]] = {}
+        self.lock = threading.RLock()
+        self.counts: dict[str, int] = defaultdict(int)
+
+
+class InMemoryTransport(Transport):
+    def __init__(self, bus: InMemoryBus):
+        self.bus = bus
+        self._tokens: list[str] = []
+
+    def publish(self, key: str, payload: bytes) -> None:
+        with self.bus.lock:
+            self.bus.counts[key] += 1
+            subs = [cb for pat, cb in self.bus.subs if _match(pat, key)]
+        for cb in subs:
+            cb(key, payload)
+
+    def subscribe(self, key: str, callback: Callback) -> None:
+        with self.bus.lock:
+            self.bus.subs.append((key, callback))
+
+    def declare_alive(self, key: str) -> None:
+        with self.bus.lock:
+            self.bus.alive.add(key)
+            self._tokens.append(key)
+            watchers = [cb for pat, cb in self.bus.alive_watchers if _match(pat, key)]
+        for cb in watchers:
+            cb(key, True)
+
+    def watch_alive(self, pattern: str, callback: AliveCallback) -> None:
+        with self.bus.lock:
+            self.bus.alive_watchers.append((pattern, callback))
+            present = [k for k in self.bus.alive if _match(pattern, k)]
+        for k in present:
+            callback(k, True)
+
+    def serve_latched(self, key: str, get: Callable[[], bytes | None]) -> None:
+        with self.bus.lock:
+            self.bus.latched[key] = get
+
+    def fetch_latched(self, key: str, *, timeout: float) -> bytes | None:
+        with self.bus.lock:
+            get = self.bus.latched.get(key)
+        return get() if get else None
+
+    def close(self) -> None:
+        with self.bus.lock:
+            for k in self._tokens:
+                self.bus.alive.discard(k)
+            watchers = list(self.bus.alive_watchers)
+        for k in self._tokens:
+            for pat, cb in watchers:
+                if _match(pat, k):
+                    cb(k, False)
+        self._tokens.clear()

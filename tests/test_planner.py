@@ -1,0 +1,216 @@
+"""Tests of kinopush.planner: symbolic FK, pose optimization, verification, CLI."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from kinopush.models import HECTOR_XML, JOINT_NAMES
+from kinopush.planner.cli import bench_tasks, main_plan
+from kinopush.planner.kinematics import HectorKinematics, matrix_to_quat, rpy_to_matrix
+from kinopush.planner.pose import (GRAVITY, PlanInfeasible, PlannerOptions, PosePlanner, PoseTask,
+                                   TaskError)
+from kinopush.planner.verify import verify_solution
+
+PAPER_SETUPS = {
+    "5kg_0.3m_mu0.7": PoseTask(size_m=(0.3, 0.3, 0.3), mass_kg=5.0, mu_ground=0.7),
+    "10kg_0.5m_mu0.4": PoseTask(size_m=(0.5, 0.5, 0.5), mass_kg=10.0, mu_ground=0.4),
+    "15kg_0.7m_mu0.5": PoseTask(size_m=(0.7, 0.7, 0.7), mass_kg=15.0, mu_ground=0.5),
+}
+SITES = ("left_hand", "right_hand", "left_shoulder", "right_shoulder", "left_foot", "right_foot",
+         "left_hip", "right_hip", "left_toe", "right_heel")
+
+
+@pytest.fixture(scope="module")
+def planner():
+    return PosePlanner.build()
+
+
+@pytest.fixture(scope="module")
+def paper_solutions(planner):
+    return {k: planner.solve(t) for k, t in PAPER_SETUPS.items()}
+
+
+# ---------------------------------------------------------------- forward kinematics
+def _random_configs(kin, n=60, seed=7):
+    rng = np.random.default_rng(seed)
+    for _ in range(n):
+        yield (rng.uniform(-1, 1, 3), rng.uniform([-1.0, -1.2, -3.0], [1.0, 1.2, 3.0]),
+               rng.uniform(kin.q_range[:, 0], kin.q_range[:, 1]))
+
+
+def test_symbolic_fk_matches_mujoco():
+    import mujoco
+
+    kin = HectorKinematics(HECTOR_XML)
+    f = kin.function(SITES)
+    m = kin.model
+    d = mujoco.MjData(m)
+    err = 0.0
+    for pb, rpy, q in _random_configs(kin):
+        d.qpos[:] = kin.qpos(pb, matrix_to_quat(rpy_to_matrix(rpy)), q)
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+        P, com = (np.array(v) for v in f(pb, rpy, q))
+        ref = np.array([d.site(s).xpos for s in SITES]).T
+        err = max(err, np.abs(P - ref).max(), np.abs(com.ravel() - d.subtree_com[1]).max())
+    assert err < 1e-9
+    assert kin.total_mass == pytest.approx(16.721)
+
+
+def test_symbolic_fk_matches_pinocchio():
+    pin = pytest.importorskip("pinocchio")
+    kin = HectorKinematics(HECTOR_XML)
+    f = kin.function(SITES)
+    model = pin.buildModelFromMJCF(str(HECTOR_XML))
+    data = model.createData()
+    assert [model.names[i] for i in range(2, model.njoints)] == list(JOINT_NAMES)
+    fids = [model.getFrameId(s, pin.FrameType.OP_FRAME) for s in SITES]
+    err = 0.0
+    for pb, rpy, q in _random_configs(kin, seed=11):
+        wxyz = matrix_to_quat(rpy_to_matrix(rpy))
+        qp = np.concatenate([pb, wxyz[1:], wxyz[:1], q])  # pinocchio: x y z w
+        pin.framesForwardKinematics(model, data, qp)
+        com_ref = pin.centerOfMass(model, data, qp)
+        P, com = (np.array(v) for v in f(pb, rpy, q))
+        ref = np.array([data.oMf[i].translation for i in fids]).T
+        err = max(err, np.abs(P - ref).max(), np.abs(com.ravel() - com_ref).max())
+    assert err < 1e-9
+
+
+# ---------------------------------------------------------------- paper setups
+@pytest.mark.parametrize("name", list(PAPER_SETUPS))
+def test_paper_setups_solve_and_verify(paper_solutions, name):
+    task, sol = PAPER_SETUPS[name], paper_solutions[name]
+    assert sol.status == "Solve_Succeeded"
+    rep = verify_solution(task=task, solution=sol)
+    for check in rep.checks:
+        assert check.value <= check.limit, str(check)
+    for res in ("robot force balance residual", "robot moment balance residual",
+                "box force balance residual", "box moment balance residual"):
+        assert rep[res].value < 1e-6
+    assert rep["hands on the box face (sphere touches)"].value < 1e-6
+    assert rep["feet on the ground"].value < 1e-6
+    assert rep.ok
+    assert sol.q.shape == (16,) and sol.p_hand_W.shape == (2, 3) and sol.M_foot.shape == (2, 2)
+    d = sol.to_dict()
+    assert len(d["q"]) == 16 and d["status"] == sol.status
+
+
+def test_poses_differ_physically(planner, paper_solutions):
+    m_r = planner.kin.total_mass
+    rows = {}
+    for name, task in PAPER_SETUPS.items():
+        s = paper_solutions[name]
+        push = task.mu_ground * task.mass_kg * GRAVITY
+        l = task.size_m[0]
+        # box force balance: total push equals kinetic friction
+        assert s.F_hand_W[:, 0].sum() == pytest.approx(push, rel=1e-7)
+        # box moment balance with N under the CoM: hands push down by 2*push*z_h/l
+        z_h = s.p_hand_W[:, 2].mean()
+        assert s.F_hand_W[:, 2].sum() == pytest.approx(-2 * push * z_h / l, rel=1e-6)
+        # robot vertical balance: feet carry the weight minus the box's reaction on the hands
+        assert s.F_foot_W[:, 2].sum() == pytest.approx(m_r * GRAVITY + s.F_hand_W[:, 2].sum(), rel=1e-7)
+        # symmetric task -> symmetric pose
+        assert s.p_hand_W[0, 1] == pytest.approx(-s.p_hand_W[1, 1], abs=1e-5)
+        assert s.F_hand_W[0, 0] == pytest.approx(s.F_hand_W[1, 0], rel=1e-5)
+        # hand friction cone active on the down-push or tipping limit z_h <= mu_h l / 2
+        assert z_h <= task.mu_hand * l / 2 + 1e-7
+        rows[name] = dict(push=push, com_ahead_of_feet=s.p_com_W[0] - s.p_foot_W[:, 0].mean(),
+                          feet_behind_face=task.face_x() - s.p_foot_W[:, 0].mean(), z_h=z_h,
+                          fz_feet=s.F_foot_W[:, 2].sum(), com_z=s.p_com_W[2])
+    a, b, c = (rows[k] for k in PAPER_SETUPS)
+    assert a["push"] < b["push"] < c["push"]  # 34.3 N < 39.2 N < 73.6 N
+    # larger push -> CoM further ahead of the feet and feet further back from the box
+    assert a["com_ahead_of_feet"] < b["com_ahead_of_feet"] < c["com_ahead_of_feet"]
+    assert c["com_ahead_of_feet"] > 0.2 and a["com_ahead_of_feet"] > 0.0
+    assert a["feet_behind_face"] < b["feet_behind_face"] < c["feet_behind_face"]
+    assert c["feet_behind_face"] > 0.3
+    # the tipping limit sets the hand height: 0.12, 0.20, 0.28 m for l = 0.3, 0.5, 0.7 (mu_h 0.8)
+    assert [a["z_h"], b["z_h"], c["z_h"]] == pytest.approx([0.12, 0.20, 0.28], abs=1e-6)
+    # more down-push unloads the feet; the low box forces the deepest crouch
+    assert c["fz_feet"] < a["fz_feet"] < m_r * GRAVITY
+    assert a["com_z"] < b["com_z"] < c["com_z"]
+
+
+def test_random_setups_converge_and_verify(planner):
+    for task in bench_tasks(10, seed=99):
+        s = planner.solve(task)
+        rep = verify_solution(task=task, solution=s)
+        assert rep.ok, f"{task}\n{rep}"
+        assert s.solve_time_s < 0.5
+
+
+# ---------------------------------------------------------------- infeasible & errors
+def test_infeasible_heavy_box(planner):
+    task = PoseTask(size_m=(0.5, 0.5, 0.5), mass_kg=200.0, mu_ground=0.7)
+    with pytest.raises(PlanInfeasible) as ei:
+        planner.solve(task)
+    assert "foot friction" in ei.value.reason
+    assert ei.value.details["push_force_N"] == pytest.approx(0.7 * 200 * GRAVITY)
+
+
+def test_infeasible_detected_by_ipopt():
+    p = PosePlanner.build(options=PlannerOptions(foot_separation_min=1.0), warm_start=False)
+    with pytest.raises(PlanInfeasible) as ei:
+        p.solve(PoseTask(size_m=(0.5, 0.5, 0.5), mass_kg=5.0, mu_ground=0.4))
+    assert "foot lateral separation" in ei.value.reason
+    assert "IPOPT" in ei.value.reason
+
+
+def test_task_validation():
+    with pytest.raises(TaskError) as ei:
+        PoseTask(size_m=(0.5, 0.5, 4.0), mass_kg=5.0, mu_ground=0.4)
+    assert ei.value.field == "size_m[h]"
+    with pytest.raises(TaskError):
+        PoseTask(size_m=(0.5, 0.5, 0.5), mass_kg=-1.0, mu_ground=0.4)
+    with pytest.raises(TaskError):
+        PoseTask(size_m=(0.5, 0.5, 0.5), mass_kg=1.0, mu_ground=0.0)
+
+
+def test_cli_plan_ok_json(capsys):
+    import json
+
+    rc = main_plan(["--mass", "10", "--size", "0.5", "0.5", "0.5", "--mu-ground", "0.4", "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["verification"]["ok"] and len(out["q"]) == 16
+    assert sum(f[0] for f in out["F_hand_W"]) == pytest.approx(0.4 * 10 * GRAVITY)
+
+
+def test_cli_infeasible_exit_3(capsys):
+    rc = main_plan(["--mass", "200", "--size", "0.5", "0.5", "0.5", "--mu-ground", "0.7"])
+    assert rc == 3
+    assert "foot friction" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv,name", [
+    (["--mass", "-1", "--size", "0.5", "0.5", "0.5", "--mu-ground", "0.4"], "--mass"),
+    (["--mass", "5", "--size", "0.5", "5", "0.5", "--mu-ground", "0.4"], "--size W"),
+    (["--mass", "5", "--size", "0.01", "0.5", "0.5", "--mu-ground", "0.4"], "--size L"),
+    (["--mass", "5", "--size", "0.5", "0.5", "0.5", "--mu-ground", "0"], "--mu-ground"),
+    (["--mass", "5", "--size", "0.5", "0.5", "0.5", "--mu-ground", "0.4", "--mu-hand", "-2"], "--mu-hand"),
+])
+def test_cli_bad_args_exit_2(capsys, argv, name):
+    assert main_plan(argv) == 2
+    err = capsys.readouterr().err
+    assert name in err and "allowed range" in err
+
+
+def test_cli_missing_arg_exit_2(capsys):
+    with pytest.raises(SystemExit) as ei:
+        main_plan(["--mass", "5"])
+    assert ei.value.code == 2
+    assert "--size" in capsys.readouterr().err
+
+
+def test_render(tmp_path, planner, paper_solutions):
+    from kinopush.planner.render import render_pose
+
+    name = "10kg_0.5m_mu0.4"
+    try:
+        path = render_pose(task=PAPER_SETUPS[name], solution=paper_solutions[name],
+                           path=tmp_path / "p.png", width=320, height=240)
+    except Exception as exc:  # pragma: no cover - no GL on this machine
+        pytest.skip(f"offscreen rendering unavailable: {exc}")
+    data = path.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 1000
