@@ -270,3 +270,22 @@ def decode(data: bytes, *, expected: str | None = None) -> Message:
     if name not in types or not schema.startswith(NAMESPACE + "."):
         raise DecodeError("unknown_type", f"unknown schema {schema}", schema=schema)
     return types[name].decode(data)
+
+
+def peek_tick(data: bytes) -> int | None:
+    """The ``tick`` of a frame whose first field is ``tick: u64``, without decoding it.
+
+    Lets a receiver skip frames it does not need (e.g. the controller only uses every 40th
+    state). Returns None when the frame is too short or the type has no leading tick.
+    """
+    if len(data) < 6:
+        return None
+    n = data[5]
+    off = 6 + n + 2 + 4
+    if len(data) < off + 8:
+        return None
+    name = bytes(data[6:6 + n]).decode("ascii", "replace").removeprefix(NAMESPACE + ".")
+    mt = message_types().get(name)
+    if mt is None or not mt.fields or mt.fields[0].name != "tick" or mt.fields[0].fmt != "Q":
+        return None
+    return struct.unpack_from("<Q", data, off)[0]

@@ -1,0 +1,242 @@
+"""Thin wiring shared by the service processes: inboxes, status, liveliness, stop.
+
+A service = a pure core + a loop in ``services/<name>/node.py`` that uses a
+:class:`NodeContext` bound to a :class:`~kinopush.transport.Transport` (Zenoh in processes,
+in-memory in tests). Keys come from the manifest only.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+from collections import deque
+
+from kinopush.protocol import DecodeError, decode, load_manifest, message_types, peek_tick
+
+STARTING, READY, RUNNING, DONE, ERROR = range(5)
+STATE_NAMES = ("starting", "ready", "running", "done", "error")
+
+
+class ServiceError(RuntimeError):
+    """A service cannot go on; ``service`` names the culprit (may be another service)."""
+
+    def __init__(self, message: str, *, service: str):
+        super().__init__(message)
+        self.service = service
+
+
+class Inbox:
+    """Decoded messages of one key. Malformed payloads are dropped, counted and logged."""
+
+    def __init__(self, *, type_name: str, key: str, log: logging.Logger, maxlen: int = 4096,
+                 tick_filter=None):
+        self.tick_filter = tick_filter  # skip (without decoding) frames whose tick fails it
+        self.type_name = type_name
+        self.key = key
+        self.log = log
+        self.dropped = 0
+        self.received = 0
+        self._by_tick: dict[int, object] = {}
+        self._order: deque = deque(maxlen=maxlen)
+        self._latest = None
+        self._cv = threading.Condition()
+
+    def on_payload(self, key: str, payload: bytes) -> None:
+        if self.tick_filter is not None:
+            tick = peek_tick(payload)
+            if tick is not None and not self.tick_filter(tick):
+                return
+        try:
+            msg = decode(payload, expected=self.type_name)
+        except DecodeError as exc:
+            with self._cv:
+                self.dropped += 1
+                n = self.dropped
+            if n <= 10 or n % 1000 == 0:
+                self.log.warning("dropped malformed message #%d on %s: %s", n, key, exc)
+            return
+        with self._cv:
+            self.received += 1
+            self._latest = msg
+            tick = getattr(msg, "tick", None)
+            if tick is not None:
+                if len(self._order) == self._order.maxlen:
+                    self._by_tick.pop(self._order.popleft(), None)
+                self._by_tick[tick] = msg
+                self._order.append(tick)
+            self._cv.notify_all()
+
+    @property
+    def latest(self):
+        return self._latest
+
+    def wait_tick(self, tick: int, timeout: float, *, stop: threading.Event | None = None):
+        """Message with this tick, or None after ``timeout`` s (or when ``stop`` is set)."""
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            while True:
+                msg = self._by_tick.get(tick)
+                if msg is not None:
+                    return msg
+                left = deadline - time.monotonic()
+                if left <= 0 or (stop is not None and stop.is_set()):
+                    return None
+                self._cv.wait(min(left, 0.05))
+
+    def wait_any(self, timeout: float, *, stop: threading.Event | None = None):
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            while self._latest is None:
+                left = deadline - time.monotonic()
+                if left <= 0 or (stop is not None and stop.is_set()):
+                    return None
+                self._cv.wait(min(left, 0.05))
+            return self._latest
+
+    def wait_newer(self, tick: int, timeout: float, *, stop: threading.Event | None = None):
+        """Smallest tick > ``tick`` (in order, lockstep), or None after timeout."""
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            while True:
+                newer = [t for t in self._by_tick if t > tick]
+                if newer:
+                    return self._by_tick[min(newer)]
+                left = deadline - time.monotonic()
+                if left <= 0 or (stop is not None and stop.is_set()):
+                    return None
+                self._cv.wait(min(left, 0.05))
+
+    def discard_upto(self, tick: int) -> None:
+        with self._cv:
+            for t in [t for t in self._by_tick if t < tick]:
+                del self._by_tick[t]
+
+
+class NodeContext:
+    """Keys, publishing, inboxes, status and liveliness of one service of one run."""
+
+    def __init__(self, *, service: str, run: str, transport):
+        self.service = service
+        self.run = run
+        self.t = transport
+        self.man = load_manifest()
+        self.types = message_types()
+        self.log = logging.getLogger(f"kinopush.{service}")
+        self.stop = threading.Event()
+        self.inboxes: list[Inbox] = []
+        self.alive: dict[str, bool] = {}
+        self.lost: list[str] = []
+        self._alive_cv = threading.Condition()
+        self.plant_status = None
+        self._state = STARTING
+        self._tick = 0
+        self._status_thread = None
+        self.t.watch_alive(self.man.liveliness.format(run=run, service="*"), self._on_alive)
+        self.t.subscribe(self.man.expr("plant", "status", run=run), self._on_plant_status)
+
+    # -- keys / publishing ------------------------------------------------------------
+    def key(self, service: str, signal: str) -> str:
+        return self.man.expr(service, signal, run=self.run)
+
+    def publish(self, signal: str, msg) -> bytes:
+        payload = msg.encode()
+        self.t.publish(self.key(self.service, signal), payload)
+        return payload
+
+    def inbox(self, service: str, signal: str, *, tick_filter=None) -> Inbox:
+        spec = self.man.key(service, signal)
+        ib = Inbox(type_name=spec.type, key=self.key(service, signal), log=self.log,
+                   tick_filter=tick_filter)
+        self.t.subscribe(ib.key, ib.on_payload)
+        self.inboxes.append(ib)
+        return ib
+
+    def fetch_latched(self, service: str, signal: str, inbox: Inbox, *, timeout: float):
+        """A latched message: from the subscription if it came, else by querying for it."""
+        deadline = time.monotonic() + timeout
+        while not self.stop.is_set():
+            if inbox.latest is not None:
+                return inbox.latest
+            payload = self.t.fetch_latched(self.key(service, signal), timeout=0.5)
+            if payload is not None:
+                inbox.on_payload(self.key(service, signal), payload)
+                if inbox.latest is not None:
+                    return inbox.latest
+            if inbox.wait_any(0.2, stop=self.stop) is not None:
+                return inbox.latest
+            if time.monotonic() > deadline:
+                raise ServiceError(f"{self.service}: no {service}/{signal} within {timeout:.1f} s",
+                                   service=service)
+        return None
+
+    # -- liveliness ----------------------------------------------------------------------
+    def declare_alive(self) -> None:
+        self.t.declare_alive(self.man.alive_expr(self.service, run=self.run))
+
+    def _on_alive(self, key: str, up: bool) -> None:
+        svc = key.rsplit("/", 1)[-1]
+        with self._alive_cv:
+            was = self.alive.get(svc, False)
+            self.alive[svc] = up
+            if was and not up:
+                self.lost.append(svc)
+            self._alive_cv.notify_all()
+
+    def wait_alive(self, services, *, timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        with self._alive_cv:
+            while True:
+                missing = [s for s in services if not self.alive.get(s)]
+                if not missing:
+                    return
+                left = deadline - time.monotonic()
+                if left <= 0 or self.stop.is_set():
+                    raise ServiceError(f"{self.service}: {', '.join(missing)} did not join within "
+                                       f"{timeout:.1f} s", service=missing[0])
+                self._alive_cv.wait(min(left, 0.1))
+
+    # -- status --------------------------------------------------------------------------
+    def _on_plant_status(self, key: str, payload: bytes) -> None:
+        try:
+            st = decode(payload, expected="ServiceStatus")
+        except DecodeError:
+            return
+        self.plant_status = st
+        if st.state in (DONE, ERROR) and self.service != "plant":
+            self.stop.set()
+
+    @property
+    def dropped(self) -> int:
+        return sum(ib.dropped for ib in self.inboxes)
+
+    def status(self, state: int, message: str = "", *, tick: int | None = None) -> None:
+        self._state = state
+        if tick is not None:
+            self._tick = tick
+        msg = self.types["ServiceStatus"].make(service=self.service, state=state, tick=self._tick,
+                                                dropped=self.dropped, message=message)
+        try:
+            self.publish("status", msg)
+        except Exception:  # status is best effort; never take the service down
+            self.log.exception("status publish failed")
+
+    def start_heartbeat(self, period: float = 1.0) -> None:
+        def beat():
+            while not self.stop.wait(period):
+                self.status(self._state, "heartbeat")
+        self._status_thread = threading.Thread(target=beat, daemon=True)
+        self._status_thread.start()
+
+    def set_tick(self, tick: int) -> None:
+        self._tick = tick
+
+
+def stats_json(values_s) -> str:
+    import numpy as np
+
+    if not len(values_s):
+        return "{}"
+    a = np.asarray(values_s) * 1e3
+    return json.dumps({"median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)),
+                       "n": int(a.size)})

@@ -1,0 +1,223 @@
+"""MuJoCo plant core: physics of HECTOR + box. No transport code here.
+
+Inputs: JointCommand (joint torques, N m). Outputs: PlantState (the measured state) and
+PlantDiag (ground truth for recording). Parameters: a :class:`~kinopush.scenario.Scenario`.
+
+The robot moves only through joint torques, always clipped to the motor limits (the clip
+cannot be disabled); the box only through contact (hands, ground) and, when the scenario
+asks, a scheduled external force and FMU ground friction applied to the box.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from kinopush.models import (BOX_BODY, BOX_GEOM, FLOOR_GEOM, JOINT_NAMES, TAU_MAX, BoxGeometry,
+                             build_scene)
+from kinopush.protocol import message_types
+from kinopush.scenario import Scenario
+
+_T = message_types()
+
+
+def _box_geometry(sc: Scenario) -> BoxGeometry | None:
+    if not sc.box.enabled:
+        return None
+    return BoxGeometry(size_m=sc.box.size, mass_kg=sc.box.mass, mu_ground=sc.box.mu_ground,
+                       p_xy_W=sc.box.position, yaw_rad=sc.box.yaw, mu_hand=sc.box.mu_hand,
+                       ground_friction=sc.plant.friction)
+
+
+def _quat_to_R(q):
+    R = np.empty(9)
+    mujoco.mju_quat2Mat(R, np.asarray(q, float))
+    return R.reshape(3, 3)
+
+
+@dataclass
+class StepResult:
+    state: object          # PlantState message
+    diag: object | None    # PlantDiag message, every DIAG_EVERY ticks (else None)
+
+
+class PlantCore:
+    """Declared interface: ``inputs = {"tau": JointCommand}``, ``outputs = {"state", "diag"}``."""
+
+    inputs = {"joint_cmd": "JointCommand"}
+    outputs = {"state": "PlantState", "diag": "PlantDiag"}
+
+    #: PlantDiag is published every DIAG_EVERY ticks (100 Hz); its torque ratio is the max
+    #: over those ticks, so no over-limit command is missed.
+    DIAG_EVERY = 10
+
+    def __init__(self, *, scenario: Scenario, friction_model=None):
+        self.sc = scenario
+        self._ratio_max = 0.0
+        self.model = build_scene(box=_box_geometry(scenario))
+        self.model.opt.timestep = scenario.plant.dt / scenario.plant.substeps
+        # Floor friction = foot-ground coefficient of the scenario.
+        self.model.geom_friction[self.model.geom(FLOOR_GEOM).id, 0] = scenario.robot.mu_foot
+        self.data = mujoco.MjData(self.model)
+        m = self.model
+        self.jnt_qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in JOINT_NAMES])
+        self.jnt_vadr = np.array([m.jnt_dofadr[m.joint(n).id] for n in JOINT_NAMES])
+        self.act_ids = np.array([m.actuator(n).id for n in JOINT_NAMES])
+        self.has_box = scenario.box.enabled
+        if self.has_box:
+            self.box_body = m.body(BOX_BODY).id
+            self.box_geom = m.geom(BOX_GEOM).id
+            jid = m.joint("box_free").id
+            self.box_qadr, self.box_vadr = m.jnt_qposadr[jid], m.jnt_dofadr[jid]
+        self.floor_geom = m.geom(FLOOR_GEOM).id
+        self.hand_geoms = [m.geom(f"{s}_hand").id for s in ("left", "right")]
+        self.foot_geoms = [m.geom(f"{s}_foot").id for s in ("left", "right")]
+        self.friction_model = friction_model
+        if scenario.plant.friction == "fmu" and friction_model is None:
+            raise ValueError("plant.friction = 'fmu' needs a friction model (see kinopush.plant.friction)")
+        self.dist = [(np.array(d.force), d.start, d.start + d.duration) for d in scenario.disturbance]
+        self.tick = 0
+        self.tau_applied = np.zeros(len(JOINT_NAMES))
+        self._f_fric_W = np.zeros(3)
+        self._m_fric_W = np.zeros(3)
+        self._cf = np.zeros(6)
+        self.reset()
+
+    # -- life cycle -------------------------------------------------------------------------
+    def reset(self) -> StepResult:
+        m, d = self.model, self.data
+        mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+        if self.has_box:  # keyframe stores the box at its qpos0 (scenario pose)
+            d.qpos[self.box_qadr:self.box_qadr + 7] = m.qpos0[self.box_qadr:self.box_qadr + 7]
+        # Drop the robot onto the ground: put the lowest foot point on z=0.
+        mujoco.mj_kinematics(m, d)
+        zmin = min(d.site_xpos[m.site(f"{s}_{p}").id][2] for s in ("left", "right") for p in ("toe", "heel"))
+        d.qpos[2] -= zmin
+        d.ctrl[:] = 0
+        mujoco.mj_forward(m, d)
+        self.tick = 0
+        self.tau_applied[:] = 0
+        return StepResult(self._state(), self._diag(np.zeros(3), 0.0, 0.0))
+
+    # -- step -----------------------------------------------------------------------------------
+    def step(self, *, tau) -> StepResult:
+        """Apply joint torques ``tau`` (N m, manifest joint order) for one tick and advance."""
+        m, d = self.model, self.data
+        tau = np.asarray(tau, dtype=np.float64)
+        if tau.shape != (len(JOINT_NAMES),) or not np.all(np.isfinite(tau)):
+            raise ValueError(f"tau must be {len(JOINT_NAMES)} finite values")
+        ratio = float(np.max(np.abs(tau) / TAU_MAX))
+        self.tau_applied = np.clip(tau, -TAU_MAX, TAU_MAX)  # motor limits: never disabled
+        d.ctrl[self.act_ids] = self.tau_applied
+        t0 = time.perf_counter()
+        f_dist = np.zeros(3)
+        for _ in range(self.sc.plant.substeps):
+            t = d.time
+            f_dist = np.zeros(3)
+            for f, t_on, t_off in self.dist:
+                if t_on <= t + 1e-12 < t_off:
+                    f_dist = f_dist + f
+            if self.has_box:
+                d.xfrc_applied[self.box_body, :] = 0.0
+                d.xfrc_applied[self.box_body, :3] += f_dist
+                if self.friction_model is not None:
+                    self._apply_fmu_friction(t)
+            mujoco.mj_step(m, d)
+        wall = time.perf_counter() - t0
+        self.tick += 1
+        self._ratio_max = max(self._ratio_max, ratio)
+        diag = None
+        if self.tick % self.DIAG_EVERY == 0:
+            diag = self._diag(f_dist, self._ratio_max, wall)
+            self._ratio_max = 0.0
+        return StepResult(self._state(), diag)
+
+    def _box_normal_force(self) -> float:
+        m, d = self.model, self.data
+        fn = 0.0
+        for i in range(d.ncon):
+            c = d.contact[i]
+            if {c.geom1, c.geom2} == {self.box_geom, self.floor_geom}:
+                mujoco.mj_contactForce(m, d, i, self._cf)
+                fn += self._cf[0]
+        return fn
+
+    def _apply_fmu_friction(self, t: float) -> None:
+        d = self.data
+        R_WO = _quat_to_R(d.qpos[self.box_qadr + 3:self.box_qadr + 7])
+        v_W = d.qvel[self.box_vadr:self.box_vadr + 3]
+        w_O = d.qvel[self.box_vadr + 3:self.box_vadr + 6]  # free joint: angular in body frame
+        v_O = R_WO.T @ v_W
+        fn = self._box_normal_force()  # from the previous step's contact solution
+        out = self.friction_model.compute(vx=float(v_O[0]), vy=float(v_O[1]), wz=float(w_O[2]),
+                                          fn=max(fn, 0.0), t=t)
+        f_O = np.array([out[0], out[1], 0.0])
+        m_O = np.array([out[2], out[3], out[4]])
+        self._f_fric_W = R_WO @ f_O
+        self._m_fric_W = R_WO @ m_O
+        d.xfrc_applied[self.box_body, :3] += self._f_fric_W
+        d.xfrc_applied[self.box_body, 3:] += self._m_fric_W
+
+    # -- outputs --------------------------------------------------------------------------------
+    def _state(self):
+        d = self.data
+        kw = dict(tick=self.tick, t=self.tick * self.sc.plant.dt,
+                  p_WB=d.qpos[0:3], quat_WB_wxyz=d.qpos[3:7], v_WB_W=d.qvel[0:3],
+                  omega_WB_B=d.qvel[3:6], q=d.qpos[self.jnt_qadr], qd=d.qvel[self.jnt_vadr],
+                  tau_applied=self.tau_applied)
+        if self.has_box:
+            qa, va = self.box_qadr, self.box_vadr
+            R = _quat_to_R(d.qpos[qa + 3:qa + 7])
+            kw.update(p_WO=d.qpos[qa:qa + 3], quat_WO_wxyz=d.qpos[qa + 3:qa + 7],
+                      v_WO_W=d.qvel[va:va + 3], omega_WO_W=R @ d.qvel[va + 3:va + 6])
+        else:
+            kw.update(quat_WO_wxyz=[1.0, 0, 0, 0])
+        return _T["PlantState"].make(**kw)
+
+    def _diag(self, f_dist, ratio, wall):
+        m, d = self.model, self.data
+        hand = np.zeros(6)
+        foot = np.zeros(6)
+        f_fric = np.zeros(3)
+        m_fric = np.zeros(3)
+        n = d.ncon
+        if n:
+            geoms = d.contact.geom  # (n, 2)
+            frames = d.contact.frame.reshape(n, 3, 3)
+            cf = self._cf
+            f_on2 = np.empty((n, 3))
+            for i in range(n):
+                mujoco.mj_contactForce(m, d, i, cf)
+                f_on2[i] = cf[:3]
+            # contact frame rows: normal (geom1 -> geom2), tangent1, tangent2
+            f_on2 = np.einsum("nij,ni->nj", frames, f_on2)  # force of geom1 on geom2, world
+            g1, g2 = geoms[:, 0], geoms[:, 1]
+            for side in (0, 1):
+                fg = self.foot_geoms[side]
+                sel = ((g1 == fg) & (g2 == self.floor_geom)) | ((g2 == fg) & (g1 == self.floor_geom))
+                if sel.any():
+                    sign = np.where(g2[sel] == fg, 1.0, -1.0)
+                    foot[3 * side:3 * side + 3] = (sign[:, None] * f_on2[sel]).sum(0)
+                if self.has_box:
+                    hg = self.hand_geoms[side]
+                    sel = ((g1 == hg) & (g2 == self.box_geom)) | ((g2 == hg) & (g1 == self.box_geom))
+                    if sel.any():
+                        sign = np.where(g2[sel] == self.box_geom, 1.0, -1.0)
+                        hand[3 * side:3 * side + 3] = (sign[:, None] * f_on2[sel]).sum(0)
+            if self.has_box and self.friction_model is None:
+                bg, fl = self.box_geom, self.floor_geom
+                sel = ((g1 == bg) & (g2 == fl)) | ((g2 == bg) & (g1 == fl))
+                if sel.any():
+                    sign = np.where(g2[sel] == bg, 1.0, -1.0)
+                    f_box = sign[:, None] * f_on2[sel]
+                    f_t = f_box.copy()
+                    f_t[:, 2] = 0.0
+                    f_fric = f_t.sum(0)
+                    m_fric = np.cross(d.contact.pos[sel] - d.xipos[self.box_body], f_t).sum(0)
+        if self.friction_model is not None:
+            f_fric, m_fric = self._f_fric_W.copy(), self._m_fric_W.copy()
+        return _T["PlantDiag"].make(tick=self.tick, f_dist_box_W=f_dist, f_friction_box_W=f_fric,
+                                     m_friction_box_W=m_fric, f_hand_box_W=hand, f_foot_W=foot,
+                                     tau_cmd_max_ratio=ratio, step_wall_s=wall)

@@ -1,0 +1,114 @@
+"""Plant service wiring: PlantCore <-> Zenoh keys (plant/state, plant/diag <- mapper/joint_cmd).
+
+Lockstep (default): publish state k, wait for joint_cmd k, step. Reproducible to the bit.
+Real-time: step on the wall clock with the latest command; count deadline misses.
+"""
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+
+from kinopush.node import DONE, ERROR, READY, RUNNING, NodeContext, ServiceError
+from kinopush.plant.core import PlantCore
+from kinopush.plant.friction import friction_model_for
+from kinopush.scenario import Scenario
+
+REQUIRED = ("mapper", "controller", "planner")
+
+
+def run_plant(*, scenario: Scenario, transport, core: PlantCore | None = None) -> dict:
+    """Run the plant to the scenario's duration. Returns its statistics; raises ServiceError."""
+    sc = scenario
+    ctx = NodeContext(service="plant", run=sc.run.name, transport=transport)
+    cmd_in = ctx.inbox("mapper", "joint_cmd")
+    core = core or PlantCore(scenario=sc, friction_model=friction_model_for(sc))
+    ctx.declare_alive()
+    ctx.status(READY, "waiting for services")
+    stats = {"deadline_misses": 0, "wait_s": []}
+    try:
+        ctx.wait_alive(REQUIRED, timeout=sc.run.startup_timeout)
+        r = core.reset()
+        ctx.publish("state", r.state)
+        ctx.publish("diag", r.diag)
+        ctx.status(RUNNING, "running", tick=0)
+        ctx.start_heartbeat()
+        if sc.run.timing == "lockstep":
+            _lockstep(ctx, core, sc, r, cmd_in, stats)
+        else:
+            _realtime(ctx, core, sc, cmd_in, stats)
+    except ServiceError as exc:
+        ctx.status(ERROR, f"{exc.service}: {exc}")
+        ctx.stop.set()
+        raise
+    except BaseException as exc:
+        ctx.status(ERROR, f"plant: {type(exc).__name__}: {exc}")
+        ctx.stop.set()
+        raise
+    wait = np.asarray(stats.pop("wait_s")) * 1e3
+    if wait.size:
+        stats["cmd_wait_ms"] = {"median": float(np.median(wait)), "p99": float(np.percentile(wait, 99))}
+    stats["dropped"] = ctx.dropped
+    ctx.status(DONE, json.dumps(stats), tick=core.tick)
+    ctx.stop.set()
+    return stats
+
+
+def _check_lost(ctx: NodeContext) -> None:
+    if ctx.lost:
+        svc = ctx.lost[0]
+        raise ServiceError(f"{svc} lost liveliness (process died or disconnected)", service=svc)
+
+
+def _lockstep(ctx, core, sc, r, cmd_in, stats) -> None:
+    timeout = sc.run.timeout
+    for k in range(sc.n_ticks):
+        t_pub = time.perf_counter()
+        limit = sc.run.startup_timeout if k == 0 else timeout
+        deadline = time.monotonic() + limit
+        cmd = None
+        while cmd is None:
+            cmd = cmd_in.wait_tick(k, min(0.25, limit))
+            _check_lost(ctx)
+            if cmd is None:
+                if time.monotonic() > deadline:
+                    missing = [s for s in REQUIRED if not ctx.alive.get(s)]
+                    who = missing[0] if missing else "mapper"
+                    raise ServiceError(f"no mapper/joint_cmd for tick {k} within {limit:.2f} s"
+                                       + (f"; not alive: {', '.join(missing)}" if missing else ""),
+                                       service=who)
+                # the first state may have raced a subscription: publish it again (idempotent)
+                ctx.publish("state", r.state)
+        stats["wait_s"].append(time.perf_counter() - t_pub)
+        cmd_in.discard_upto(k)
+        r = core.step(tau=cmd.tau)
+        ctx.publish("state", r.state)
+        if r.diag is not None:
+            ctx.publish("diag", r.diag)
+        if k % 1000 == 0:
+            ctx.set_tick(k)
+
+
+def _realtime(ctx, core, sc, cmd_in, stats) -> None:
+    dt = sc.plant.dt
+    t0 = time.perf_counter()
+    for k in range(sc.n_ticks):
+        target = t0 + (k + 1) * dt
+        cmd = cmd_in.latest
+        tau = cmd.tau if cmd is not None else np.zeros(16)
+        r = core.step(tau=tau)
+        ctx.publish("state", r.state)
+        if r.diag is not None:
+            ctx.publish("diag", r.diag)
+        _check_lost(ctx)
+        now = time.perf_counter()
+        if now > target:
+            stats["deadline_misses"] += 1
+        else:
+            time.sleep(max(0.0, target - now - 5e-5))
+            while time.perf_counter() < target:
+                pass
+        if k % 1000 == 0:
+            ctx.set_tick(k)
+    stats["wall_s"] = time.perf_counter() - t0

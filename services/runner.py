@@ -1,0 +1,139 @@
+"""In-process runner: the same service cores as the Zenoh run, wired in one process.
+
+Data flow per plant tick k (identical to the lockstep protocol, see protocol/README.md):
+state_k -> [controller, if k % decimation == 0] -> wrench -> mapper -> joint_cmd_k -> plant.
+Every message goes through the wire codec (encode + decode) exactly as over Zenoh, so the
+trajectory equals the multi-process lockstep run to the bit.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from kinopush.protocol import decode, load_manifest, message_types
+from kinopush.scenario import Scenario
+from kinopush.tasks import task_from_scenario
+
+log = logging.getLogger("kinopush.runner")
+_T = message_types()
+
+
+@dataclass
+class RunResult:
+    scenario: Scenario
+    wall_s: float
+    sim_s: float
+    ticks: int
+    plan: object
+    states: list = field(default_factory=list)      # decoded PlantState per tick (0..N)
+    diags: list = field(default_factory=list)
+    wrenches: list = field(default_factory=list)
+    commands: list = field(default_factory=list)
+    timings: dict = field(default_factory=dict)
+    run_dir: Path | None = None
+    error: str | None = None
+
+    @property
+    def rtf(self) -> float:
+        return self.sim_s / self.wall_s if self.wall_s > 0 else float("inf")
+
+
+def make_cores(sc: Scenario):
+    """Construct the four service cores for a scenario (planner, controller, mapper, plant)."""
+    from kinopush.controller.core import ControllerCore
+    from kinopush.mapper.core import MapperCore
+    from kinopush.plant.core import PlantCore
+    from kinopush.plant.friction import friction_model_for
+    from kinopush.planner.core import PlannerCore
+
+    return (PlannerCore(), ControllerCore(scenario=sc), MapperCore(scenario=sc),
+            PlantCore(scenario=sc, friction_model=friction_model_for(sc)))
+
+
+def _rt(msg):
+    """Wire round trip: what a receiver gets."""
+    return decode(msg.encode(), expected=msg.TYPE.name)
+
+
+def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = True,
+                  cores=None) -> RunResult:
+    """Run ``sc`` to its duration in this process; optionally record to ``run_dir``."""
+    from kinopush.recording import Recorder
+
+    man = load_manifest()
+    run = sc.run.name
+    keys = {n: man.expr(*n.split("/"), run=run) for n in (
+        "supervisor/task", "planner/plan", "plant/state", "plant/diag", "controller/wrench",
+        "mapper/joint_cmd")}
+    rec = Recorder.create(run_dir, scenario=sc) if run_dir is not None else None
+    planner, controller, mapper, plant = cores or make_cores(sc)
+    res = RunResult(scenario=sc, wall_s=0.0, sim_s=0.0, ticks=0, plan=None, run_dir=run_dir)
+    t_ctrl, t_map, t_plant = [], [], []
+
+    def emit(name, msg, tick):
+        payload = msg.encode()
+        if rec is not None:
+            rec.write(keys[name], payload, sim_time_s=tick * sc.plant.dt)
+        return decode(payload, expected=msg.TYPE.name)
+
+    t0 = time.perf_counter()
+    try:
+        task = emit("supervisor/task", task_from_scenario(sc), 0)
+        plan = emit("planner/plan", planner.solve(task=task), 0)
+        res.plan = plan
+        r = plant.reset()
+        state, diag = emit("plant/state", r.state, 0), emit("plant/diag", r.diag, 0)
+        dec = sc.decimation
+        wrench = None
+        for k in range(sc.n_ticks):
+            if keep:
+                res.states.append(state)
+                if diag is not None:
+                    res.diags.append(diag)
+            if k % dec == 0:
+                a = time.perf_counter()
+                wrench = emit("controller/wrench", controller.step(state=state, plan=plan, task=task), k)
+                t_ctrl.append(time.perf_counter() - a)
+                if keep:
+                    res.wrenches.append(wrench)
+            a = time.perf_counter()
+            cmd = emit("mapper/joint_cmd", mapper.step(state=state, wrench=wrench, plan=plan), k)
+            b = time.perf_counter()
+            r = plant.step(tau=cmd.tau)
+            t_plant.append(time.perf_counter() - b)
+            t_map.append(b - a)
+            if keep:
+                res.commands.append(cmd)
+            state = emit("plant/state", r.state, k + 1)
+            diag = emit("plant/diag", r.diag, k + 1) if r.diag is not None else None
+            res.ticks = k + 1
+        if keep:
+            res.states.append(state)
+            if diag is not None:
+                res.diags.append(diag)
+    except Exception as exc:
+        res.error = f"{type(exc).__name__}: {exc}"
+        raise
+    finally:
+        res.wall_s = time.perf_counter() - t0
+        res.sim_s = res.ticks * sc.plant.dt
+        res.timings = {n: _stats(v) for n, v in (("controller", t_ctrl), ("mapper", t_map),
+                                                  ("plant", t_plant))}
+        if rec is not None:
+            from kinopush.summary import summarize_states
+
+            rec.close(summary=summarize_states(res.states, res.diags, scenario=sc, wall_s=res.wall_s,
+                                               extra={"runner": "inprocess", "error": res.error,
+                                                      "timings": res.timings}) if keep else None)
+    return res
+
+
+def _stats(v) -> dict:
+    if not v:
+        return {}
+    a = np.asarray(v) * 1e3
+    return {"median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)), "n": len(a)}
