@@ -1,29 +1,391 @@
-"""Controller service core (foundation skeleton): standing contact wrench.
+"""Controller service core: gait schedule, reference trajectory and the loco-manipulation MPC.
 
-Inputs: PlantState, PosePlan, Task. Output: MpcWrench at the controller rate.
-The loco-manipulation MPC replaces this skeleton (issue 4); the interface stays.
+Inputs: PlantState, PosePlan, Task. Output: MpcWrench at the controller rate (25 Hz).
+
+Modes (Task.mode): stand, walk_in_place, walk, push. Approaches (Task.approach):
+0 loco_manip+pose   MPC with box dynamics, references from the optimal pose (PosePlan)
+1 loco_manip        MPC with box dynamics, nominal pose (home height, upright, hands at a fixed
+                    height on the box face, hand force reference mu_g m_o g / 2 along the face normal)
+2 locomotion+pose   robot-only SRBD MPC (box unknown: hand inputs fixed to 0, box weights 0),
+                    pose from the plan, hands held by PD at the pose's trunk-relative location
+3 locomotion        as 2 with the nominal pose
+
+Reference trajectory: the desired heading yaw_des integrates the commanded yaw rate (or follows
+the task's yaw waypoints, linear interpolation). The desired velocity is v_cmd_B rotated by
+yaw_des. Pushing (loco-manipulation approaches): the box reference p_o,ref moves at v_des from a
+desired box position that is integrated and kept within 5 cm of the measured box; the robot CoM
+reference is the box reference plus the pose's CoM-box offset (rotated with the heading).
+Otherwise the CoM reference is integrated from v_des and kept within 5 cm of the measured CoM.
+
+Failure handling (qp_status = 1): if OSQP does not return a solution, the previous solution
+shifted by one stage is used when it was computed for the same contact set, else a static force
+distribution (weight split over the stance feet, plan's hand forces on the box).
 """
 from __future__ import annotations
 
-import numpy as np
+import json
+import math
+import time
 
+import numpy as np
+import pinocchio as pin
+
+from kinopush.models import TAU_MAX
 from kinopush.protocol import message_types
+from kinopush.robot import PinRobot, R_from_quat_wxyz, mj_to_pin_q, mj_to_pin_v, rpy_from_R
 from kinopush.scenario import Scenario
+
+from .gait import GAIT_PERIOD, SWING_TIME, foothold, gait_start_time, phase_at, stance_of_phase
+from .mpc import NU, NX, LocoManipMPC, MpcParams, Rz, S_inv, StageData
 
 _T = message_types()
 GRAVITY = 9.81
+HAND_RADIUS = 0.025
+MODE_STAND, MODE_WIP, MODE_WALK, MODE_PUSH = 0, 1, 2, 3
+
+
+def home_q():
+    import mujoco
+
+    from kinopush.models import HECTOR_XML, JOINT_NAMES
+    m = mujoco.MjModel.from_xml_path(str(HECTOR_XML))
+    return np.array(m.key("home").qpos[:7 + len(JOINT_NAMES)])
+
+
+def wrap(a):
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def state_kinematics(robot: PinRobot, data2, state):
+    """Update ``robot`` from a PlantState; return (q_pin, v_pin, R_WB, com, vcom)."""
+    qpos = np.concatenate([state.p_WB, state.quat_WB_wxyz, state.q])
+    qvel = np.concatenate([state.v_WB_W, state.omega_WB_B, state.qd])
+    q = mj_to_pin_q(qpos)
+    v = mj_to_pin_v(qpos, qvel)
+    robot.update(q_pin=q, v_pin=v)
+    pin.centerOfMass(robot.model, data2, q, v)
+    return q, v, R_from_quat_wxyz(state.quat_WB_wxyz), data2.com[0].copy(), data2.vcom[0].copy()
+
+
+class NominalPose:
+    """Pose used when the approach has no optimal pose (or for locomotion without a box)."""
+
+    def __init__(self, *, com_home, feet_home, task=None, plan=None, use_plan=False):
+        self.use_plan = bool(use_plan and plan is not None and plan.ok)
+        if self.use_plan:
+            c = np.array(plan.p_com_W)
+            self.com_z = float(c[2])
+            self.foot_off = np.array(plan.p_foot_W).reshape(2, 3) - c
+            self.foot_off[:, 2] = 0.0
+            self.pitch = float(plan.rpy_WB[1])
+            self.hand_rel_box = np.array(plan.p_hand_W).reshape(2, 3) - np.array(task.p_box0_W)
+            self.com_rel_box = c - np.array(task.p_box0_W)
+            self.hand_rel_com = np.array(plan.p_hand_W).reshape(2, 3) - c
+            self.F_hand_ref = np.array(plan.F_hand_W).reshape(2, 3)
+        else:
+            self.com_z = float(com_home[2])
+            self.foot_off = feet_home - com_home
+            self.foot_off[:, 2] = 0.0
+            self.pitch = 0.0
+            if task is not None and task.box_mass_kg > 0:
+                l, w, h = task.box_size_m
+                face = -l / 2
+                zh = float(np.clip(0.8 * h, 0.25, 0.5))
+                self.hand_rel_box = np.array([[face - HAND_RADIUS, 0.12, zh - h / 2],
+                                              [face - HAND_RADIUS, -0.12, zh - h / 2]])
+                self.com_rel_box = np.array([face - 0.27, 0.0, self.com_z - h / 2])
+                self.hand_rel_com = self.hand_rel_box - self.com_rel_box
+                fx = task.mu_ground * task.box_mass_kg * GRAVITY / 2
+                self.F_hand_ref = np.array([[fx, 0, 0], [fx, 0, 0]])
+            else:
+                self.hand_rel_box = np.zeros((2, 3))
+                self.com_rel_box = np.zeros(3)
+                self.hand_rel_com = np.array([[0.29, 0.137, 0.16], [0.29, -0.137, 0.16]])
+                self.F_hand_ref = np.zeros((2, 3))
 
 
 class ControllerCore:
     inputs = {"state": "PlantState", "plan": "PosePlan", "task": "Task"}
     outputs = {"wrench": "MpcWrench"}
 
-    def __init__(self, *, scenario: Scenario, robot_mass_kg: float = 16.721):
+    def __init__(self, *, scenario: Scenario, robot_mass_kg: float | None = None):
         self.sc = scenario
-        self.m = robot_mass_kg
+        self.robot = PinRobot.load()
+        self.data2 = self.robot.model.createData()
+        self.m = robot_mass_kg or self.robot.total_mass
+        self.ctrl_dt = scenario.decimation * scenario.plant.dt
+        self.N = scenario.controller.horizon
+        self.mpc_dt = 0.04  # MPC stage length (paper), independent of the update rate
+        qh = home_q()
+        q = mj_to_pin_q(qh)
+        self.robot.update(q_pin=q)
+        pin.ccrba(self.robot.model, self.data2, q, np.zeros(self.robot.model.nv))
+        # SRBD inertia: whole-body composite inertia about the CoM at home, trunk axes
+        self.I_B = np.array(self.data2.Ig.inertia).copy()
+        self.com_home = self.robot.com_W()
+        self.feet_home = np.array([self.robot.site_position_W(f"{s}_foot") for s in ("left", "right")])
+        self.mpc = None
+        self.p_c_des = None
+        self.p_o_des = None
+        self.yaw_des = None
+        self.yaw0 = 0.0
+        self.prev_U = None
+        self.prev_stance = None
+        self.fails = 0
+        self.last_info = {}
+
+    # ------------------------------------------------------------------ setup
+    def _setup(self, state, plan, task):
+        self.mode = int(task.mode)
+        self.approach = int(task.approach)
+        self.has_box = float(task.box_mass_kg) > 0 and self.mode == MODE_PUSH
+        self.loco_manip = self.has_box and self.approach in (0, 1)
+        use_plan = self.has_box and self.approach in (0, 2)
+        self.pose = NominalPose(com_home=self.com_home, feet_home=self.feet_home, task=task if self.has_box else None,
+                                plan=plan, use_plan=use_plan)
+        l, w, h = task.box_size_m
+        mo = float(task.box_mass_kg) if task.box_mass_kg > 0 else 1.0
+        I_o = mo / 12 * np.diag([w * w + h * h, l * l + h * h, l * l + w * w])
+        p = MpcParams(horizon=self.N, dt=self.mpc_dt, mass=self.m, inertia_B=self.I_B,
+                      mu_foot=float(task.mu_foot), mu_hand=float(task.mu_hand),
+                      tau_max=TAU_MAX.copy())
+        self.mpc = LocoManipMPC(p, box_mass=mo, box_h=h, mu_ground=float(task.mu_ground),
+                                box_inertia=I_o, use_box=self.loco_manip)
+        self.t_gait0 = gait_start_time(float(task.t_start), self.ctrl_dt)
+        rpy = rpy_from_R(R_from_quat_wxyz(state.quat_WB_wxyz))
+        self.yaw0 = float(rpy[2])
+        self.yaw_des = self.yaw0
+        self.box_yaw0 = float(task.yaw_box0)
+        try:
+            self.waypoints = [tuple(map(float, w)) for w in json.loads(task.waypoints or "[]")]
+        except (ValueError, TypeError):
+            self.waypoints = []
+        self.v_cmd_B = np.array(task.v_cmd_B, float)
+
+    # ------------------------------------------------------------------ references
+    def _yaw_command(self, t):
+        """(yaw_des, yaw_rate) at time t."""
+        if t < self.t_gait0 or self.mode not in (MODE_WALK, MODE_PUSH):
+            return self.yaw_des, 0.0
+        if self.waypoints:
+            wp = self.waypoints
+            if t <= wp[0][0]:
+                return self.yaw0, 0.0
+            for (t0, y0), (t1, y1) in zip(wp[:-1], wp[1:]):
+                if t0 <= t < t1:
+                    r = (y1 - y0) / (t1 - t0)
+                    return y0 + r * (t - t0), r
+            return wp[-1][1], 0.0
+        r = float(self.v_cmd_B[2])
+        return self.yaw_des + r * self.ctrl_dt, r
 
     def step(self, *, state, plan, task):
-        """Both feet in stance, each carrying half the weight (standing)."""
-        fz = 0.5 * self.m * GRAVITY
-        return _T["MpcWrench"].make(tick=state.tick, F_foot_W=[0, 0, fz, 0, 0, fz], stance=[1, 1],
-                                    qp_status=0)
+        t0 = time.perf_counter()
+        if self.mpc is None:
+            self._setup(state, plan, task)
+        t = float(state.t)
+        robot = self.robot
+        q, v, R_WB, com, vcom = state_kinematics(robot, self.data2, state)
+        rpy = rpy_from_R(R_WB)
+        walking = self.mode in (MODE_WIP, MODE_WALK, MODE_PUSH) and t >= self.t_gait0 - 1e-9
+        phase = phase_at(t + 1e-6, self.t_gait0) if walking else 0.0
+        yaw_des, yaw_rate = self._yaw_command(t)
+        self.yaw_des = yaw_des
+        moving = self.mode in (MODE_WALK, MODE_PUSH) and walking
+        vB = self.v_cmd_B if moving else np.zeros(3)
+        Ry = Rz(yaw_des)
+        v_des = Ry @ np.array([vB[0], vB[1], 0.0])
+        dt, N = self.mpc_dt, self.N
+
+        # --- box state
+        if self.has_box:
+            p_o = np.array(state.p_WO)
+            rpy_o = rpy_from_R(R_from_quat_wxyz(state.quat_WO_wxyz))
+            w_o = np.array(state.omega_WO_W)
+            v_o = np.array(state.v_WO_W)
+        else:
+            p_o, rpy_o, w_o, v_o = np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)
+        box_yaw_des = self.box_yaw0 + (yaw_des - self.yaw0)
+        R_box_des = Rz(box_yaw_des - self.box_yaw0)   # rotation of the plan geometry
+
+        # --- hands: desired contact points and contact detection
+        hand_site = np.array([robot.site_position_W(f"{s}_hand") for s in ("left", "right")])
+        hand_on = np.zeros(2, bool)
+        if self.has_box:
+            R_o = Rz(rpy_o[2])
+            R_rel = Rz(rpy_o[2] - self.box_yaw0)
+            p_hand_des = p_o + (R_rel @ self.pose.hand_rel_box.T).T
+            l = float(task.box_size_m[0])
+            for n in range(2):
+                hO = R_o.T @ (hand_site[n] - p_o)
+                gap = -l / 2 - (hO[0] + HAND_RADIUS)
+                hand_on[n] = gap < 0.012 and abs(hO[1]) < float(task.box_size_m[1]) / 2
+        else:
+            R_rel = np.eye(3)
+            p_hand_des = com + (Rz(rpy[2]) @ self.pose.hand_rel_com.T).T
+        if self.has_box and not walking:
+            # before the gait starts: pre-shape the arms at the pose's CoM-relative location
+            p_hand_des = com + (Rz(rpy[2]) @ self.pose.hand_rel_com.T).T
+        if self.has_box and self.approach in (2, 3):
+            # locomotion baselines: hands held at the pose's trunk-relative location
+            p_hand_des = com + (Rz(rpy[2]) @ self.pose.hand_rel_com.T).T
+        use_hands = self.loco_manip and walking
+        hand_on_mpc = hand_on & use_hands
+
+        # --- references
+        z_ref = self.pose.com_z if (self.has_box) else self.com_home[2]
+        # approach the pose height gradually (before walking: crouch while standing)
+        if self.has_box:
+            a = min(1.0, t / max(self.t_gait0, 1e-3))
+            z_ref = (1 - a) * self.com_home[2] + a * self.pose.com_z
+        if self.p_c_des is None:
+            self.p_c_des = com.copy()
+            self.p_o_des = p_o.copy()
+        if moving:
+            self.p_c_des[:2] += v_des[:2] * self.ctrl_dt
+            self.p_o_des[:2] += v_des[:2] * self.ctrl_dt
+        if not walking:
+            # standing: keep the CoM over the centre of the support
+            feet = np.array([robot.site_position_W(f"{s}_foot") for s in ("left", "right")])
+            self.p_c_des[:2] = feet.mean(axis=0)[:2] - (self.feet_home.mean(axis=0) - self.com_home)[:2]
+        self.p_o_des[:2] = p_o[:2] + np.clip(self.p_o_des[:2] - p_o[:2], -0.05, 0.05)
+        if self.loco_manip and walking:
+            target = self.p_o_des + R_box_des @ self.pose.com_rel_box
+            self.p_c_des[:2] = target[:2]
+        self.p_c_des[:2] = com[:2] + np.clip(self.p_c_des[:2] - com[:2], -0.05, 0.05)
+
+        x0 = np.zeros(NX)
+        yaw_meas = yaw_des + wrap(rpy[2] - yaw_des)
+        x0[0:3] = [rpy[0], rpy[1], yaw_meas]
+        x0[3:6] = com
+        x0[6:9] = R_WB @ np.asarray(state.omega_WB_B)
+        x0[9:12] = vcom
+        x0[12:15] = [rpy_o[0], rpy_o[1], box_yaw_des + wrap(rpy_o[2] - box_yaw_des)]
+        x0[15:18] = p_o
+        x0[18:21] = w_o
+        x0[21:24] = v_o
+        x0[24:27] = [0, 0, -GRAVITY]
+
+        # --- contact schedule and footholds over the horizon
+        foot_now = np.array([robot.site_position_W(f"{s}_foot") for s in ("left", "right")])
+        foot_yaw_now = np.array([math.atan2(robot.site_rotation_W(f"{s}_foot")[1, 0],
+                                            robot.site_rotation_W(f"{s}_foot")[0, 0]) for s in ("left", "right")])
+        offsets = (Ry @ self.pose.foot_off.T).T
+        stance_now = stance_of_phase(phase) if walking else (1, 1)
+        stance = np.ones((N, 2), bool)
+        r_f = np.zeros((N, 2, 3))
+        r_h = np.zeros((N, 2, 3))
+        r_ho = np.zeros((N, 2, 3))
+        foot_yaw = np.zeros((N, 2))
+        box_yaw = np.zeros(N)
+        x_ref = np.zeros((N, NX))
+        F_ref = np.zeros((N, 6))
+        A_list = []
+        Fh = R_rel @ self.pose.F_hand_ref.T  # (3, 2)
+        hand_c = hand_site + (Rz(rpy_o[2]) @ np.array([HAND_RADIUS, 0, 0]))
+        for i in range(N):
+            ti = t + i * dt
+            ph = phase_at(ti + 1e-6, self.t_gait0) if walking else 0.0
+            st = stance_of_phase(ph) if walking else (1, 1)
+            pc_i = self.p_c_des + v_des * dt * (i + 1)
+            pc_i[2] = z_ref
+            for m in range(2):
+                stance[i, m] = bool(st[m])
+                if not st[m]:
+                    r_f[i, m] = foot_now[m] - pc_i
+                    foot_yaw[i, m] = foot_yaw_now[m]
+                    continue
+                # continuous stance since now?
+                cont = True
+                if walking:
+                    for j in range(i + 1):
+                        if not stance_of_phase(phase_at(t + j * dt + 1e-6, self.t_gait0))[m]:
+                            cont = False
+                            break
+                if cont:
+                    pf = foot_now[m]
+                    foot_yaw[i, m] = foot_yaw_now[m]
+                else:
+                    # touchdown time = start of this stance interval
+                    k = i
+                    while k > 0 and stance_of_phase(phase_at(t + (k - 1) * dt + 1e-6, self.t_gait0))[m]:
+                        k -= 1
+                    t_rem = k * dt
+                    pf = foothold(p_c=com, v_c=vcom, v_des=v_des, offset=offsets[m], t_remaining=t_rem)
+                    foot_yaw[i, m] = yaw_des + yaw_rate * t_rem
+                r_f[i, m] = pf - pc_i
+            po_i = self.p_o_des + v_des * dt * (i + 1)
+            po_i[2] = p_o[2]
+            for n in range(2):
+                hc = hand_c[n] + (po_i - p_o)
+                r_h[i, n] = hc - pc_i
+                r_ho[i, n] = hc - po_i
+            box_yaw[i] = box_yaw_des + yaw_rate * dt * (i + 1)
+            yaw_i = yaw_des + yaw_rate * dt * (i + 1)
+            xr = x_ref[i]
+            xr[0:3] = [0.0, self.pose.pitch, yaw_i]
+            xr[3:6] = pc_i
+            xr[6:9] = [0, 0, yaw_rate]
+            xr[9:12] = [v_des[0], v_des[1], 0.0]
+            xr[12:15] = [0, 0, box_yaw[i]]
+            xr[15:18] = po_i
+            xr[18:21] = [0, 0, yaw_rate]
+            xr[21:24] = [v_des[0], v_des[1], 0]
+            xr[24:27] = [0, 0, -GRAVITY]
+            F_ref[i, 0:3] = Fh[:, 0]
+            F_ref[i, 3:6] = Fh[:, 1]
+            A = np.zeros((NX, NX))
+            A[0:3, 6:9] = S_inv([rpy[0], rpy[1], yaw_i])
+            A[3:6, 9:12] = np.eye(3)
+            A[9:12, 24:27] = np.eye(3)
+            A[12:15, 18:21] = S_inv([rpy_o[0], rpy_o[1], box_yaw[i]])
+            A[15:18, 21:24] = np.eye(3)
+            if self.loco_manip and hand_on_mpc.any():
+                c, s = math.cos(box_yaw[i]), math.sin(box_yaw[i])
+                mo, mu, h = self.mpc.m_o, self.mpc.mu_g, self.mpc.h_o
+                A[18:21, 26] = self.mpc.I_o_inv @ (0.5 * h * mu * mo * np.array([s, -c, 0.0]))
+                A[21:24, 26] = mu * np.array([c, s, 0.0])
+            A_list.append(A)
+        hand_on_h = np.tile(hand_on_mpc, (N, 1))
+        J6 = pin.getFrameJacobian
+        J_leg = np.zeros((2, 6, 5))
+        J_arm = np.zeros((2, 3, 3))
+        LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        for m, s in enumerate(("left", "right")):
+            Jf = J6(robot.model, robot.data, robot.frame_id(f"{s}_foot"), LWA)
+            J_leg[m] = Jf[:, 6 + 5 * m:11 + 5 * m]
+            Jh = J6(robot.model, robot.data, robot.frame_id(f"{s}_hand"), LWA)
+            J_arm[m] = Jh[:3, 16 + 3 * m:19 + 3 * m]
+        sd = StageData(A=A_list, r_h=r_h, r_ho=r_ho, r_f=r_f, foot_yaw=foot_yaw, box_yaw=box_yaw,
+                       stance=stance, hand_on=hand_on_h, x_ref=x_ref, F_h_ref=F_ref, J_leg=J_leg,
+                       J_arm=J_arm)
+        g = robot.gravity_torques()[6:]
+        I_W = R_WB @ self.I_B @ R_WB.T
+        U, status = self.mpc.solve(x0, sd, I_c_world=I_W, tau_offset=g)
+        self.last_sd, self.last_x0, self.last_I_W, self.last_g = sd, x0, I_W, g
+        if status == 0:
+            u0 = U[0].copy()
+            self.prev_U = U
+        else:
+            self.fails += 1
+            if self.prev_U is not None and self.prev_stance is not None and \
+                    tuple(self.prev_stance) == tuple(stance_now):
+                u0 = self.prev_U[1].copy()
+                self.prev_U = np.vstack([self.prev_U[1:], self.prev_U[-1:]])
+            else:
+                u0 = np.zeros(NU)
+                ns = max(1, sum(stance_now))
+                fh = F_ref[0] * np.repeat(hand_on_mpc, 3)
+                for m in range(2):
+                    if stance_now[m]:
+                        u0[6 + 3 * m:9 + 3 * m] = [(fh[0] + fh[3]) / ns, (fh[1] + fh[4]) / ns,
+                                                   (self.m * GRAVITY + fh[2] + fh[5]) / ns]
+                u0[0:6] = fh
+        self.prev_stance = stance_now
+        wall = time.perf_counter() - t0
+        return _T["MpcWrench"].make(
+            tick=state.tick, F_hand_W=u0[0:6], F_foot_W=u0[6:12], M_foot=u0[12:16],
+            stance=list(map(float, stance_now)), phase=phase,
+            gait_period=GAIT_PERIOD if walking else 0.0, v_des_W=v_des, yaw_des=yaw_des,
+            p_hand_des_W=p_hand_des.ravel(), p_com_offset_foot=offsets.ravel(),
+            qp_status=int(status), solve_time_s=wall)

@@ -1,20 +1,34 @@
-"""Mapper service core (foundation skeleton): joint PD to ``home`` + gravity compensation.
+"""Mapper service core (low-level control, 1 kHz): MPC wrench + Cartesian PD -> joint torques.
 
-Inputs: PlantState, MpcWrench. Output: JointCommand every plant tick.
-Gravity compensation: the stance feet carry the MPC's foot forces, mapped to leg torques by
-``tau = -J_foot^T F`` (Pinocchio contact Jacobians); the arms get their own gravity torques.
+Inputs: PlantState, MpcWrench (and the PosePlan, unused here: the controller already turned it
+into desired hand positions and foot offsets). Output: JointCommand every plant tick.
+
+* Stance leg m: ``tau = -J_f^T [F_f; L_f M_f]`` with the foot site's 6-D Jacobian (LOCAL_WORLD_ALIGNED,
+  5 leg columns), ``L_f = Rz(yaw_foot)[:, 1:3]``.
+* Swing leg: Raibert foothold with the pose's capture-point offset (``gait.foothold``), cubic
+  swing trajectory with a 0.08 m lift; Cartesian PD force plus a foot-orientation PD moment
+  (flat, heading yaw) through the same Jacobian.
+* Hands: ``tau = J_h^T (F_hand + F_PD)``, the MPC hand force BY the hand ON the box plus a
+  Cartesian PD toward the desired contact point.
+* Every joint gets its gravity torque g(q) (joint rows of the floating-base gravity vector:
+  the torque that holds the links below each joint), and all torques are clipped to the limits.
 """
 from __future__ import annotations
 
+import math
+
 import mujoco
 import numpy as np
+import pinocchio as pin
 
+from kinopush.controller.gait import SWING_TIME, foothold, swing_point
 from kinopush.models import HECTOR_XML, JOINT_NAMES, TAU_MAX
 from kinopush.protocol import message_types
-from kinopush.robot import JOINT_V_SLICE, PinRobot, mj_to_pin_q, mj_to_pin_v
+from kinopush.robot import PinRobot, mj_to_pin_q, mj_to_pin_v
 from kinopush.scenario import Scenario
 
 _T = message_types()
+SIDES = ("left", "right")
 
 
 def home_joint_angles() -> np.ndarray:
@@ -22,28 +36,100 @@ def home_joint_angles() -> np.ndarray:
     return np.array(m.key("home").qpos[7:7 + len(JOINT_NAMES)])
 
 
+def _rz(psi):
+    c, s = math.cos(psi), math.sin(psi)
+    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
+
+
 class MapperCore:
     inputs = {"state": "PlantState", "wrench": "MpcWrench"}
     outputs = {"joint_cmd": "JointCommand"}
 
-    def __init__(self, *, scenario: Scenario, kp: float = 120.0, kd: float = 3.0):
+    def __init__(self, *, scenario: Scenario, kp_swing=(600.0, 600.0, 600.0), kd_swing=(20.0, 20.0, 20.0),
+                 kp_rot=15.0, kd_rot=0.4, kp_hand=300.0, kd_hand=8.0, swing_height=0.08):
         self.sc = scenario
+        self.dt = scenario.plant.dt
         self.robot = PinRobot.load()
+        self.data2 = self.robot.model.createData()
         self.q_home = home_joint_angles()
-        self.kp = np.full(len(JOINT_NAMES), kp)
-        self.kd = np.full(len(JOINT_NAMES), kd)
-        self.arm = np.array([("shoulder" in n or "elbow" in n) for n in JOINT_NAMES])
+        self.kp_sw = np.asarray(kp_swing)
+        self.kd_sw = np.asarray(kd_swing)
+        self.kp_rot, self.kd_rot = kp_rot, kd_rot
+        self.kp_h, self.kd_h = kp_hand, kd_hand
+        self.h_sw = swing_height
+        self.f_pd_max = 25.0
+        self.fid = {f"{s}_{p}": self.robot.frame_id(f"{s}_{p}") for s in SIDES for p in ("foot", "hand")}
+        self.prev_stance = [1, 1]
+        self.p_lift = [None, None]
+        self.LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        self.last = {}
 
     def step(self, *, state, wrench, plan=None):
+        r = self.robot
+        model, data = r.model, r.data
         qpos = np.concatenate([state.p_WB, state.quat_WB_wxyz, state.q])
         qvel = np.concatenate([state.v_WB_W, state.omega_WB_B, state.qd])
-        q_pin = mj_to_pin_q(qpos)
-        self.robot.update(q_pin=q_pin, v_pin=mj_to_pin_v(qpos, qvel))
-        tau = self.kp * (self.q_home - state.q) - self.kd * state.qd
-        g = self.robot.gravity_torques()[JOINT_V_SLICE]
-        tau[self.arm] += g[self.arm]
-        for i, side in enumerate(("left", "right")):
-            if wrench.stance[i] > 0.5:
-                J = self.robot.site_jacobian_W(f"{side}_foot")[:, JOINT_V_SLICE]
-                tau -= J.T @ wrench.F_foot_W[3 * i:3 * i + 3]
+        q = mj_to_pin_q(qpos)
+        v = mj_to_pin_v(qpos, qvel)
+        r.update(q_pin=q, v_pin=v)
+        tau = r.gravity_torques()[6:].copy()
+        if wrench is None:
+            return _T["JointCommand"].make(tick=state.tick, tau=np.clip(tau, -TAU_MAX, TAU_MAX))
+        stance = [int(round(x)) for x in wrench.stance]
+        T = float(wrench.gait_period)
+        if T > 0:
+            phase = (float(wrench.phase) + (state.tick - wrench.tick) * self.dt / T) % 1.0
+            s_sw = (phase % 0.5) / 0.5
+        else:
+            phase, s_sw = 0.0, 0.0
+        need_com = any(st == 0 for st in stance)
+        if need_com:
+            pin.centerOfMass(model, self.data2, q, v)
+            com, vcom = self.data2.com[0], self.data2.vcom[0]
+        F_foot = np.asarray(wrench.F_foot_W)
+        M_foot = np.asarray(wrench.M_foot)
+        yaw_des = float(wrench.yaw_des)
+        v_des = np.asarray(wrench.v_des_W)
+        offs = np.asarray(wrench.p_com_offset_foot).reshape(2, 3)
+        for m, s in enumerate(SIDES):
+            fid = self.fid[f"{s}_foot"]
+            J = pin.getFrameJacobian(model, data, fid, self.LWA)[:, 6 + 5 * m:11 + 5 * m]
+            Rf = data.oMf[fid].rotation
+            if stance[m]:
+                yaw_f = math.atan2(Rf[1, 0], Rf[0, 0])
+                c, sn = math.cos(yaw_f), math.sin(yaw_f)
+                My, Mz = M_foot[2 * m], M_foot[2 * m + 1]
+                w = np.array([F_foot[3 * m], F_foot[3 * m + 1], F_foot[3 * m + 2], -sn * My, c * My, Mz])
+                tau[5 * m:5 * m + 5] -= J.T @ w
+                self.p_lift[m] = None
+            else:
+                p = data.oMf[fid].translation
+                if self.p_lift[m] is None or self.prev_stance[m] == 1:
+                    self.p_lift[m] = p.copy()
+                t_rem = (1.0 - s_sw) * SWING_TIME
+                p1 = foothold(p_c=com, v_c=vcom, v_des=v_des, offset=offs[m], t_remaining=t_rem)
+                p1[2] = -0.003
+                pd, vd = swing_point(self.p_lift[m], p1, s_sw, height=self.h_sw, duration=SWING_TIME)
+                vel = pin.getFrameVelocity(model, data, fid, self.LWA)
+                F = self.kp_sw * (pd - p) + self.kd_sw * (vd - vel.linear)
+                Rd = _rz(yaw_des)
+                e = Rf @ pin.log3(Rf.T @ Rd)
+                M = self.kp_rot * e - self.kd_rot * vel.angular
+                tau[5 * m:5 * m + 5] += J.T @ np.concatenate([F, M])
+                self.last[f"swing_{s}"] = (pd, p.copy())
+        self.prev_stance = stance
+        F_hand = np.asarray(wrench.F_hand_W)
+        p_hd = np.asarray(wrench.p_hand_des_W).reshape(2, 3)
+        for n, s in enumerate(SIDES):
+            fid = self.fid[f"{s}_hand"]
+            J = pin.getFrameJacobian(model, data, fid, self.LWA)[:3, 16 + 3 * n:19 + 3 * n]
+            p = data.oMf[fid].translation
+            vh = pin.getFrameVelocity(model, data, fid, self.LWA).linear
+            Fpd = self.kp_h * (p_hd[n] - p) - self.kd_h * vh
+            npd = float(np.linalg.norm(Fpd))
+            if npd > self.f_pd_max:  # unreachable targets must not yank the trunk
+                Fpd *= self.f_pd_max / npd
+            F = F_hand[3 * n:3 * n + 3] + Fpd
+            tau[10 + 3 * n:13 + 3 * n] += J.T @ F
+        tau[10:] -= 0.3 * np.asarray(state.qd)[10:]
         return _T["JointCommand"].make(tick=state.tick, tau=np.clip(tau, -TAU_MAX, TAU_MAX))

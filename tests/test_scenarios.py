@@ -1,0 +1,56 @@
+"""Scenario outcome tests: physics read from the recorded trajectory (in-process runner)."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kinopush.models import TAU_MAX
+from kinopush.runner import run_inprocess
+from kinopush.scenario import load_scenario
+from kinopush.summary import trajectory_arrays
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(name):
+    sc = load_scenario(ROOT / "scenarios" / name)
+    r = run_inprocess(sc)
+    return sc, r, trajectory_arrays(r.states, r.diags)
+
+
+@pytest.fixture(scope="module")
+def walk_in_place():
+    return _run("walk_in_place.toml")
+
+
+@pytest.fixture(scope="module")
+def walk_forward():
+    return _run("walk_forward.toml")
+
+
+def _upright(a, z0, tol=0.05, deg=10.0):
+    z = a["p_WB"][:, 2]
+    assert np.max(np.abs(z - z0)) < tol
+    assert np.degrees(np.max(np.abs(a["rpy_WB"][:, :2]))) < deg
+
+
+def test_walk_in_place_stays_upright_and_in_place(walk_in_place):
+    sc, r, a = walk_in_place
+    assert a["t"][-1] >= 10.0 - 1e-6
+    _upright(a, a["p_WB"][0, 2])
+    assert np.linalg.norm(a["p_WB"][-1, :2] - a["p_WB"][0, :2]) < 0.15
+    assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
+    # it really steps: each foot is unloaded (swing) for part of every gait cycle
+    assert sum(w.stance[0] < 0.5 for w in r.wrenches) > 0.3 * len(r.wrenches)
+    assert all(w.qp_status == 0 for w in r.wrenches)
+
+
+def test_walk_forward_tracks_speed(walk_forward):
+    sc, r, a = walk_forward
+    _upright(a, a["p_WB"][0, 2])
+    m = a["t"] >= 2.0
+    v = a["v_WB_W"][m, 0]
+    assert np.sqrt(np.mean((v - 0.3) ** 2)) < 0.05
+    assert a["p_WB"][-1, 0] > 2.5
+    assert abs(a["p_WB"][-1, 1]) < 0.2
+    assert np.max(a["tau_cmd_ratio"]) <= 1.0 + 1e-9
