@@ -62,13 +62,30 @@ def cmd_run(args) -> int:
     return EXIT_OK
 
 
+def cmd_supervise(args) -> int:
+    from kinopush.launcher import RunFailed, run_multiprocess
+    from kinopush.summary import format_summary
+
+    sc = _load(args.scenario, _overrides(args))
+    out = Path(args.out) / sc.run.name
+    try:
+        summary = run_multiprocess(sc, run_dir=out, spawn=False, connect=args.connect)
+    except RunFailed as exc:
+        print(f"kinopush supervise: FAILED: {exc}", file=sys.stderr)
+        return EXIT_FAIL
+    print(format_summary(summary))
+    print(f"run directory: {out}")
+    return EXIT_OK
+
+
 def cmd_service(args) -> int:
     from kinopush.node import ServiceError
     from kinopush.transport import ZenohTransport
 
     sc = _load(args.scenario, _overrides(args))
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {args.name} %(levelname)s %(message)s")
-    t = ZenohTransport(connect=[args.connect])
+    t = ZenohTransport(connect=[args.connect], mode=args.zenoh_mode,
+                       listen=[args.listen] if args.zenoh_mode == "peer" else None)
     import signal
 
     def _term(*_):
@@ -191,6 +208,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--run", help="run id (default: the scenario's run.name)")
     s.add_argument("--duration", type=float)
     s.add_argument("--timing", choices=("lockstep", "realtime"))
+    s.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
+                   help="peer (default): direct links between services, discovered through the "
+                        "router; client: all traffic through the router (e.g. across containers)")
+    s.add_argument("--listen", default="tcp/127.0.0.1:0",
+                   help="peer mode: endpoint this service listens on (default: an ephemeral loopback port)")
+    su = sub.add_parser("supervise", help="publish the task and record a run of services started elsewhere")
+    su.add_argument("scenario")
+    su.add_argument("--connect", default=DEFAULT_ENDPOINT)
+    su.add_argument("--out", default="runs")
+    su.add_argument("--run", help="run id (default: the scenario's run.name)")
+    su.add_argument("--duration", type=float)
+    su.add_argument("--timing", choices=("lockstep", "realtime"))
     e = sub.add_parser("echo", help="print decoded messages of a key expression")
     e.add_argument("key", help="e.g. 'kinopush/stand/plant/state' or 'kinopush/**'")
     e.add_argument("--connect", default=DEFAULT_ENDPOINT)
@@ -231,7 +260,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     try:
         return {"run": cmd_run, "service": cmd_service, "echo": cmd_echo, "router": cmd_router,
-                "validate": cmd_validate}[args.cmd](args)
+                "validate": cmd_validate, "supervise": cmd_supervise}[args.cmd](args)
     except ScenarioError as exc:
         print(f"kinopush: {exc}", file=sys.stderr)
         return EXIT_INPUT

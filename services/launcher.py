@@ -47,8 +47,12 @@ def service_command(name: str, *, scenario_path: Path, endpoint: str, run: str) 
 
 
 def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None,
-                     on_start=None) -> dict:
-    """Run ``sc`` through four processes; returns the summary dict (raises RunFailed)."""
+                     on_start=None, spawn: bool = True, connect: str | None = None) -> dict:
+    """Run ``sc`` through four processes; returns the summary dict (raises RunFailed).
+
+    ``spawn=False, connect=EP``: supervise services started elsewhere (other terminals,
+    containers) through the router at ``EP``: publish the task, record, wait for the end.
+    """
     from kinopush.summary import summarize_states
     from kinopush.transport import ZenohTransport
 
@@ -57,8 +61,12 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
     run_dir = Path(run_dir)
     rec = Recorder.create(run_dir, scenario=sc)
     scenario_path = run_dir / "scenario.toml"
-    endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
-    sup = ZenohTransport(mode="router", listen=[endpoint])
+    if connect:
+        endpoint = connect
+        sup = ZenohTransport(connect=[connect])
+    else:
+        endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
+        sup = ZenohTransport(mode="router", listen=[endpoint])
     dt = sc.plant.dt
     states, diags = [], []
     plant_status: dict = {}
@@ -100,6 +108,7 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
     task = task_from_scenario(sc)
     task_payload = task.encode()
     sup.serve_latched(man.expr("supervisor", "task", run=run), lambda: task_payload)
+    sup.declare_alive(man.alive_expr("supervisor", run=run))
 
     env = dict(os.environ)
     env.setdefault("PYTHONUNBUFFERED", "1")
@@ -109,7 +118,7 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
     t_wall0 = time.perf_counter()
     t_start = None
     try:
-        for name in SERVICES:
+        for name in SERVICES if spawn else ():
             logs[name] = open(run_dir / f"{name}.log", "wb")
             procs[name] = subprocess.Popen(
                 service_command(name, scenario_path=scenario_path, endpoint=endpoint, run=run),
@@ -156,15 +165,16 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                     os.killpg(p.pid, signal.SIGTERM)
                 except ProcessLookupError:
                     pass
+        grace = time.monotonic() + (0.5 if error is not None else 3.0)
         for p in procs.values():
             try:
-                p.wait(timeout=3)
+                p.wait(timeout=max(0.05, grace - time.monotonic()))
             except subprocess.TimeoutExpired:
                 os.killpg(p.pid, signal.SIGKILL)
+                p.wait()
         for f in logs.values():
             f.close()
         wall = time.perf_counter() - (t_start or t_wall0)
-        time.sleep(0.05)
         sup.close()
         # a state re-sent at start-up (subscription race) is recorded twice: keep one per tick
         states[:] = sorted({s.tick: s for s in map(decode, states)}.values(), key=lambda s: s.tick)

@@ -42,6 +42,12 @@ _T = message_types()
 GRAVITY = 9.81
 HAND_RADIUS = 0.025
 MODE_STAND, MODE_WIP, MODE_WALK, MODE_PUSH = 0, 1, 2, 3
+#: pushing state machine (see ControllerCore._push_references)
+V_APPROACH = 0.15   # m/s, CoM reference speed while walking up to the pose location
+PRE_GAP = 0.04      # m, hands this far behind the face during the approach
+T_CONTACT = 0.4     # s, hands move onto the face
+PRELOAD = 0.01      # m, hand PD target inside the face while in contact
+BOX_LEAD = 0.05     # m, max lead of the box reference over the measured box
 
 
 def home_q():
@@ -65,6 +71,37 @@ def state_kinematics(robot: PinRobot, data2, state):
     robot.update(q_pin=q, v_pin=v)
     pin.centerOfMass(robot.model, data2, q, v)
     return q, v, R_from_quat_wxyz(state.quat_WB_wxyz), data2.com[0].copy(), data2.vcom[0].copy()
+
+
+#: Bodies that rotate rigidly with the trunk while both feet are planted (the legs below the
+#: hip-roll joint fold instead of rotating with it).
+UPPER_BODY = ("floating_base", "shoulder", "elbow", "hip_yaw", "hip_roll")
+
+
+def srbd_inertia(robot: PinRobot, q_pin) -> np.ndarray:
+    """Rotational inertia of the SRBD model (world = trunk axes at home), about the whole-body CoM.
+
+    The whole-body composite inertia (0.65, 0.59, 0.18 kg m^2) is what a *rigid* robot would
+    have. With the feet on the ground, a stance-leg wrench turns the trunk about the hips and the
+    thighs/shanks fold: the measured response of the trunk rate to the MPC moment (one 40 ms
+    update, standing) is ~1.6x the rigid-body prediction. With the rigid inertia the MPC's
+    angular-rate feedback (designed nearly dead-beat by the paper's Q, R at dt = 0.04 s) then
+    overshoots by more than 2x and the pitch rate flips sign and grows every update (period-2
+    oscillation, unstable at 25 Hz, stable at 50 Hz only because the force is held half as
+    long). The composite inertia of the trunk, arms and hip yaw/roll housings about the
+    whole-body CoM (0.36, 0.33, 0.10 kg m^2) matches the measured response, and the 25 Hz loop
+    is stable with it.
+    """
+    model = robot.model
+    d = model.createData()
+    pin.forwardKinematics(model, d, q_pin)
+    c = pin.centerOfMass(model, d, q_pin)
+    acc = pin.Inertia.Zero()
+    for i in range(1, model.njoints):
+        if any(n in model.names[i] for n in UPPER_BODY):
+            acc += d.oMi[i].act(model.inertias[i])
+    r = acc.lever - c
+    return acc.inertia + acc.mass * (float(r @ r) * np.eye(3) - np.outer(r, r))
 
 
 class NominalPose:
@@ -120,8 +157,10 @@ class ControllerCore:
         q = mj_to_pin_q(qh)
         self.robot.update(q_pin=q)
         pin.ccrba(self.robot.model, self.data2, q, np.zeros(self.robot.model.nv))
-        # SRBD inertia: whole-body composite inertia about the CoM at home, trunk axes
-        self.I_B = np.array(self.data2.Ig.inertia).copy()
+        self.I_B_full = np.array(self.data2.Ig.inertia).copy()
+        # SRBD inertia (see srbd_inertia): the bodies that turn with the trunk when the feet are
+        # planted, about the whole-body CoM, trunk axes at home.
+        self.I_B = srbd_inertia(self.robot, q)
         self.com_home = self.robot.com_W()
         self.feet_home = np.array([self.robot.site_position_W(f"{s}_foot") for s in ("left", "right")])
         self.mpc = None
@@ -132,6 +171,7 @@ class ControllerCore:
         self.prev_U = None
         self.prev_stance = None
         self.fails = 0
+        self.push_state, self.t_contact = "approach", None
         self.last_info = {}
 
     # ------------------------------------------------------------------ setup
@@ -179,6 +219,70 @@ class ControllerCore:
         r = float(self.v_cmd_B[2])
         return self.yaw_des + r * self.ctrl_dt, r
 
+    # ------------------------------------------------------------------ pushing references
+    def _push_references(self, *, t, com, p_o, yaw_o, R_rel, v_des, walking, yaw):
+        """Approach -> contact -> push state machine (mode push). Updates p_c_des, p_o_des.
+
+        approach: the CoM reference moves toward the pose location relative to the measured box
+          (box + R com_rel_box) at <= V_APPROACH; hands held PRE_GAP behind their face points.
+        contact: hands move onto the face (the pose's hand points, PRELOAD into the face) over
+          T_CONTACT while the CoM holds the pose location.
+        push: the box reference integrates the commanded velocity (kept within BOX_LEAD of the
+          measured box); the CoM reference = box reference + the pose's CoM-box offset (kept
+          within 5 cm of the measured CoM). Loco-manipulation approaches give the MPC the hand
+          forces and the box model; locomotion baselines integrate the CoM reference from v_des
+          only and press with the hands by PD (box unknown to the MPC).
+        Returns (p_hand_des (2, 3), v_c_ref, v_o_ref, use_hands).
+        """
+        dtc = self.ctrl_dt
+        nominal_off = self.feet_home - self.com_home
+        nominal_off[:, 2] = 0.0
+        self.foot_off_cur = nominal_off
+        target = p_o + R_rel @ self.pose.com_rel_box
+        hand_face = p_o + (R_rel @ self.pose.hand_rel_box.T).T
+        n_o = Rz(yaw_o) @ np.array([1.0, 0.0, 0.0])   # box face normal (push direction)
+        v_c_ref = np.zeros(3)
+        v_o_ref = np.zeros(3)
+        if not walking:
+            self.push_state, self.t_contact = "approach", None
+            self.p_c_des[:2] = com[:2]
+            hands = com + (Rz(yaw) @ self.pose.hand_rel_com.T).T - PRE_GAP * n_o
+            self.p_o_des = p_o.copy()
+            return hands, v_c_ref, v_o_ref, False
+        if self.push_state == "approach":
+            d = target[:2] - self.p_c_des[:2]
+            nd = float(np.linalg.norm(d))
+            step = min(nd, V_APPROACH * dtc)
+            if nd > 1e-9:
+                self.p_c_des[:2] += d / nd * step
+                v_c_ref[:2] = d / nd * step / dtc
+            hands = hand_face - PRE_GAP * n_o
+            self.p_o_des = p_o.copy()
+            if nd < 0.005 and np.linalg.norm(com[:2] - target[:2]) < 0.03:
+                self.push_state, self.t_contact = "contact", t
+        elif self.push_state == "contact":
+            s = min(1.0, (t - self.t_contact) / T_CONTACT)
+            self.p_c_des[:2] = target[:2]
+            hands = hand_face - (1 - s) * PRE_GAP * n_o + s * PRELOAD * n_o
+            self.foot_off_cur = (1 - s) * nominal_off + s * self.pose.foot_off
+            self.p_o_des = p_o.copy()
+            if s >= 1.0:
+                self.push_state = "push"
+        else:
+            hands = hand_face + PRELOAD * n_o
+            self.foot_off_cur = self.pose.foot_off
+            v_c_ref = v_des.copy()
+            v_o_ref = v_des.copy()
+            self.p_o_des[:2] += v_des[:2] * dtc
+            self.p_o_des[:2] = p_o[:2] + np.clip(self.p_o_des[:2] - p_o[:2], -BOX_LEAD, BOX_LEAD)
+            if self.loco_manip:
+                self.p_c_des[:2] = (self.p_o_des + R_rel @ self.pose.com_rel_box)[:2]
+            else:
+                self.p_c_des[:2] += v_des[:2] * dtc
+                hands = com + (Rz(yaw) @ self.pose.hand_rel_com.T).T
+            self.p_c_des[:2] = com[:2] + np.clip(self.p_c_des[:2] - com[:2], -0.05, 0.05)
+        return hands, v_c_ref, v_o_ref, self.loco_manip and self.push_state != "approach"
+
     def step(self, *, state, plan, task):
         t0 = time.perf_counter()
         if self.mpc is None:
@@ -208,51 +312,43 @@ class ControllerCore:
         box_yaw_des = self.box_yaw0 + (yaw_des - self.yaw0)
         R_box_des = Rz(box_yaw_des - self.box_yaw0)   # rotation of the plan geometry
 
-        # --- hands: desired contact points and contact detection
+        # --- hands: contact detection (measured hand sites against the measured box face)
         hand_site = np.array([robot.site_position_W(f"{s}_hand") for s in ("left", "right")])
         hand_on = np.zeros(2, bool)
+        R_rel = Rz(rpy_o[2] - self.box_yaw0) if self.has_box else np.eye(3)
         if self.has_box:
             R_o = Rz(rpy_o[2])
-            R_rel = Rz(rpy_o[2] - self.box_yaw0)
-            p_hand_des = p_o + (R_rel @ self.pose.hand_rel_box.T).T
             l = float(task.box_size_m[0])
             for n in range(2):
                 hO = R_o.T @ (hand_site[n] - p_o)
                 gap = -l / 2 - (hO[0] + HAND_RADIUS)
                 hand_on[n] = gap < 0.012 and abs(hO[1]) < float(task.box_size_m[1]) / 2
-        else:
-            R_rel = np.eye(3)
-            p_hand_des = com + (Rz(rpy[2]) @ self.pose.hand_rel_com.T).T
-        if self.has_box and not walking:
-            # before the gait starts: pre-shape the arms at the pose's CoM-relative location
-            p_hand_des = com + (Rz(rpy[2]) @ self.pose.hand_rel_com.T).T
-        if self.has_box and self.approach in (2, 3):
-            # locomotion baselines: hands held at the pose's trunk-relative location
-            p_hand_des = com + (Rz(rpy[2]) @ self.pose.hand_rel_com.T).T
-        use_hands = self.loco_manip and walking
-        hand_on_mpc = hand_on & use_hands
-
-        # --- references
-        z_ref = self.pose.com_z if (self.has_box) else self.com_home[2]
-        # approach the pose height gradually (before walking: crouch while standing)
-        if self.has_box:
-            a = min(1.0, t / max(self.t_gait0, 1e-3))
-            z_ref = (1 - a) * self.com_home[2] + a * self.pose.com_z
+        z_ref = self.com_home[2]
+        v_c_ref = v_des.copy()
+        v_o_ref = np.zeros(3)
         if self.p_c_des is None:
             self.p_c_des = com.copy()
             self.p_o_des = p_o.copy()
-        if moving:
-            self.p_c_des[:2] += v_des[:2] * self.ctrl_dt
-            self.p_o_des[:2] += v_des[:2] * self.ctrl_dt
-        if not walking:
-            # standing: keep the CoM over the centre of the support
-            feet = np.array([robot.site_position_W(f"{s}_foot") for s in ("left", "right")])
-            self.p_c_des[:2] = feet.mean(axis=0)[:2] - (self.feet_home.mean(axis=0) - self.com_home)[:2]
-        self.p_o_des[:2] = p_o[:2] + np.clip(self.p_o_des[:2] - p_o[:2], -0.05, 0.05)
-        if self.loco_manip and walking:
-            target = self.p_o_des + R_box_des @ self.pose.com_rel_box
-            self.p_c_des[:2] = target[:2]
-        self.p_c_des[:2] = com[:2] + np.clip(self.p_c_des[:2] - com[:2], -0.05, 0.05)
+        if self.has_box:
+            # crouch to the pose height while standing, before the gait starts
+            a = min(1.0, t / max(self.t_gait0, 1e-3))
+            z_ref = (1 - a) * self.com_home[2] + a * self.pose.com_z
+            p_hand_des, v_c_ref, v_o_ref, use_hands = self._push_references(
+                t=t, com=com, p_o=p_o, yaw_o=rpy_o[2], R_rel=R_rel, v_des=v_des, walking=walking,
+                yaw=rpy[2])
+        else:
+            p_hand_des = com + (Rz(rpy[2]) @ self.pose.hand_rel_com.T).T
+            use_hands = False
+            self.foot_off_cur = self.pose.foot_off
+            if moving:
+                self.p_c_des[:2] += v_des[:2] * self.ctrl_dt
+            if not walking:
+                # standing: keep the CoM over the centre of the support
+                feet = np.array([robot.site_position_W(f"{s}_foot") for s in ("left", "right")])
+                self.p_c_des[:2] = feet.mean(axis=0)[:2] - (self.feet_home.mean(axis=0) - self.com_home)[:2]
+            self.p_c_des[:2] = com[:2] + np.clip(self.p_c_des[:2] - com[:2], -0.05, 0.05)
+        hand_on_mpc = hand_on & use_hands
+        v_des = v_c_ref
 
         x0 = np.zeros(NX)
         yaw_meas = yaw_des + wrap(rpy[2] - yaw_des)
@@ -270,7 +366,7 @@ class ControllerCore:
         foot_now = np.array([robot.site_position_W(f"{s}_foot") for s in ("left", "right")])
         foot_yaw_now = np.array([math.atan2(robot.site_rotation_W(f"{s}_foot")[1, 0],
                                             robot.site_rotation_W(f"{s}_foot")[0, 0]) for s in ("left", "right")])
-        offsets = (Ry @ self.pose.foot_off.T).T
+        offsets = (Ry @ self.foot_off_cur.T).T
         stance_now = stance_of_phase(phase) if walking else (1, 1)
         stance = np.ones((N, 2), bool)
         r_f = np.zeros((N, 2, 3))
@@ -314,7 +410,7 @@ class ControllerCore:
                     pf = foothold(p_c=com, v_c=vcom, v_des=v_des, offset=offsets[m], t_remaining=t_rem)
                     foot_yaw[i, m] = yaw_des + yaw_rate * t_rem
                 r_f[i, m] = pf - pc_i
-            po_i = self.p_o_des + v_des * dt * (i + 1)
+            po_i = self.p_o_des + v_o_ref * dt * (i + 1)
             po_i[2] = p_o[2]
             for n in range(2):
                 hc = hand_c[n] + (po_i - p_o)
@@ -330,7 +426,7 @@ class ControllerCore:
             xr[12:15] = [0, 0, box_yaw[i]]
             xr[15:18] = po_i
             xr[18:21] = [0, 0, yaw_rate]
-            xr[21:24] = [v_des[0], v_des[1], 0]
+            xr[21:24] = [v_o_ref[0], v_o_ref[1], 0]
             xr[24:27] = [0, 0, -GRAVITY]
             F_ref[i, 0:3] = Fh[:, 0]
             F_ref[i, 3:6] = Fh[:, 1]

@@ -15,7 +15,8 @@ from kinopush.plant.core import PlantCore
 from kinopush.plant.friction import friction_model_for
 from kinopush.scenario import Scenario
 
-REQUIRED = ("mapper", "controller", "planner")
+#: The plant starts ticking when these are alive (the supervisor publishes the task and records).
+REQUIRED = ("mapper", "controller", "planner", "supervisor")
 
 
 def run_plant(*, scenario: Scenario, transport, core: PlantCore | None = None) -> dict:

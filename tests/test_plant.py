@@ -1,0 +1,128 @@
+"""Plant core: motor-limit clip, disturbances, determinism, friction backends."""
+import numpy as np
+import pytest
+
+from kinopush.models import TAU_MAX
+from kinopush.plant.core import PlantCore
+from kinopush.plant.friction import friction_model_for
+from kinopush.scenario import from_dict
+
+
+def _sc(**sections):
+    base = {"run": {"duration": 1.0}, "box": {"size": [0.5, 0.5, 0.5], "mass": 10.0, "mu_ground": 0.5,
+                                              "position": [1.5, 0.0]}}
+    for k, v in sections.items():
+        base.setdefault(k, {}) if isinstance(v, dict) else None
+        if isinstance(v, dict):
+            base[k].update(v)
+        else:
+            base[k] = v
+    return from_dict(base)
+
+
+def test_torques_are_clipped_to_motor_limits():
+    p = PlantCore(scenario=_sc())
+    p.reset()
+    big = np.where(np.arange(16) % 2 == 0, 1e4, -1e4)
+    ratios = []
+    for _ in range(20):
+        r = p.step(tau=big)
+        np.testing.assert_array_equal(np.abs(r.state.tau_applied), TAU_MAX)
+        if r.diag is not None:
+            ratios.append(r.diag.tau_cmd_max_ratio)
+    assert min(ratios) > 100  # the command's excess is reported, not applied
+    np.testing.assert_array_equal(np.abs(p.data.ctrl), TAU_MAX)
+
+
+def test_non_finite_torque_rejected():
+    p = PlantCore(scenario=_sc())
+    with pytest.raises(ValueError):
+        p.step(tau=np.full(16, np.nan))
+
+
+def test_disturbance_pushes_only_during_its_window():
+    sc = _sc(disturbance=[{"force": [0.0, 150.0, 0.0], "start": 0.2, "duration": 0.3}])
+    p = PlantCore(scenario=sc)
+    p.reset()
+    y, f = [], []
+    for _ in range(1000):
+        r = p.step(tau=np.zeros(16))
+        y.append(r.state.p_WO[1])
+        if r.diag is not None:
+            f.append((r.diag.tick, r.diag.f_dist_box_W[1]))
+    f = dict(f)
+    assert f[100] == 0.0 and f[300] == 150.0 and f[600] == 0.0
+    assert abs(y[190]) < 1e-6  # 150 N > mu m g = 49 N: slides only once pushed
+    assert y[-1] > 0.05
+
+
+def test_plant_is_deterministic_to_the_bit():
+    rng = np.random.default_rng(3)
+    taus = rng.uniform(-5, 5, size=(300, 16))
+    out = []
+    for _ in range(2):
+        p = PlantCore(scenario=_sc())
+        p.reset()
+        out.append(np.array([np.concatenate([p.step(tau=t).state.p_WB, p.data.qpos]) for t in taus]))
+    assert np.array_equal(out[0], out[1])
+
+
+def _slide(sc, force=120.0, n=1500):
+    """Push the box with a scheduled force (no robot contact); return box x and diags."""
+    p = PlantCore(scenario=sc, friction_model=friction_model_for(sc))
+    p.reset()
+    xs, diags = [], []
+    for _ in range(n):
+        r = p.step(tau=np.zeros(16))
+        xs.append(r.state.p_WO[0])
+        if r.diag is not None:
+            diags.append(r.diag)
+    return np.array(xs), diags, p
+
+
+@pytest.mark.parametrize("friction", ["mujoco", "fmu"])
+def test_box_slides_against_coulomb_friction(friction):
+    # F at the CoM must stay below m g (else the cube tips over its front edge) and above mu m g
+    mu, m, F = 0.5, 10.0, 80.0
+    sc = _sc(plant={"friction": friction, "v_stribeck": 0.02},
+             disturbance=[{"force": [F, 0.0, 0.0], "start": 0.1, "duration": 1.0}])
+    xs, diags, _ = _slide(sc)
+    # expected mean acceleration (F - mu m g)/m while sliding (least-squares fit of x(t);
+    # the cube rocks a few mm on its soft contacts, so instantaneous values are impulsive)
+    a_exp = (F - mu * m * 9.81) / m
+    t = np.arange(1, len(xs) + 1) * 0.001
+    s = slice(300, 1100)
+    tt = t[s] - 0.1
+    coef = np.linalg.lstsq(np.vstack([np.ones_like(tt), tt, 0.5 * tt**2]).T, xs[s], rcond=None)[0]
+    assert coef[2] == pytest.approx(a_exp, rel=0.05)
+    fr = np.array([d.f_friction_box_W[0] for d in diags if 0.3 < d.tick * 0.001 < 1.1])
+    assert np.mean(fr) == pytest.approx(-mu * m * 9.81, rel=0.15)
+    assert np.all(fr <= 1e-9)  # friction never pushes the box forward
+
+
+def test_fmu_friction_recorded_equals_fmu_output():
+    sc = _sc(plant={"friction": "fmu"}, disturbance=[{"force": [70.0, 20.0, 0.0], "start": 0.1, "duration": 0.8}])
+    p = PlantCore(scenario=sc, friction_model=friction_model_for(sc))
+    p.reset()
+    from kinopush.fmu.friction import FrictionParams, reference_friction
+
+    prm = FrictionParams(mu_s=1.2 * 0.5, mu_k=0.5, v_stribeck=0.05, v_eps=1e-3, c_visc=0.0,
+                         length=0.5, width=0.5, height=0.5)
+    checked = 0
+    for k in range(900):
+        # inputs the plant will hand to the FMU during this step
+        import mujoco
+        R = np.zeros(9)
+        mujoco.mju_quat2Mat(R, p.data.qpos[p.box_qadr + 3:p.box_qadr + 7])
+        R = R.reshape(3, 3)
+        vO = R.T @ p.data.qvel[p.box_vadr:p.box_vadr + 3]
+        wz = p.data.qvel[p.box_vadr + 5]
+        fn = p._box_normal_force()
+        r = p.step(tau=np.zeros(16))
+        if r.diag is not None and k > 150:
+            ref = reference_friction(vx=vO[0], vy=vO[1], wz=wz, fn=max(fn, 0.0), params=prm)
+            np.testing.assert_allclose(R.T @ r.diag.f_friction_box_W, [ref[0], ref[1], 0.0], atol=1e-6)
+            np.testing.assert_allclose(R.T @ r.diag.m_friction_box_W, ref[2:5], atol=1e-6)
+            checked += 1
+    assert checked > 50
+    assert p.data.qpos[p.box_qadr] > 1.55  # and the box did slide

@@ -1,0 +1,129 @@
+"""Wire protocol: manifest consistency, round trips, and rejection of bad payloads."""
+import logging
+import math
+import struct
+
+import numpy as np
+import pytest
+
+from kinopush.node import Inbox
+from kinopush.protocol import DecodeError, decode, load_manifest, message_types, peek_schema, peek_tick
+
+TYPES = message_types()
+
+
+def _random_message(mt, rng):
+    kw = {}
+    for f in mt.fields:
+        if f.kind == "array":
+            kw[f.name] = rng.normal(size=f.count) * 10
+        elif f.kind == "str":
+            kw[f.name] = "hé/" + str(rng.integers(1e6))
+        elif f.is_float:
+            kw[f.name] = float(rng.normal())
+        else:
+            kw[f.name] = int(rng.integers(0, 200))
+    return mt.make(**kw)
+
+
+@pytest.mark.parametrize("name", sorted(TYPES))
+def test_round_trip_every_type(name):
+    rng = np.random.default_rng(abs(hash(name)) % 2**32)
+    mt = TYPES[name]
+    for _ in range(20):
+        msg = _random_message(mt, rng)
+        data = msg.encode()
+        back = decode(data)
+        assert type(back) is mt.cls
+        for f in mt.fields:
+            a, b = getattr(msg, f.name), getattr(back, f.name)
+            if f.kind == "array":
+                np.testing.assert_array_equal(a, b)  # bit exact
+            else:
+                assert a == b
+        assert peek_schema(data) == (mt.schema, mt.version, 1)
+
+
+def test_manifest_is_consistent():
+    man = load_manifest()
+    assert set(man.services) == {"plant", "planner", "controller", "mapper"}
+    for k in man.keys:
+        assert k.type in man.messages, k
+        assert k.publisher in set(man.services) | {"supervisor", "any"}
+        assert k.key.startswith("kinopush/{run}/")
+        assert k.rate_hz >= 0
+        assert (k.rate_hz == 0) == k.latched or k.publisher == "any"
+    # every key has a distinct expression and every message type is used
+    assert len({k.key for k in man.keys}) == len(man.keys)
+    assert {k.type for k in man.keys} == set(man.messages)
+    assert man.type_for_expr("kinopush/r1/plant/state") == "PlantState"
+    assert man.type_for_expr("kinopush/r1/mapper/status") == "ServiceStatus"
+    assert man.expr("controller", "wrench", run="x") == "kinopush/x/controller/wrench"
+
+
+def test_peek_tick_matches_decoded():
+    msg = TYPES["PlantState"].make(tick=123456789, t=1.0)
+    assert peek_tick(msg.encode()) == 123456789
+    assert peek_tick(TYPES["Task"].make().encode()) is None  # no leading tick
+    assert peek_tick(b"xx") is None
+
+
+def _frame():
+    return TYPES["JointCommand"].make(tick=7, tau=np.arange(16.0)).encode()
+
+
+@pytest.mark.parametrize("mutate,reason", [
+    (lambda b: b[:-1], "truncated"),
+    (lambda b: b[:10], "truncated"),
+    (lambda b: b + b"\x00", "trailing_bytes"),
+    (lambda b: b"XXXX" + b[4:], "bad_magic"),
+    (lambda b: b[:4] + bytes([9]) + b[5:], "wire_version"),
+])
+def test_malformed_frames_rejected(mutate, reason):
+    with pytest.raises(DecodeError) as ei:
+        decode(mutate(_frame()), expected="JointCommand")
+    assert ei.value.reason == reason
+
+
+def test_wrong_type_and_version_rejected():
+    state = TYPES["PlantState"].make(tick=1).encode()
+    with pytest.raises(DecodeError) as ei:
+        decode(state, expected="JointCommand")
+    assert ei.value.reason == "wrong_type"
+    b = bytearray(_frame())
+    n = b[5]
+    struct.pack_into("<H", b, 6 + n, 99)
+    with pytest.raises(DecodeError) as ei:
+        decode(bytes(b), expected="JointCommand")
+    assert ei.value.reason == "schema_version"
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_rejected(bad):
+    tau = np.zeros(16)
+    tau[3] = bad
+    data = TYPES["JointCommand"].make(tick=1, tau=tau).encode()  # the encoder does not police
+    with pytest.raises(DecodeError) as ei:
+        decode(data, expected="JointCommand")
+    assert ei.value.reason == "non_finite"
+    assert "tau" in str(ei.value)
+
+
+def test_inbox_drops_counts_and_logs_bad_payloads(caplog):
+    ib = Inbox(type_name="JointCommand", key="kinopush/t/mapper/joint_cmd", log=logging.getLogger("t"))
+    good = _frame()
+    with caplog.at_level(logging.WARNING):
+        for bad in (b"", b"garbage", good[:-3], TYPES["PlantState"].make().encode()):
+            ib.on_payload(ib.key, bad)  # must not raise
+        ib.on_payload(ib.key, good)
+    assert ib.dropped == 4
+    assert ib.received == 1
+    assert ib.wait_tick(7, 0.01).tick == 7
+    assert sum("dropped malformed" in r.message for r in caplog.records) == 4
+
+
+def test_make_rejects_unknown_fields_and_wrong_lengths():
+    with pytest.raises(TypeError):
+        TYPES["JointCommand"].make(tick=1, torque=np.zeros(16))
+    with pytest.raises(ValueError):
+        TYPES["JointCommand"].make(tick=1, tau=np.zeros(15))

@@ -1,0 +1,82 @@
+"""Scenario files: validation at the boundary, exit code 2 with a message naming the field."""
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from kinopush.cli import main
+from kinopush.scenario import ScenarioError, from_dict, load_scenario, to_toml
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_every_shipped_scenario_loads_and_round_trips():
+    files = sorted((ROOT / "scenarios").glob("*.toml"))
+    assert files
+    for f in files:
+        sc = load_scenario(f)
+        assert from_dict(tomllib.loads(to_toml(sc))) == sc
+
+
+@pytest.mark.parametrize("data,field,allowed", [
+    ({"box": {"mass": -1.0}}, "box.mass", "(0.0, 200.0]"),
+    ({"box": {"size": [0.0, 0.5, 0.5]}}, "box.size[0]", "[0.05, 3.0]"),
+    ({"box": {"mu_ground": 0.0}}, "box.mu_ground", "(0.0, 2.0]"),
+    ({"box": {"mu_ground": -0.3}}, "box.mu_ground", "(0.0, 2.0]"),
+    ({"box": {"colour": "red"}}, "box.colour", "unknown key"),
+    ({"boxes": {}}, "boxes", "unknown key"),
+    ({"box": {"mass": "heavy"}}, "box.mass", "a number"),
+    ({"box": {"size": [0.5, 0.5]}}, "box.size", "a list of 3 numbers"),
+    ({"run": {"timing": "fast"}}, "run.timing", "lockstep"),
+    ({"run": {"seed": 1.5}}, "run.seed", "an integer"),
+    ({"run": {"duration": 5, "name": 3}}, "run.name", "a string"),
+    ({"box": {"enabled": 1}}, "box.enabled", "true or false"),
+    ({"disturbance": [{"force": [0, 1, 0], "start": 99.0}]}, "disturbance[0].start", "run.duration"),
+])
+def test_bad_values_name_the_field_and_range(data, field, allowed):
+    with pytest.raises(ScenarioError) as ei:
+        from_dict(data)
+    assert ei.value.field == field
+    assert allowed in str(ei.value)
+
+
+@pytest.mark.parametrize("text,needle", [
+    ("[box]\nmass = -5.0\n", "box.mass"),
+    ("[box]\nsize = [0.0, 0.0, 0.0]\n", "box.size[0]"),
+    ("[box]\nmu_ground = 0.0\n", "box.mu_ground"),
+    ("[box]\nfoo = 1\n", "box.foo"),
+    ("[box]\nmass = \"ten\"\n", "box.mass"),
+    ("[box\nmass=1", "valid TOML"),
+])
+def test_cli_exits_2_with_clear_message(tmp_path, capsys, text, needle):
+    f = tmp_path / "bad.toml"
+    f.write_text(text)
+    for argv in (["validate", str(f)], ["run", str(f), "--runner", "inprocess", "--out", str(tmp_path)]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert needle in err and "allowed" in err
+    assert not (tmp_path / "bad").exists()  # nothing started, nothing written
+
+
+def test_missing_file_exits_2(tmp_path, capsys):
+    assert main(["run", str(tmp_path / "nope.toml")]) == 2
+    assert "not found" in capsys.readouterr().err
+
+
+def test_console_script_exit_code():
+    r = subprocess.run([sys.executable, "-m", "kinopush.cli", "validate", "/nonexistent.toml"],
+                       capture_output=True, text=True)
+    assert r.returncode == 2
+    assert "<file>" in r.stderr
+
+
+def test_bad_fmu_paths_exit_2(tmp_path, capsys):
+    notfmu = tmp_path / "not.fmu"
+    notfmu.write_text("hello")
+    for path, needle in ((tmp_path / "missing.fmu", "plant.fmu"), (notfmu, "plant.fmu")):
+        f = tmp_path / "s.toml"
+        f.write_text(f'[plant]\nfriction = "fmu"\nfmu = "{path}"\n')
+        assert main(["validate", str(f)]) == 2
+        assert needle in capsys.readouterr().err
