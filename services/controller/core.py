@@ -47,6 +47,8 @@ V_APPROACH = 0.15   # m/s, CoM reference speed while walking up to the pose loca
 PRE_GAP = 0.04      # m, hands this far behind the face during the approach
 T_CONTACT = 0.4     # s, hands move onto the face
 PRELOAD = 0.01      # m, hand PD target inside the face while in contact
+K_POS_FOOT = 4.0    # 1/s, CoM position feedback in the foothold velocity
+V_POS_MAX = 0.4     # m/s, its bound
 BOX_LEAD = 0.05     # m, max lead of the box reference over the measured box
 
 
@@ -172,6 +174,7 @@ class ControllerCore:
         self.prev_stance = None
         self.fails = 0
         self.push_state, self.t_contact = "approach", None
+        self.p_anchor = None
         self.last_info = {}
 
     # ------------------------------------------------------------------ setup
@@ -258,7 +261,7 @@ class ControllerCore:
                 v_c_ref[:2] = d / nd * step / dtc
             hands = hand_face - PRE_GAP * n_o
             self.p_o_des = p_o.copy()
-            if nd < 0.005 and np.linalg.norm(com[:2] - target[:2]) < 0.03:
+            if nd < 0.005 and np.linalg.norm(com[:2] - target[:2]) < 0.06:
                 self.push_state, self.t_contact = "contact", t
         elif self.push_state == "contact":
             s = min(1.0, (t - self.t_contact) / T_CONTACT)
@@ -280,7 +283,10 @@ class ControllerCore:
             else:
                 self.p_c_des[:2] += v_des[:2] * dtc
                 hands = com + (Rz(yaw) @ self.pose.hand_rel_com.T).T
+            self.p_anchor = self.p_c_des.copy()
             self.p_c_des[:2] = com[:2] + np.clip(self.p_c_des[:2] - com[:2], -0.05, 0.05)
+        if self.push_state != "push":
+            self.p_anchor = self.p_c_des.copy()
         return hands, v_c_ref, v_o_ref, self.loco_manip and self.push_state != "approach"
 
     def step(self, *, state, plan, task):
@@ -340,15 +346,22 @@ class ControllerCore:
             p_hand_des = com + (Rz(rpy[2]) @ self.pose.hand_rel_com.T).T
             use_hands = False
             self.foot_off_cur = self.pose.foot_off
+            if self.p_anchor is None:
+                self.p_anchor = com.copy()
             if moving:
-                self.p_c_des[:2] += v_des[:2] * self.ctrl_dt
+                self.p_anchor[:2] += v_des[:2] * self.ctrl_dt
             if not walking:
                 # standing: keep the CoM over the centre of the support
                 feet = np.array([robot.site_position_W(f"{s}_foot") for s in ("left", "right")])
-                self.p_c_des[:2] = feet.mean(axis=0)[:2] - (self.feet_home.mean(axis=0) - self.com_home)[:2]
-            self.p_c_des[:2] = com[:2] + np.clip(self.p_c_des[:2] - com[:2], -0.05, 0.05)
+                self.p_anchor[:2] = feet.mean(axis=0)[:2] - (self.feet_home.mean(axis=0) - self.com_home)[:2]
+            self.p_c_des[:2] = com[:2] + np.clip(self.p_anchor[:2] - com[:2], -0.05, 0.05)
         hand_on_mpc = hand_on & use_hands
         v_des = v_c_ref
+        # foot placement: Raibert velocity feedback toward a velocity that also corrects the CoM
+        # position error (without it the CoM drifts sideways in single-support walking)
+        v_fh = v_des.copy()
+        if walking:
+            v_fh[:2] += np.clip(K_POS_FOOT * (self.p_anchor[:2] - com[:2]), -V_POS_MAX, V_POS_MAX)
 
         x0 = np.zeros(NX)
         yaw_meas = yaw_des + wrap(rpy[2] - yaw_des)
@@ -407,7 +420,7 @@ class ControllerCore:
                     while k > 0 and stance_of_phase(phase_at(t + (k - 1) * dt + 1e-6, self.t_gait0))[m]:
                         k -= 1
                     t_rem = k * dt
-                    pf = foothold(p_c=com, v_c=vcom, v_des=v_des, offset=offsets[m], t_remaining=t_rem)
+                    pf = foothold(p_c=com, v_c=vcom, v_des=v_fh, offset=offsets[m], t_remaining=t_rem)
                     foot_yaw[i, m] = yaw_des + yaw_rate * t_rem
                 r_f[i, m] = pf - pc_i
             po_i = self.p_o_des + v_o_ref * dt * (i + 1)
@@ -482,6 +495,6 @@ class ControllerCore:
         return _T["MpcWrench"].make(
             tick=state.tick, F_hand_W=u0[0:6], F_foot_W=u0[6:12], M_foot=u0[12:16],
             stance=list(map(float, stance_now)), phase=phase,
-            gait_period=GAIT_PERIOD if walking else 0.0, v_des_W=v_des, yaw_des=yaw_des,
+            gait_period=GAIT_PERIOD if walking else 0.0, v_des_W=v_fh, yaw_des=yaw_des,
             p_hand_des_W=p_hand_des.ravel(), p_com_offset_foot=offsets.ravel(),
             qp_status=int(status), solve_time_s=wall)
