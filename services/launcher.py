@@ -87,9 +87,12 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                 log.warning("recorder: undecodable message on %s: %s", key, exc)
                 return
             if msg.TYPE.name == "ServiceStatus" and key.startswith(status_pat):
-                statuses[msg.service] = msg
+                prev = statuses.get(msg.service)
+                if prev is None or prev.state not in (DONE, ERROR):  # the first final status wins
+                    statuses[msg.service] = msg
                 if msg.service == "plant":
-                    plant_status["last"] = msg
+                    if "last" not in plant_status or plant_status["last"].state not in (DONE, ERROR):
+                        plant_status["last"] = msg
                     if msg.state in (DONE, ERROR):
                         done.set()
             rec.write(key, payload, sim_time_s=plant_status.get("t", 0.0))

@@ -211,6 +211,10 @@ class NodeContext:
         return sum(ib.dropped for ib in self.inboxes)
 
     def status(self, state: int, message: str = "", *, tick: int | None = None) -> None:
+        if state in (DONE, ERROR):
+            self._final = True  # no heartbeat after a final status
+        elif getattr(self, "_final", False):
+            return
         self._state = state
         if tick is not None:
             self._tick = tick

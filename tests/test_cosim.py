@@ -215,3 +215,44 @@ def test_echo_and_malformed_messages_during_a_run(tmp_path):
     assert summary["ticks"] == sc.n_ticks
     lines = [l for l in out.get("echo", "").splitlines() if l.startswith("{")]
     assert len(lines) == 2 and '"type": "PlantState"' in lines[0]
+
+
+def test_realtime_mode_paces_to_the_wall_clock(tmp_path):
+    sc = load_scenario(STAND).with_overrides(run={"duration": 2.0, "timing": "realtime", "name": "rt"})
+    summary = run_multiprocess(sc, run_dir=tmp_path)
+    assert summary["error"] is None
+    assert 0.8 < summary["real_time_factor"] < 1.05
+    assert isinstance(summary["deadline_misses"], int) and summary["deadline_misses"] >= 0
+    a = trajectory_arrays(read_recording(tmp_path)["kinopush/rt/plant/state"])
+    assert np.max(np.abs(a["p_WB"][:, 2] - a["p_WB"][0, 2])) < 0.03  # still standing
+
+
+def test_late_controller_still_gets_the_plan(tmp_path):
+    """The plan is latched: a process that joins after it was published fetches it."""
+    from kinopush.protocol import decode
+    from kinopush.tasks import task_from_scenario
+    from kinopush.transport import ZenohTransport
+
+    sc = load_scenario(STAND).with_overrides(run={"name": "late"})
+    port = __import__("kinopush.launcher", fromlist=["free_port"]).free_port()
+    ep = f"tcp/127.0.0.1:{port}"
+    sup = ZenohTransport(mode="router", listen=[ep])
+    task = task_from_scenario(sc).encode()
+    sup.serve_latched("kinopush/late/supervisor/task", lambda: task)
+    planner = subprocess.Popen([sys.executable, "-m", "kinopush.cli", "service", "planner", "--scenario",
+                                str(STAND), "--connect", ep, "--run", "late"],
+                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        got = None
+        deadline = time.time() + 60
+        while got is None and time.time() < deadline:
+            time.sleep(0.5)
+            late = ZenohTransport(connect=[ep])
+            got = late.fetch_latched("kinopush/late/planner/plan", timeout=1.0)
+            late.close()
+        assert got is not None
+        plan = decode(got, expected="PosePlan")
+        assert plan.ok == 1 and plan.F_hand_W[0] > 0
+    finally:
+        planner.kill()
+        sup.close()

@@ -80,3 +80,30 @@ def test_bad_fmu_paths_exit_2(tmp_path, capsys):
         f.write_text(f'[plant]\nfriction = "fmu"\nfmu = "{path}"\n')
         assert main(["validate", str(f)]) == 2
         assert needle in capsys.readouterr().err
+
+
+def test_fmu_lacking_variables_exits_2(tmp_path, capsys):
+    import zipfile
+
+    from kinopush.fmu.build import ensure_fmu
+
+    src = ensure_fmu()
+    dst = tmp_path / "renamed.fmu"
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w") as zout:
+        for item in zin.infolist():
+            data = zin.read(item.filename)
+            if item.filename == "modelDescription.xml":
+                data = data.replace(b'name="fx"', b'name="force_x"')
+            zout.writestr(item, data)
+    f = tmp_path / "s.toml"
+    f.write_text(f'[plant]\nfriction = "fmu"\nfmu = "{dst}"\n')
+    assert main(["validate", str(f)]) == 2
+    err = capsys.readouterr().err
+    assert "plant.fmu" in err and "fx" in err
+
+
+def test_bad_fmu_parameter_exits_2(tmp_path, capsys):
+    f = tmp_path / "s.toml"
+    f.write_text('[plant]\nfriction = "fmu"\nc_viscous = -1.0\n')
+    assert main(["validate", str(f)]) == 2
+    assert "plant.c_viscous" in capsys.readouterr().err
