@@ -130,7 +130,8 @@ class MessageType:
         for f in self.fields:
             v = values.get(f.name)
             if f.kind == "array":
-                a = np.zeros(f.count) if v is None else np.asarray(v, dtype=np.float64).reshape(-1)
+                # always a copy: callers pass views into simulator buffers that change later
+                a = np.zeros(f.count) if v is None else np.array(v, dtype=np.float64).reshape(-1)
                 if a.shape != (f.count,):
                     raise ValueError(f"{self.name}.{f.name}: expected {f.count} values, got {a.size}")
                 out[f.name] = a

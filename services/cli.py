@@ -233,6 +233,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("plan", help="solve the pushing pose (see kinopush plan --help)", add_help=False)
     b = sub.add_parser("bench", help="benchmarks: run | plan | mpc | fmu", add_help=False)
     b.add_argument("what", choices=("run", "plan", "mpc", "fmu"))
+    sub.add_parser("report", help="run the scenarios and print the outcome table", add_help=False)
     f = sub.add_parser("fmu", help="friction FMU tools", add_help=False)
     f.add_argument("fmu_args", nargs=argparse.REMAINDER)
     return p
@@ -245,6 +246,9 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] == "plan":
         from kinopush.planner.cli import main_plan
         return main_plan(argv[1:])
+    if argv and argv[0] == "report":
+        from kinopush.controller.report import main_report
+        return main_report(argv[1:])
     if argv and argv[0] == "fmu":
         from kinopush.fmu.build import main as fmu_main
         return fmu_main(argv[1:])

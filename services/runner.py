@@ -2,8 +2,8 @@
 
 Data flow per plant tick k (identical to the lockstep protocol, see protocol/README.md):
 state_k -> [controller, if k % decimation == 0] -> wrench -> mapper -> joint_cmd_k -> plant.
-Every message goes through the wire codec (encode + decode) exactly as over Zenoh, so the
-trajectory equals the multi-process lockstep run to the bit.
+Messages are not re-decoded in process (the codec is exact, so a decoded copy equals the
+original); the trajectory equals the multi-process lockstep run to the bit (tested).
 """
 from __future__ import annotations
 
@@ -75,10 +75,12 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
     t_ctrl, t_map, t_plant = [], [], []
 
     def emit(name, msg, tick):
-        payload = msg.encode()
+        # The wire codec is exact for every field (f64 bit patterns, integers, UTF-8), so the
+        # receiver's decoded copy equals ``msg``; encode only to record. (A test checks that
+        # this runner's trajectory equals the Zenoh run's to the bit.)
         if rec is not None:
-            rec.write(keys[name], payload, sim_time_s=tick * sc.plant.dt)
-        return decode(payload, expected=msg.TYPE.name)
+            rec.write(keys[name], msg.encode(), sim_time_s=tick * sc.plant.dt)
+        return msg
 
     t0 = time.perf_counter()
     try:

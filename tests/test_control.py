@@ -91,3 +91,21 @@ def test_gait_helpers():
     assert p[2] == pytest.approx(0.08)
     f = foothold(p_c=[0, 0, 0.45], v_c=[0.3, 0, 0], v_des=[0.3, 0, 0], offset=[0, 0.08, 0], t_remaining=0.1)
     assert f[0] == pytest.approx(0.03 + 0.03) and f[1] == pytest.approx(0.08)
+
+
+def test_srbd_inertia_is_the_upper_body_about_the_com():
+    """The MPC's SRBD inertia: trunk + arms + hip housings about the whole-body CoM (see core)."""
+    import pinocchio as pin
+
+    from kinopush.controller.core import home_q, srbd_inertia
+    from kinopush.robot import PinRobot, mj_to_pin_q
+
+    robot = PinRobot.load()
+    q = mj_to_pin_q(home_q())
+    I = srbd_inertia(robot, q)
+    d = robot.model.createData()
+    pin.ccrba(robot.model, d, q, np.zeros(robot.model.nv))
+    I_full = np.array(d.Ig.inertia)
+    assert np.allclose(I, I.T) and np.all(np.linalg.eigvalsh(I) > 0)
+    ratio = np.diag(I) / np.diag(I_full)
+    assert np.all(ratio > 0.45) and np.all(ratio < 0.65)

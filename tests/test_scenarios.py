@@ -19,6 +19,11 @@ def _run(name):
 
 
 @pytest.fixture(scope="module")
+def stand():
+    return _run("stand.toml")
+
+
+@pytest.fixture(scope="module")
 def walk_in_place():
     return _run("walk_in_place.toml")
 
@@ -54,3 +59,21 @@ def test_walk_forward_tracks_speed(walk_forward):
     assert a["p_WB"][-1, 0] > 2.5
     assert abs(a["p_WB"][-1, 1]) < 0.2
     assert np.max(a["tau_cmd_ratio"]) <= 1.0 + 1e-9
+
+
+@pytest.mark.parametrize("name", ["stand.toml", "walk_in_place.toml", "walk_forward.toml"])
+def test_locomotion_scenarios_run_the_mpc_at_the_paper_rate(name):
+    assert load_scenario(ROOT / "scenarios" / name).controller.rate_hz == 25.0
+
+
+def test_stand_25hz_is_still(stand):
+    sc, r, a = stand
+    assert sc.controller.rate_hz == 25.0 and a["t"][-1] >= 10.0 - 1e-6
+    z = a["p_WB"][:, 2]
+    assert np.max(np.abs(z - z[0])) < 0.03
+    assert np.degrees(np.max(np.abs(a["rpy_WB"]))) < 3.0
+    assert np.linalg.norm(a["p_WB"][-1, :2] - a["p_WB"][0, :2]) < 0.03
+    # no bang-bang: both feet carry a share of the weight at every MPC update
+    fz = np.array([w.F_foot_W[[2, 5]] for w in r.wrenches])
+    assert fz.min() > 30.0 and fz.max() < 150.0
+    assert all(w.qp_status == 0 for w in r.wrenches)

@@ -1,0 +1,132 @@
+"""Outcome table of the scenarios (in-process runs): ``main_report(argv) -> int``.
+
+The CLI hooks it to ``kinopush report``. Usage:
+``python -m kinopush.controller.report [--quick] [--only NAME ...]``.
+
+Rows: the locomotion scenarios (stand, walk in place, walk 0.3 m/s) and the pushing scenario
+with the four approaches (the paper's comparison). Columns, all from the recorded trajectory:
+fell (trunk below 0.3 m or roll/pitch > 45 deg), trunk height deviation, roll/pitch max, forward
+speed tracking RMS (after the command starts + 1 s), box displacement, box |yaw| max, hand slip
+(range of the hand contact point along the face, box frame y and z, while in contact), max
+commanded torque / limit, MPC build+solve median and p99.
+"""
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[2]
+APPROACHES = ("loco_manip+pose", "loco_manip", "locomotion+pose", "locomotion")
+
+
+def _runs(quick: bool):
+    out = [("stand", "stand.toml", {}), ("walk_in_place", "walk_in_place.toml", {}),
+           ("walk_forward", "walk_forward.toml", {})]
+    for a in APPROACHES:
+        out.append((f"push_10kg [{a}]", "push_10kg.toml", {"command": {"approach": a}}))
+    if quick:
+        out = [(n, f, {**o, "run": {"duration": 4.0}}) for n, f, o in out]
+    return out
+
+
+def hand_slip(states, diags, box_size) -> float:
+    """Max range (m) of each hand's position along the box face (box y, z) while in contact."""
+    from kinopush.robot import PinRobot, R_from_quat_wxyz, mj_to_pin_q
+
+    robot = PinRobot.load()
+    by_tick = {s.tick: s for s in states}
+    pts = {0: [], 1: []}
+    for d in diags:
+        s = by_tick.get(d.tick)
+        if s is None:
+            continue
+        f = np.asarray(d.f_hand_box_W).reshape(2, 3)
+        on = np.linalg.norm(f, axis=1) > 1.0
+        if not on.any():
+            continue
+        robot.update(q_pin=mj_to_pin_q(np.concatenate([s.p_WB, s.quat_WB_wxyz, s.q])))
+        R = R_from_quat_wxyz(s.quat_WO_wxyz)
+        for n, side in enumerate(("left", "right")):
+            if on[n]:
+                pts[n].append(R.T @ (robot.site_position_W(f"{side}_hand") - np.asarray(s.p_WO)))
+    slip = 0.0
+    for n in (0, 1):
+        if len(pts[n]) > 1:
+            p = np.array(pts[n])[:, 1:3]
+            slip = max(slip, float(np.max(np.ptp(p, axis=0))))
+    return slip
+
+
+def outcome(name, r) -> dict:
+    from kinopush.summary import trajectory_arrays
+
+    sc = r.scenario
+    a = trajectory_arrays(r.states, r.diags)
+    z = a["p_WB"][:, 2]
+    rp = np.degrees(np.max(np.abs(a["rpy_WB"][:, :2])))
+    fell = bool(np.min(z) < 0.3 or rp > 45)
+    v_cmd = sc.command.velocity[0] if sc.command.mode in ("walk", "push") else 0.0
+    m = a["t"] >= sc.command.start_time + 1.0
+    if sc.command.mode == "push":
+        v_meas = a["v_WO_W"][m, 0]
+    else:
+        v_meas = a["v_WB_W"][m, 0]
+    rms = float(np.sqrt(np.mean((v_meas - v_cmd) ** 2))) if m.any() else float("nan")
+    st = np.array([w.solve_time_s for w in r.wrenches]) * 1e3
+    row = dict(name=name, rate=sc.controller.rate_hz, T=float(a["t"][-1]), fell=fell,
+               dz=float(np.max(np.abs(z - z[0]))), rp=float(rp), v_rms=rms,
+               tau=float(np.max(a["tau_cmd_ratio"])) if "tau_cmd_ratio" in a else float("nan"),
+               mpc_med=float(np.median(st)), mpc_p99=float(np.percentile(st, 99)),
+               qp_fail=int(sum(w.qp_status != 0 for w in r.wrenches)))
+    if sc.box.enabled:
+        row["box_dx"] = float(a["p_WO"][-1, 0] - a["p_WO"][0, 0])
+        row["box_yaw"] = float(np.degrees(np.max(np.abs(a["yaw_WO"] - a["yaw_WO"][0]))))
+        row["slip"] = hand_slip(r.states, r.diags, sc.box.size) if sc.command.mode == "push" else float("nan")
+    return row
+
+
+def format_table(rows) -> str:
+    def f(v, fmt):
+        return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else fmt.format(v)
+    head = (f"{'run':32s} {'Hz':>4s} {'T s':>5s} {'fell':>5s} {'|dz| m':>7s} {'r/p deg':>7s} "
+            f"{'v RMS':>6s} {'box dx':>7s} {'yaw deg':>7s} {'slip m':>7s} {'tau/lim':>7s} "
+            f"{'MPC ms med/p99':>15s} {'QP fail':>7s}")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        lines.append(
+            f"{r['name']:32s} {r['rate']:4.0f} {r['T']:5.1f} {str(r['fell']):>5s} {r['dz']:7.3f} "
+            f"{r['rp']:7.1f} {f(r['v_rms'], '{:6.3f}'):>6s} {f(r.get('box_dx'), '{:7.3f}'):>7s} "
+            f"{f(r.get('box_yaw'), '{:7.1f}'):>7s} {f(r.get('slip'), '{:7.3f}'):>7s} "
+            f"{f(r['tau'], '{:7.2f}'):>7s} {r['mpc_med']:7.2f}/{r['mpc_p99']:<7.2f} {r['qp_fail']:7d}")
+    return "\n".join(lines)
+
+
+def main_report(argv=None) -> int:
+    from kinopush.runner import run_inprocess
+    from kinopush.scenario import load_scenario
+
+    ap = argparse.ArgumentParser(prog="kinopush report")
+    ap.add_argument("--quick", action="store_true", help="4 s per run (smoke test)")
+    ap.add_argument("--only", nargs="*", default=None, help="run names containing these strings")
+    ap.add_argument("--scenarios", default=str(ROOT / "scenarios"))
+    a = ap.parse_args(argv)
+    rows = []
+    for name, fn, ov in _runs(a.quick):
+        if a.only and not any(s in name for s in a.only):
+            continue
+        sc = load_scenario(Path(a.scenarios) / fn)
+        if ov:
+            sc = sc.with_overrides(**ov)
+        r = run_inprocess(sc)
+        rows.append(outcome(name, r))
+        print(format_table(rows[-1:]).splitlines()[-1], flush=True)
+    print()
+    print(format_table(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main_report())
