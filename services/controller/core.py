@@ -1,6 +1,6 @@
 """Controller service core: gait schedule, reference trajectory and the loco-manipulation MPC.
 
-Inputs: PlantState, PosePlan, Task. Output: MpcWrench at the controller rate (25 Hz).
+Inputs: PlantState, PosePlan, Task. Output: MpcWrench at the controller rate (25 Hz, the paper's).
 
 Modes (Task.mode): stand, walk_in_place, walk, push. Approaches (Task.approach):
 0 loco_manip+pose   MPC with box dynamics, references from the optimal pose (PosePlan)
@@ -12,10 +12,15 @@ Modes (Task.mode): stand, walk_in_place, walk, push. Approaches (Task.approach):
 
 Reference trajectory: the desired heading yaw_des integrates the commanded yaw rate (or follows
 the task's yaw waypoints, linear interpolation). The desired velocity is v_cmd_B rotated by
-yaw_des. Pushing (loco-manipulation approaches): the box reference p_o,ref moves at v_des from a
-desired box position that is integrated and kept within 5 cm of the measured box; the robot CoM
-reference is the box reference plus the pose's CoM-box offset (rotated with the heading).
-Otherwise the CoM reference is integrated from v_des and kept within 5 cm of the measured CoM.
+yaw_des. Without a box the CoM reference (anchor) integrates v_des; the MPC sees it kept within
+5 cm of the measured CoM. Pushing: state machine approach -> contact -> push
+(``_push_references``): walk up to the pose location relative to the measured box with nominal
+foot offsets, put the hands on the face while blending the foot offsets to the pose's, then the
+box reference integrates v_des (kept within 5 cm of the measured box) and the CoM reference is
+the box reference plus the pose's CoM-box offset. Footholds: Raibert with the pose's offset and
+a CoM position feedback term (K_POS_FOOT) on the foothold velocity.
+
+SRBD inertia: see :func:`srbd_inertia` (why the paper's 25 Hz loop is stable with it).
 
 Failure handling (qp_status = 1): if OSQP does not return a solution, the previous solution
 shifted by one stage is used when it was computed for the same contact set, else a static force
