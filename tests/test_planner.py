@@ -86,8 +86,10 @@ def test_paper_setups_solve_and_verify(paper_solutions, name):
     for check in rep.checks:
         assert check.value <= check.limit, str(check)
     for res in ("robot force balance residual", "robot moment balance residual",
-                "box force balance residual", "box moment balance residual"):
+                "box force balance residual", "box yaw moment balance residual",
+                "box moment balance residual (with N at its CoP)"):
         assert rep[res].value < 1e-6
+    assert rep["box does not tip (CoP of N inside the footprint)"].value == 0.0
     assert rep["hands on the box face (sphere touches)"].value < 1e-6
     assert rep["feet on the ground"].value < 1e-6
     assert rep.ok
@@ -98,38 +100,46 @@ def test_paper_setups_solve_and_verify(paper_solutions, name):
 
 def test_poses_differ_physically(planner, paper_solutions):
     m_r = planner.kin.total_mass
+    mu_hc = planner.opts.hand_cone_scale
     rows = {}
     for name, task in PAPER_SETUPS.items():
         s = paper_solutions[name]
         push = task.mu_ground * task.mass_kg * GRAVITY
-        l = task.size_m[0]
+        l, w, h = task.size_m
         # box force balance: total push equals kinetic friction
         assert s.F_hand_W[:, 0].sum() == pytest.approx(push, rel=1e-7)
-        # box moment balance with N under the CoM: hands push down by 2*push*z_h/l
-        z_h = s.p_hand_W[:, 2].mean()
-        assert s.F_hand_W[:, 2].sum() == pytest.approx(-2 * push * z_h / l, rel=1e-6)
         # robot vertical balance: feet carry the weight minus the box's reaction on the hands
         assert s.F_foot_W[:, 2].sum() == pytest.approx(m_r * GRAVITY + s.F_hand_W[:, 2].sum(), rel=1e-7)
+        # the force cost pushes down into the box (unloads the feet) up to the hand cone used
+        # by the NLP (mu_hand * sqrt(2)/2, the MPC's inscribed pyramid)
+        np.testing.assert_allclose(s.F_hand_W[:, 2], -mu_hc * task.mu_hand * s.F_hand_W[:, 0], rtol=1e-5)
+        # the box does not tip: N's centre of pressure stays in the inner 80 % of the footprint
+        og = np.asarray(task.p_box_W) - [0, 0, h / 2]
+        M = sum(np.cross(s.p_hand_W[n] + [0.025, 0, 0] - og, s.F_hand_W[n]) for n in range(2))
+        N = task.mass_kg * GRAVITY - s.F_hand_W[:, 2].sum()
+        assert abs(M[1] / N) <= 0.8 * l / 2 + 1e-6 and abs(M[2]) < 1e-6
         # symmetric task -> symmetric pose
         assert s.p_hand_W[0, 1] == pytest.approx(-s.p_hand_W[1, 1], abs=1e-5)
         assert s.F_hand_W[0, 0] == pytest.approx(s.F_hand_W[1, 0], rel=1e-5)
-        # hand friction cone active on the down-push or tipping limit z_h <= mu_h l / 2
-        assert z_h <= task.mu_hand * l / 2 + 1e-7
+        # hands on the face, inside its height
+        assert 0.0 < s.p_hand_W[0, 2] < h
         rows[name] = dict(push=push, com_ahead_of_feet=s.p_com_W[0] - s.p_foot_W[:, 0].mean(),
-                          feet_behind_face=task.face_x() - s.p_foot_W[:, 0].mean(), z_h=z_h,
-                          fz_feet=s.F_foot_W[:, 2].sum(), com_z=s.p_com_W[2])
+                          z_h=s.p_hand_W[:, 2].mean(), fz_feet=s.F_foot_W[:, 2].sum(),
+                          com_z=s.p_com_W[2], elbow=s.q[12])
     a, b, c = (rows[k] for k in PAPER_SETUPS)
     assert a["push"] < b["push"] < c["push"]  # 34.3 N < 39.2 N < 73.6 N
-    # larger push -> CoM further ahead of the feet and feet further back from the box
+    # larger push -> CoM further ahead of the feet (the lean that balances the push moment)
     assert a["com_ahead_of_feet"] < b["com_ahead_of_feet"] < c["com_ahead_of_feet"]
-    assert c["com_ahead_of_feet"] > 0.2 and a["com_ahead_of_feet"] > 0.0
-    assert a["feet_behind_face"] < b["feet_behind_face"] < c["feet_behind_face"]
-    assert c["feet_behind_face"] > 0.3
-    # the tipping limit sets the hand height: 0.12, 0.20, 0.28 m for l = 0.3, 0.5, 0.7 (mu_h 0.8)
-    assert [a["z_h"], b["z_h"], c["z_h"]] == pytest.approx([0.12, 0.20, 0.28], abs=1e-6)
-    # more down-push unloads the feet; the low box forces the deepest crouch
-    assert c["fz_feet"] < a["fz_feet"] < m_r * GRAVITY
-    assert a["com_z"] < b["com_z"] < c["com_z"]
+    assert c["com_ahead_of_feet"] > 0.15 and a["com_ahead_of_feet"] > 0.03
+    # more push -> more down-push -> the feet carry less than the robot's weight
+    assert c["fz_feet"] < b["fz_feet"] < a["fz_feet"] < m_r * GRAVITY
+    # the hands sit lower on the small box (0.3 m) than on the 0.5 m one; arms bend for the
+    # larger boxes instead of hanging straight (elbow at its -10 deg limit on the small box)
+    assert a["z_h"] < b["z_h"] and a["z_h"] < 0.3
+    assert a["elbow"] > b["elbow"] and a["elbow"] > c["elbow"]
+    # no deep crouch any more: the CoM stays near standing height (home 0.452 m)
+    for r in (a, b, c):
+        assert r["com_z"] > 0.43
 
 
 def test_random_setups_converge_and_verify(planner):

@@ -168,6 +168,14 @@ class PlannerOptions:
     foot_cop: bool = True
     #: hand margin from the box edges, m (default: hand radius)
     hand_margin: float = HAND_RADIUS
+    #: box normal force: True = acts at a centre of pressure anywhere in the inner
+    #: (1 - box_cop_margin) of the footprint (the box must not tip; our default), False = under
+    #: the box CoM as the paper's single-point model (forces the hands down, caps hand height)
+    box_normal_cop: bool = True
+    box_cop_margin: float = 0.2
+    #: hand friction cone used by the NLP: mu_hand * scale (sqrt(2)/2 = the MPC's inscribed
+    #: pyramid, so the reference hand force is one the MPC can track)
+    hand_cone_scale: float = math.sqrt(2) / 2
     #: clearance of hips, knees, ankles, toes and elbows from the box face, m
     body_clearance: float = 0.02
     tol: float = 1e-8
@@ -247,10 +255,25 @@ def _build_problem(kin: HectorKinematics, opts: PlannerOptions, p_value=None):
     G.eq("box force balance x (push = mu_g m_o g)", Fh[0][0] + Fh[1][0] - push)
     G.eq("box force balance y", Fh[0][1] + Fh[1][1])
     G.geq("box normal force N >= 0", m_o * g - Fh[0][2] - Fh[1][2])
-    bmom = ca.cross(ca.vertcat(0, 0, -h / 2), ca.vertcat(-push, 0, 0))
-    for n in range(2):
-        bmom += ca.cross(pc[n] - po, Fh[n])
-    G.eq("box moment balance", bmom)
+    if opts.box_normal_cop:
+        # moments about the ground point under the box CoM: friction acts there, gravity is
+        # along the lever; N at its centre of pressure (x_N, y_N) balances the rest:
+        # y_N N = -M_x, x_N N = M_y, which must lie in the inner footprint (no tipping)
+        og = ca.vertcat(p_ox, p_oy, p_oz - h / 2)
+        mh_ = ca.SX.zeros(3)
+        for n in range(2):
+            mh_ += ca.cross(pc[n] - og, Fh[n])
+        N_ = m_o * g - Fh[0][2] - Fh[1][2]
+        a_ = (1 - opts.box_cop_margin) * l / 2
+        b_ = (1 - opts.box_cop_margin) * w / 2
+        G.eq("box yaw moment balance", mh_[2])
+        G.geq("box does not tip (normal force centre of pressure in the footprint)",
+              ca.vertcat(N_ * a_ - mh_[1], N_ * a_ + mh_[1], N_ * b_ - mh_[0], N_ * b_ + mh_[0]))
+    else:
+        bmom = ca.cross(ca.vertcat(0, 0, -h / 2), ca.vertcat(-push, 0, 0))
+        for n in range(2):
+            bmom += ca.cross(pc[n] - po, Fh[n])
+        G.eq("box moment balance", bmom)
     # --- hand contact on the box face toward the robot
     mh = opts.hand_margin
     for n, s in enumerate(SIDES):
@@ -262,7 +285,8 @@ def _build_problem(kin: HectorKinematics, opts: PlannerOptions, p_value=None):
                                                             (p_oz + h / 2 - mh) - ph[n][2]))
         G.geq(f"{s} shoulder behind the hand", ph[n][0] - ps[n][0])
         # friction cones, squared smooth form (F_x >= 0 as a variable bound)
-        G.geq(f"{s} hand friction cone", mu_h ** 2 * Fh[n][0] ** 2 - Fh[n][1] ** 2 - Fh[n][2] ** 2)
+        mu_hc = mu_h * opts.hand_cone_scale
+        G.geq(f"{s} hand friction cone", mu_hc ** 2 * Fh[n][0] ** 2 - Fh[n][1] ** 2 - Fh[n][2] ** 2)
         G.geq(f"{s} foot friction cone", mu_f ** 2 * Ff[n][2] ** 2 - Ff[n][0] ** 2 - Ff[n][1] ** 2)
         G.eq(f"{s} foot on the ground", pf[n][2])
         G.eq(f"{s} foot flat", ca.vertcat(Rf[n][0, 2], Rf[n][1, 2]))

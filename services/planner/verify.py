@@ -66,7 +66,9 @@ def _model():
     return _MODEL_CACHE["m"]
 
 
-def verify_solution(*, task, solution) -> VerificationReport:
+def verify_solution(*, task, solution, box_normal_cop: bool = True) -> VerificationReport:
+    """Check a pose with MuJoCo FK and numpy statics. ``box_normal_cop``: the box normal force
+    acts at a centre of pressure in the footprint (the planner default) instead of under the CoM."""
     import mujoco
 
     m = _model()
@@ -138,8 +140,19 @@ def verify_solution(*, task, solution) -> VerificationReport:
     friction = np.array([-task.mu_ground * m_o * GRAVITY, 0.0, 0.0])
     N = m_o * GRAVITY - Fh[:, 2].sum()
     f_box = Fh.sum(0) + friction + np.array([0.0, 0.0, N]) + m_o * g
-    bmom = np.cross([0.0, 0.0, -h / 2], friction) + sum(np.cross(pc[n] - po, Fh[n]) for n in range(2))
     rep.add_residual("box normal force N >= 0", max(0.0, -N), FORCE_TOL)
     rep.add_residual("box force balance residual", np.linalg.norm(f_box), FORCE_TOL)
-    rep.add_residual("box moment balance residual", np.linalg.norm(bmom), FORCE_TOL)
+    if box_normal_cop:
+        # about the ground point under the CoM; N at its centre of pressure balances M_x, M_y
+        og = po - np.array([0.0, 0.0, h / 2])
+        mh = sum(np.cross(pc[n] - og, Fh[n]) for n in range(2))
+        rep.add_residual("box yaw moment balance residual", abs(mh[2]), FORCE_TOL)
+        x_n, y_n = (mh[1] / N, -mh[0] / N) if N > 0 else (np.inf, np.inf)
+        rep.add_residual("box does not tip (CoP of N inside the footprint)",
+                         max(0.0, abs(x_n) - l / 2, abs(y_n) - w / 2), POS_TOL)
+        rep.add_residual("box moment balance residual (with N at its CoP)",
+                         np.linalg.norm(mh + np.array([y_n * N, -x_n * N, 0.0])), FORCE_TOL)
+    else:
+        bmom = np.cross([0.0, 0.0, -h / 2], friction) + sum(np.cross(pc[n] - po, Fh[n]) for n in range(2))
+        rep.add_residual("box moment balance residual", np.linalg.norm(bmom), FORCE_TOL)
     return rep
