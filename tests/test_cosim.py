@@ -256,3 +256,22 @@ def test_late_controller_still_gets_the_plan(tmp_path):
     finally:
         planner.kill()
         sup.close()
+
+
+def test_ctrl_c_stops_every_service_and_keeps_the_recording(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-m", "kinopush.cli", "run", str(STAND), "--duration", "60",
+                             "--run", "ctrlc", "--out", str(tmp_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    mcap = tmp_path / "ctrlc" / "run.mcap"
+    deadline = time.time() + 60
+    while time.time() < deadline and proc.poll() is None and not (mcap.exists() and mcap.stat().st_size > 1_000_000):
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 130, out + err
+    assert "interrupted" in err
+    states = read_recording(tmp_path / "ctrlc")["kinopush/ctrlc/plant/state"]
+    assert len(states) > 300
+    # no service is left running
+    ps = subprocess.run(["pgrep", "-f", "kinopush.cli service .* --run ctrlc"], capture_output=True, text=True)
+    assert ps.stdout.strip() == ""

@@ -1,4 +1,4 @@
-"""Loco-manipulation MPC (paper "Humanoid Loco-manipulation MPC") as one sparse OSQP problem.
+"""Loco-manipulation MPC (paper "Humanoid Loco-manipulation MPC"), condensed dense QP on OSQP.
 
 State (27): x = [Theta_c, p_c, omega_c, v_c, Theta_o, p_o, omega_o, v_o, g]
   Theta = roll, pitch, yaw (ZYX); omega in world axes; g = (0, 0, -9.81) (constant state, so the
@@ -11,7 +11,7 @@ the foot site; ``M_f = (M_y, M_z)`` are moments about the foot's yaw-aligned y a
 (equal to world y, z when the foot yaw is 0): the world moment is ``L_f M_f`` with
 ``L_f = Rz(yaw_f)[:, 1:3]`` (the paper's ``L`` for a yawed foot).
 
-Continuous model (forward Euler, x[i+1] = (I + A dt) x[i] + B dt u[i]):
+Continuous model (forward Euler, x[i+1] = (I + A_i dt) x[i] + B_i dt u[i]):
   robot: dTheta = S^-1(Theta) omega_c, dp_c = v_c,
          I_c domega_c = sum r_h x (-F_h) + sum r_f x F_f + sum L_f M_f,
          m dv_c = -sum F_h + sum F_f + m g
@@ -20,19 +20,39 @@ Continuous model (forward Euler, x[i+1] = (I + A dt) x[i] + B dt u[i]):
          m_o dv_o = D sum F_h + mu_g m_o g_z R_oz e_x,   D = diag(1, 1, 0)
   (the paper's A_o^g friction terms: kinetic friction mu_g m_o g along -x of the box, its moment
   about the box CoM from the ground contact point, h/2 below).
+  Only these blocks of the stage's A are read: Theta_c<-omega_c, p_c<-v_c, v_c<-g,
+  Theta_o<-omega_o, p_o<-v_o, omega_o<-g_z, v_o<-g_z (for stage 0 the whole A_0 multiplies x0).
 
-Decision vector z = [x_1 .. x_N, u_0 .. u_{N-1}]. Cost (1/2 scaled): sum ||x_{i+1} - x_ref||_Q^2
-+ ||u_f||_R^2 + ||F_h - F_h_ref||_S^2, all diagonal, so P is constant.
+Cost (1/2 scaled): sum_i ||x_{i+1} - x_ref,i||_Q^2 + ||u_f,i||_R^2 + ||F_h,i - F_h_ref,i||_S^2, all
+diagonal.
 
-Constraints per stage (rows in this order, fixed sparsity; a swing foot or a hand that is not
-in contact gets l = u = 0 on its inputs, so the structure never changes):
-  16 input bounds; per foot: 4 inscribed-pyramid rows, 2 CoP rows (line foot,
-  -toe Fz <= M_y <= heel Fz), 2 torsion rows; per hand (box frame, f = R_oz^T F):
-  F_min <= f_x <= F_max, f_y = 0, |f_z| <= mu_h' f_x; 16 joint torque rows tau = J^T u
-  (Jacobians at the current configuration).
+Condensed QP (:class:`LocoManipMPC`, the controller's): the decision vector is U = [u_0 ..
+u_{N-1}] only (160). The predicted states are X = X_free + Su U; the model's structure gives Su
+in closed form (no per-stage recursion over matrices): the velocity-type rows (omega, v of robot
+and box) are pure sums, Su[i, vel, j] = B_j (j <= i), and the integrator rows (Theta, p) are
+Su[i, pos, j] = (C_i - C_j) B_j,vel (j < i) with C_k = dt sum_{m<=k} K_m the running sum of the
+stage blocks K (S^-1(Theta_i), identity). X_free is the 10-step free response from x0 (g enters
+there). With the weighted rows only (Q > 0): H = Su_w^T Q Su_w + diag(S, S, R) (dense,
+positive definite), q = Su_w^T Q (X_free - X_ref) - S F_h_ref.
 
-The QP is set up once; every solve only updates q, l, u and Ax (values gathered from a dense
-work matrix at the fixed nonzero positions), warm-started from the previous solution.
+Constraints (per stage, on u_i only, block diagonal; rows in this order, fixed sparsity; a swing
+foot or a hand that is not in contact gets l = u = 0 on its inputs, so the structure never
+changes): 16 input bounds; per foot: 4 inscribed-pyramid rows, 2 CoP rows (line foot,
+-toe Fz <= M_y <= heel Fz), 2 torsion rows; per hand (box frame, f = R_oz^T F):
+F_min <= f_x <= F_max, f_y = 0, |f_z| <= mu_h' f_x; 16 joint torque rows tau = J^T u
+(Jacobians at the current configuration, gravity torques moved to the bounds).
+
+OSQP is set up ONCE with the dense upper-triangle pattern of H and the fixed block-diagonal
+pattern of the constraints; every solve updates q, l, u, Px, Ax and warm-starts from the previous
+solution shifted by one stage (primal and dual). All numbers are built with vectorised numpy.
+
+Status semantics of ``solve``: (U (N, 16), 0) when OSQP reports solved (or solved inaccurate)
+with a finite solution; (None, 1) otherwise (infeasible, max_iter, non-finite); the caller
+(ControllerCore.step) then falls back (shifted previous solution or a static distribution).
+
+:class:`SparseLocoManipMPC` is the previous sparse formulation (z = [x_1..x_N, u_0..u_{N-1}],
+dynamics as equality rows, per-stage Python loops). It is not used by the controller; it is kept
+as an independent reference for the condensation (tests, ``kinopush bench mpc --check``).
 """
 from __future__ import annotations
 
@@ -61,10 +81,38 @@ R_PAPER = np.array([1, 1, 1, 1, 1, 1, 5, 5, 5, 5], float) * 1e-4
 S_PAPER = np.array([1, 1, 1], float) * 1e-3
 
 ROWS_PER_STAGE = 16 + 2 * 8 + 2 * 4 + 16
+# row offsets inside a stage block
+R_BOUND, R_FOOT, R_HAND, R_TAU = 0, 16, 32, 40
+
+#: OSQP settings of the condensed QP (checked against tight reference solves on recorded runs,
+#: see tests/test_control.py and ``kinopush bench mpc``).
+OSQP_SETTINGS = dict(verbose=False, warm_starting=True, polishing=False, eps_abs=1e-3, eps_rel=1e-3,
+                     max_iter=4000, scaling=10, adaptive_rho=True, check_termination=10,
+                     check_dualgap=False)
+
+# the blocks of A the model reads for stages 1..N-1 (see the module docstring)
+_A_MASK = np.zeros((NX, NX), bool)
+for _rs, _cs in ((TH_C, W_C), (P_C, V_C), (V_C, G), (TH_O, W_O), (P_O, V_O)):
+    _A_MASK[_rs, _cs] = True
+_A_MASK[W_O, 26] = True
+_A_MASK[V_O, 26] = True
+# velocity-type rows (affected by u directly) and the integrator pairs (row block, velocity block)
+_VEL_ROWS = np.r_[6:12, 18:24]
+_INTEGRATORS = ((TH_C, W_C), (P_C, V_C), (TH_O, W_O), (P_O, V_O))
 
 
 def skew(r):
     return np.array([[0, -r[2], r[1]], [r[2], 0, -r[0]], [-r[1], r[0], 0]])
+
+
+def skew_batch(r):
+    """(..., 3) -> (..., 3, 3) cross-product matrices."""
+    r = np.asarray(r, float)
+    K = np.zeros(r.shape[:-1] + (3, 3))
+    K[..., 0, 1], K[..., 0, 2] = -r[..., 2], r[..., 1]
+    K[..., 1, 0], K[..., 1, 2] = r[..., 2], -r[..., 0]
+    K[..., 2, 0], K[..., 2, 1] = -r[..., 1], r[..., 0]
+    return K
 
 
 def Rz(psi):
@@ -121,44 +169,313 @@ class StageData:
     J_arm: np.ndarray      # (2, 3, 3) hand Jacobians (arm joints)
 
 
-class LocoManipMPC:
+def _stage_pattern():
+    """(ROWS_PER_STAGE, NU) bool: nonzeros of one stage's constraint block."""
+    m = np.zeros((ROWS_PER_STAGE, NU), bool)
+    m[R_BOUND:R_BOUND + NU] = np.eye(NU, dtype=bool)
+    for f in range(2):
+        r = R_FOOT + 8 * f
+        m[r:r + 4, U_F[f]:U_F[f] + 3] = True          # pyramid
+        m[r + 4:r + 8, U_F[f] + 2] = True              # CoP, torsion: F_z
+        m[r + 4:r + 8, U_M[f]:U_M[f] + 2] = True
+        m[R_TAU + 5 * f:R_TAU + 5 * f + 5, U_F[f]:U_F[f] + 3] = True
+        m[R_TAU + 5 * f:R_TAU + 5 * f + 5, U_M[f]:U_M[f] + 2] = True
+    for n in range(2):
+        m[R_HAND + 4 * n:R_HAND + 4 * n + 4, U_H[n]:U_H[n] + 3] = True
+        m[R_TAU + 10 + 3 * n:R_TAU + 13 + 3 * n, U_H[n]:U_H[n] + 3] = True
+    return m
+
+
+class _MpcBase:
     def __init__(self, p: MpcParams, *, box_mass: float, box_h: float, mu_ground: float,
                  box_inertia: np.ndarray, use_box: bool = True):
         self.p = p
-        N = p.horizon
-        self.N = N
+        self.N = N = p.horizon
         self.m_o, self.h_o, self.mu_g = box_mass, box_h, mu_ground
         self.I_o_inv = np.linalg.inv(box_inertia)
         self.use_box = use_box
-        self.nz = N * (NX + NU)
-        self.n_dyn = N * NX
-        self.nc = self.n_dyn + N * ROWS_PER_STAGE
-        self.tau_max = np.asarray(p.tau_max if p.tau_max is not None else np.full(16, 33.5))
-        self.W = np.zeros((self.nc, self.nz))
-        self.mask = np.zeros((self.nc, self.nz), bool)
-        self.l = np.zeros(self.nc)
-        self.u = np.zeros(self.nc)
+        self.tau_max = np.asarray(p.tau_max if p.tau_max is not None else np.full(16, 33.5), float)
         Q = p.Q.copy()
         if not use_box:
             Q[12:24] = 0.0
         self.Qd = Q
-        pd = np.concatenate([np.tile(Q, N), np.tile(np.concatenate([p.S, p.S, p.R]), N)])
-        pd = np.maximum(pd, 1e-8)  # tiny regulariser: keeps P positive definite
-        self.Pdiag = pd
+        self.Rd = np.concatenate([p.S, p.S, p.R])            # per-stage input weights
+        self.solver = None
+        self.prev_ok = False
+        self.n_fail = 0
+        self.last_status = ""
+        self.last_iter = 0
+        self.build_s = self.solve_s = 0.0
+        # constant parts of a stage's constraint block and bounds
+        mu_f = p.mu_foot * math.sqrt(2) / 2
+        self._mu_h = p.mu_hand * math.sqrt(2) / 2
+        kt = p.torsion * mu_f
+        C0 = np.zeros((ROWS_PER_STAGE, NU))
+        lo0 = np.full(ROWS_PER_STAGE, -np.inf)
+        hi0 = np.full(ROWS_PER_STAGE, np.inf)
+        C0[R_BOUND:R_BOUND + NU] = np.eye(NU)
+        for f in range(2):
+            r, cf, cm = R_FOOT + 8 * f, U_F[f], U_M[f]
+            C0[r:r + 4, cf:cf + 3] = [[1, 0, -mu_f], [1, 0, mu_f], [0, 1, -mu_f], [0, 1, mu_f]]
+            lo0[r:r + 4] = [-np.inf, 0, -np.inf, 0]
+            hi0[r:r + 4] = [0, np.inf, 0, np.inf]
+            # CoP: M_y + toe Fz >= 0, M_y - heel Fz <= 0; torsion |Mz| <= k Fz
+            C0[r + 4:r + 8, cf + 2] = [p.toe, -p.heel, kt, -kt]
+            C0[r + 4:r + 8, cm:cm + 2] = [[1, 0], [1, 0], [0, 1], [0, 1]]
+            lo0[r + 4:r + 8] = [0, -np.inf, 0, -np.inf]
+            hi0[r + 4:r + 8] = [np.inf, 0, np.inf, 0]
+        self._C0, self._lo0, self._hi0 = C0, lo0, hi0
+        self._mask_s = _stage_pattern()
+
+    # ------------------------------------------------------------------ vectorised model pieces
+    def _vel_input_matrix(self, sd: StageData, I_inv):
+        """(N, 12, NU): discrete B_i dt on the rows [omega_c, v_c, omega_o, v_o]."""
+        N, dt, m = self.N, self.p.dt, self.p.mass
+        B = np.zeros((N, 12, NU))
+        IKh = I_inv @ skew_batch(sd.r_h)                      # (N, 2, 3, 3)
+        IKf = I_inv @ skew_batch(sd.r_f)
+        yf = np.asarray(sd.foot_yaw, float)
+        L = np.zeros((N, 2, 3, 2))
+        L[..., 0, 0], L[..., 1, 0], L[..., 2, 1] = -np.sin(yf), np.cos(yf), 1.0
+        IL = I_inv @ L                                         # (N, 2, 3, 2)
+        for n in range(2):
+            B[:, 0:3, U_H[n]:U_H[n] + 3] = -IKh[:, n]
+            B[:, 0:3, U_F[n]:U_F[n] + 3] = IKf[:, n]
+            B[:, 0:3, U_M[n]:U_M[n] + 2] = IL[:, n]
+            B[:, 3:6, U_H[n]:U_H[n] + 3] = -np.eye(3) / m
+            B[:, 3:6, U_F[n]:U_F[n] + 3] = np.eye(3) / m
+        if self.use_box:
+            IKo = self.I_o_inv @ skew_batch(sd.r_ho)
+            for n in range(2):
+                B[:, 6:9, U_H[n]:U_H[n] + 3] = IKo[:, n]
+                B[:, 9:12, U_H[n]:U_H[n] + 3] = np.diag([1.0, 1.0, 0.0]) / self.m_o
+        B *= dt
+        return B
+
+    def _stage_constraints(self, sd: StageData, tau_offset):
+        """(C (N, 56, 16), lo (N, 56), hi (N, 56)) of the per-stage input constraints."""
+        p, N = self.p, self.N
+        T = self._C0.copy()
+        J_leg, J_arm = np.asarray(sd.J_leg), np.asarray(sd.J_arm)
+        for f in range(2):
+            T[R_TAU + 5 * f:R_TAU + 5 * f + 5, U_F[f]:U_F[f] + 3] = -J_leg[f, :3].T
+        for n in range(2):
+            T[R_TAU + 10 + 3 * n:R_TAU + 13 + 3 * n, U_H[n]:U_H[n] + 3] = J_arm[n].T
+        C = np.repeat(T[None], N, axis=0)
+        # hands in the box frame: rows R^T e_x, R^T e_y, R^T (e_z -/+ mu e_x) with R = Rz(box_yaw)
+        c, s = np.cos(sd.box_yaw), np.sin(sd.box_yaw)
+        mh = self._mu_h
+        H4 = np.zeros((N, 4, 3))
+        H4[:, 0, 0], H4[:, 0, 1] = c, s
+        H4[:, 1, 0], H4[:, 1, 1] = -s, c
+        H4[:, 2, 0], H4[:, 2, 1], H4[:, 2, 2] = -mh * c, -mh * s, 1.0
+        H4[:, 3, 0], H4[:, 3, 1], H4[:, 3, 2] = mh * c, mh * s, 1.0
+        for n in range(2):
+            C[:, R_HAND + 4 * n:R_HAND + 4 * n + 4, U_H[n]:U_H[n] + 3] = H4
+        # leg torque rows, moment columns: -(J_w^T L_f), L_f = Rz(yaw_f)[:, 1:3]
+        yf = np.asarray(sd.foot_yaw, float)
+        for f in range(2):
+            r = R_TAU + 5 * f
+            Jw = J_leg[f, 3:]                                  # (3, 5)
+            C[:, r:r + 5, U_M[f]] = np.sin(yf[:, f])[:, None] * Jw[0] - np.cos(yf[:, f])[:, None] * Jw[1]
+            C[:, r:r + 5, U_M[f] + 1] = -Jw[2]
+        lo = np.repeat(self._lo0[None], N, axis=0)
+        hi = np.repeat(self._hi0[None], N, axis=0)
+        st = np.asarray(sd.stance, bool)
+        for f in range(2):
+            sw = ~st[:, f]
+            o = U_F[f]
+            lo[:, o + 2] = np.where(sw, 0.0, p.f_foot_min)
+            hi[:, o + 2] = np.where(sw, 0.0, p.f_foot_max)
+            for k in (o, o + 1, U_M[f], U_M[f] + 1):
+                lo[:, k] = np.where(sw, 0.0, -np.inf)
+                hi[:, k] = np.where(sw, 0.0, np.inf)
+        on = np.asarray(sd.hand_on, bool) & self.use_box
+        h_lo_on = np.array([p.f_hand_min, 0.0, -np.inf, 0.0])
+        h_hi_on = np.array([p.f_hand_max, 0.0, 0.0, np.inf])
+        for n in range(2):
+            off = ~on[:, n][:, None]
+            lo[:, U_H[n]:U_H[n] + 3] = np.where(off, 0.0, -np.inf)
+            hi[:, U_H[n]:U_H[n] + 3] = np.where(off, 0.0, np.inf)
+            r = R_HAND + 4 * n
+            lo[:, r:r + 4] = np.where(off, -np.inf, h_lo_on)
+            hi[:, r:r + 4] = np.where(off, np.inf, h_hi_on)
+        tmax = self.tau_max * p.tau_margin
+        tau_off = np.zeros(16) if tau_offset is None else np.asarray(tau_offset, float)
+        lo[:, R_TAU:R_TAU + 16] = -tmax - tau_off
+        hi[:, R_TAU:R_TAU + 16] = tmax - tau_off
+        return C, lo, hi
+
+
+class LocoManipMPC(_MpcBase):
+    """Condensed MPC (the controller's). ``solve(x0, sd, I_c_world=, tau_offset=) -> (U, status)``."""
+
+    def __init__(self, p: MpcParams, *, box_mass: float, box_h: float, mu_ground: float,
+                 box_inertia: np.ndarray, use_box: bool = True, osqp_settings: dict | None = None):
+        super().__init__(p, box_mass=box_mass, box_h=box_h, mu_ground=mu_ground,
+                         box_inertia=box_inertia, use_box=use_box)
+        N = self.N
+        self.nu = nu = N * NU
+        self.nc = N * ROWS_PER_STAGE
+        self.settings = dict(OSQP_SETTINGS, **(osqp_settings or {}))
+        # weighted predicted rows (Q > 0 among the u-dependent rows 0..23)
+        self._w = np.flatnonzero(self.Qd[:24] > 0)
+        self._sqQ = np.sqrt(self.Qd[self._w])
+        self._Rbar = np.maximum(np.tile(self.Rd, N), 1e-8)
+        self._S6 = np.tile(self.p.S, 2)
+        # lower-triangular stage masks: j <= i (velocity rows), j < i (integrator rows)
+        ii, jj = np.meshgrid(np.arange(N), np.arange(N), indexing="ij")
+        self._le = (jj <= ii).astype(float)
+        self._lt = (jj < ii).astype(float)
+        # P: full upper triangle (CSC order: column j, rows 0..j)
+        cols = np.repeat(np.arange(nu), np.arange(1, nu + 1))
+        rows = np.concatenate([np.arange(j + 1) for j in range(nu)])
+        self._P_rows = rows
+        self._P_indptr = np.concatenate([[0], np.cumsum(np.arange(1, nu + 1))])
+        self._P_flat = rows * nu + cols
+        # A: block diagonal, stage pattern; CSC order: stage, column, row
+        kk, rr = np.nonzero(self._mask_s.T)
+        self._As_r, self._As_c = rr, kk
+        nnz_s = len(rr)
+        self._A_rows = (np.arange(N)[:, None] * ROWS_PER_STAGE + rr[None]).ravel()
+        counts = np.tile(self._mask_s.sum(axis=0), N)
+        self._A_indptr = np.concatenate([[0], np.cumsum(counts)])
+        assert self._A_indptr[-1] == N * nnz_s
+        self.prev_U = None
+        self.prev_y = None
+
+    # ------------------------------------------------------------------ build
+    def build(self, x0, sd: StageData, *, I_c_world, tau_offset=None):
+        """Condensed QP data: (H (160, 160), q, C_blocks (N, 56, 16), lo (N*56), hi (N*56))."""
+        N, dt = self.N, self.p.dt
+        I_inv = np.linalg.inv(I_c_world)
+        A = np.asarray(sd.A, float)                            # (N, 27, 27)
+        Bv = self._vel_input_matrix(sd, I_inv)                 # (N, 12, 16)
+        # Su over the u-dependent rows 0..23: (N, 24, N, 16)
+        Su = np.zeros((N, 24, N, NU))
+        Su[:, _VEL_ROWS] = (self._le[:, :, None, None] * Bv[None]).transpose(0, 2, 1, 3)
+        for k, (rs, cs) in enumerate(_INTEGRATORS):
+            Ck = np.cumsum(A[:, rs, cs], axis=0) * dt          # (N, 3, 3)
+            D = (Ck[:, None] - Ck[None, :]) * self._lt[:, :, None, None]   # (i, j, 3, 3)
+            vrow = cs.start - 6 if cs.start < 12 else cs.start - 12      # row in Bv
+            Su[:, rs] = np.einsum("ijab,jbc->iajc", D, Bv[:, vrow:vrow + 3])
+        # free response (stage 0 with the whole A_0, then the model's blocks)
+        Am = A * _A_MASK
+        xf = np.empty((N, NX))
+        x = x0 + dt * (A[0] @ x0)
+        xf[0] = x
+        for i in range(1, N):
+            x = x + dt * (Am[i] @ x)
+            xf[i] = x
+        w, sq = self._w, self._sqQ
+        M = (Su[:, w] * sq[None, :, None, None]).reshape(N * len(w), self.nu)
+        H = M.T @ M
+        H[np.diag_indices_from(H)] += self._Rbar
+        e = ((xf[:, w] - sd.x_ref[:, w]) * sq).ravel()
+        q = M.T @ e
+        q.reshape(N, NU)[:, :6] -= self._S6 * np.asarray(sd.F_h_ref)
+        C, lo, hi = self._stage_constraints(sd, tau_offset)
+        self._xf, self._Su = xf, Su
+        return H, q, C, lo.ravel(), hi.ravel()
+
+    def _Ax(self, C):
+        return C[:, self._As_r, self._As_c].ravel()
+
+    def predict(self, U):
+        """Predicted states x_1..x_N (N, 27) of the last build for inputs U (N, 16)."""
+        X = self._xf.copy()
+        X[:, :24] += self._Su.reshape(self.N * 24, self.nu).dot(np.asarray(U).ravel()).reshape(self.N, 24)
+        return X
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, x0, sd: StageData, *, I_c_world: np.ndarray, tau_offset=None):
+        """Build from the current state and solve; returns (U (N, 16) or None, status 0 ok / 1 failed)."""
+        t0 = time.perf_counter()
+        H, q, C, lo, hi = self.build(x0, sd, I_c_world=I_c_world, tau_offset=tau_offset)
+        Px = H.ravel()[self._P_flat]
+        Ax = self._Ax(C)
+        self._last = (H, q, C, lo, hi)
+        t1 = time.perf_counter()
+        if self.solver is None:
+            P = sparse.csc_matrix((Px, self._P_rows, self._P_indptr), shape=(self.nu, self.nu))
+            A = sparse.csc_matrix((Ax, self._A_rows, self._A_indptr), shape=(self.nc, self.nu))
+            self.solver = osqp.OSQP()
+            self.solver.setup(P=P, q=q, A=A, l=lo, u=hi, **self.settings)
+        else:
+            self.solver.update(q=q, l=lo, u=hi, Px=Px, Ax=Ax)
+            if self.prev_ok:
+                # shift the previous solution by one stage (primal and dual)
+                x = np.concatenate([self.prev_U[1:].ravel(), self.prev_U[-1]])
+                y = self.prev_y.reshape(self.N, ROWS_PER_STAGE)
+                y = np.concatenate([y[1:].ravel(), y[-1]])
+                self.solver.warm_start(x=x, y=y)
+        res = self.solver.solve(raise_error=False)
+        st = res.info.status_val
+        ok = st in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE) and \
+            res.x is not None and np.all(np.isfinite(res.x))
+        self.last_status = res.info.status
+        self.last_iter = res.info.iter
+        if ok:
+            U = res.x.reshape(self.N, NU).copy()
+            self.prev_U, self.prev_y = U, res.y.copy()
+            self.prev_ok = True
+            status = 0
+        else:
+            self.n_fail += 1
+            self.prev_ok = False
+            U = None
+            status = 1
+        t2 = time.perf_counter()
+        self.build_s, self.solve_s = t1 - t0, t2 - t0
+        return U, status
+
+    def qp_matrices(self):
+        """Data of the last solved QP (dense H, q, dense C (N*56, 160), l, u): for bench/tests."""
+        H, q, C, lo, hi = self._last
+        Cd = np.zeros((self.nc, self.nu))
+        for i in range(self.N):
+            Cd[i * ROWS_PER_STAGE:(i + 1) * ROWS_PER_STAGE, i * NU:(i + 1) * NU] = C[i]
+        return H, q, Cd, lo, hi
+
+    def objective(self, U):
+        H, q = self._last[:2]
+        z = np.asarray(U).ravel()
+        return 0.5 * z @ H @ z + q @ z
+
+
+class SparseLocoManipMPC(_MpcBase):
+    """Previous sparse formulation (reference only): z = [x_1..x_N, u_0..u_{N-1}], per-stage loops.
+
+    Same model, cost and stage constraints, written independently of the condensed builder
+    (explicit dynamics rows), so the condensation can be checked against it.
+    """
+
+    def __init__(self, p: MpcParams, *, box_mass: float, box_h: float, mu_ground: float,
+                 box_inertia: np.ndarray, use_box: bool = True, osqp_settings: dict | None = None):
+        super().__init__(p, box_mass=box_mass, box_h=box_h, mu_ground=mu_ground,
+                         box_inertia=box_inertia, use_box=use_box)
+        N = self.N
+        self.settings = dict(verbose=False, warm_starting=True, polishing=False, eps_abs=1e-3,
+                             eps_rel=1e-3, max_iter=4000, scaling=25, adaptive_rho=True,
+                             check_termination=10)
+        self.settings.update(osqp_settings or {})
+        self.nz = N * (NX + NU)
+        self.n_dyn = N * NX
+        self.nc = self.n_dyn + N * ROWS_PER_STAGE
+        self.W = np.zeros((self.nc, self.nz))
+        self.mask = np.zeros((self.nc, self.nz), bool)
+        self.l = np.zeros(self.nc)
+        self.u = np.zeros(self.nc)
+        pd = np.concatenate([np.tile(self.Qd, N), np.tile(self.Rd, N)])
+        self.Pdiag = np.maximum(pd, 1e-8)  # tiny regulariser: keeps P positive definite
         self._build_pattern()
         cols, rows = np.nonzero(self.mask.T)
         self._rows, self._cols = rows, cols
         counts = np.bincount(cols, minlength=self.nz)
-        indptr = np.concatenate([[0], np.cumsum(counts)])
+        self._indptr = np.concatenate([[0], np.cumsum(counts)])
         self._A_shape = (self.nc, self.nz)
-        self._indptr = indptr
-        self.solver = None
         self.prev_z = None
-        self.prev_ok = False
-        self.n_fail = 0
-        self.last_status = ""
 
-    # -- helpers to address z
     def xi(self, i):  # x_{i+1} columns, i = 0..N-1
         return slice(i * NX, (i + 1) * NX)
 
@@ -167,7 +484,6 @@ class LocoManipMPC:
         return slice(o, o + NU)
 
     def _blk(self, r, c, M, const):
-        """Mark a block of nonzeros; ``const``: also store its (never changing) values."""
         M = np.atleast_2d(M)
         if const:
             self.W[r:r + M.shape[0], c:c + M.shape[1]] = M
@@ -189,38 +505,17 @@ class LocoManipMPC:
                 self._blk(r + W_O.start, c + G.start + 2, np.ones((3, 1)), False)
                 self._blk(r + V_O.start, c + G.start + 2, np.ones((3, 1)), False)
             cu = self.ui(i).start
-            # B blocks: omega_c and v_c rows from all inputs; box omega/v from hand forces
             self._blk(r + W_C.start, cu, np.ones((3, NU)), False)
             for k in range(4):
                 self._blk(r + V_C.start, cu + 3 * k, np.eye(3), False)
             self._blk(r + W_O.start, cu, np.ones((3, 6)), False)
             for k in range(2):
                 self._blk(r + V_O.start, cu + 3 * k, np.ones((3, 3)), False)
-        # stage constraint rows
+        # stage constraint rows: the same pattern as the condensed blocks
         for i in range(N):
             r = self.n_dyn + i * ROWS_PER_STAGE
-            cu = self.ui(i).start
-            self._blk(r, cu, np.eye(NU), False)
-            r += NU
-            for m in range(2):
-                cf = cu + U_F[m]
-                cm = cu + U_M[m]
-                self._blk(r, cf, np.ones((4, 3)), False)   # friction pyramid (4 rows)
-                self._blk(r + 4, cf + 2, np.ones((4, 1)), False)  # CoP, torsion: Fz column
-                self._blk(r + 4, cm, np.ones((4, 2)), False)
-                r += 8
-            for n in range(2):
-                ch = cu + U_H[n]
-                self._blk(r, ch, np.ones((4, 3)), False)
-                r += 4
-            # torque rows: legs (5 each) from F_f (3) + M_f (2); arms (3 each) from F_h
-            for m in range(2):
-                self._blk(r + 5 * m, cu + U_F[m], np.ones((5, 3)), False)
-                self._blk(r + 5 * m, cu + U_M[m], np.ones((5, 2)), False)
-            for n in range(2):
-                self._blk(r + 10 + 3 * n, cu + U_H[n], np.ones((3, 3)), False)
+            self.mask[r:r + ROWS_PER_STAGE, self.ui(i)] = self._mask_s
 
-    # -- update the numbers
     def _fill(self, x0, sd: StageData):
         p, N, W, dt = self.p, self.N, self.W, self.p.dt
         l, u = self.l, self.u
@@ -232,8 +527,7 @@ class LocoManipMPC:
             r = i * NX
             Ai = sd.A[i]
             if i == 0:
-                Ad0 = np.eye(NX) + Ai * dt
-                b = Ad0 @ x0
+                b = (np.eye(NX) + Ai * dt) @ x0
                 l[r:r + NX] = b
                 u[r:r + NX] = b
             else:
@@ -259,7 +553,6 @@ class LocoManipMPC:
                 for n in range(2):
                     W[r + 18:r + 21, cu + 3 * n:cu + 3 * n + 3] = -self.I_o_inv @ skew(sd.r_ho[i, n]) * dt
                     W[r + 21:r + 24, cu + 3 * n:cu + 3 * n + 3] = -np.diag([1.0, 1.0, 0.0]) * dt / self.m_o
-            # stage rows
             r = self.n_dyn + i * ROWS_PER_STAGE
             lo = np.full(NU, -np.inf)
             hi = np.full(NU, np.inf)
@@ -281,7 +574,6 @@ class LocoManipMPC:
                 W[r:r + 4, cf:cf + 3] = [[1, 0, -mu_f], [1, 0, mu_f], [0, 1, -mu_f], [0, 1, mu_f]]
                 l[r:r + 4] = [-np.inf, 0, -np.inf, 0]
                 u[r:r + 4] = [0, np.inf, 0, np.inf]
-                # CoP: M_y + toe Fz >= 0, M_y - heel Fz <= 0; torsion |Mz| <= k Fz
                 kt = p.torsion * mu_f
                 W[r + 4:r + 8, cf + 2] = [p.toe, -p.heel, kt, -kt]
                 W[r + 4:r + 8, cm:cm + 2] = [[1, 0], [1, 0], [0, 1], [0, 1]]
@@ -297,21 +589,19 @@ class LocoManipMPC:
                     l[r:r + 4] = [p.f_hand_min, 0, -np.inf, 0]
                     u[r:r + 4] = [p.f_hand_max, 0, 0, np.inf]
                 else:
-                    l[r:r + 4] = [-np.inf, -np.inf, -np.inf, -np.inf]
-                    u[r:r + 4] = [np.inf, np.inf, np.inf, np.inf]
+                    l[r:r + 4] = -np.inf
+                    u[r:r + 4] = np.inf
                 r += 4
-            # torques: legs tau = -J5^T [F; L_f M]; arms tau = J_h^T F_h
             tmax = self.tau_max * p.tau_margin
             for mm in range(2):
-                J6 = sd.J_leg[mm]                      # (6, 5)
-                L = Rz(sd.foot_yaw[i, mm])[:, 1:3]     # (3, 2)
+                J6 = sd.J_leg[mm]
+                L = Rz(sd.foot_yaw[i, mm])[:, 1:3]
                 W[r + 5 * mm:r + 5 * mm + 5, cu + U_F[mm]:cu + U_F[mm] + 3] = -J6[:3].T
                 W[r + 5 * mm:r + 5 * mm + 5, cu + U_M[mm]:cu + U_M[mm] + 2] = -(J6[3:].T @ L)
             for n in range(2):
                 W[r + 10 + 3 * n:r + 13 + 3 * n, cu + U_H[n]:cu + U_H[n] + 3] = sd.J_arm[n].T
             l[r:r + 16] = -tmax - self.tau_offset
             u[r:r + 16] = tmax - self.tau_offset
-        # linear cost
         q = np.zeros(self.nz)
         for i in range(N):
             q[self.xi(i)] = -self.Qd * sd.x_ref[i]
@@ -320,46 +610,28 @@ class LocoManipMPC:
         return q
 
     def solve(self, x0, sd: StageData, *, I_c_world: np.ndarray, tau_offset=None):
-        """Solve; returns (u0 (16,), status int (0 ok, 1 fallback), message, U (N,16))."""
         t0 = time.perf_counter()
         self.I_c_inv = np.linalg.inv(I_c_world)
         self.tau_offset = np.zeros(16) if tau_offset is None else np.asarray(tau_offset)
         q = self._fill(x0, sd)
         self._last_q = q
         Ax = self.W[self._rows, self._cols]
-        l, u = self.l, self.u
         if self.solver is None:
             P = sparse.diags(self.Pdiag, format="csc")
             A = sparse.csc_matrix((Ax.copy(), self._rows.copy(), self._indptr.copy()), shape=self._A_shape)
             self.solver = osqp.OSQP()
-            self.solver.setup(P=P, q=q, A=A, l=l, u=u, verbose=False, warm_starting=True,
-                              polishing=False, eps_abs=1e-3, eps_rel=1e-3, max_iter=4000, scaling=25,
-                              adaptive_rho=True, check_termination=10)
+            self.solver.setup(P=P, q=q, A=A, l=self.l, u=self.u, **self.settings)
         else:
-            self.solver.update(q=q, l=l, u=u, Ax=Ax)
+            self.solver.update(q=q, l=self.l, u=self.u, Ax=Ax)
         res = self.solver.solve(raise_error=False)
         st = res.info.status_val
         ok = st in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE) and \
             res.x is not None and np.all(np.isfinite(res.x))
         self.last_status = res.info.status
         self.last_iter = res.info.iter
-        self.last_build_s = 0.0
-        if ok:
-            z = res.x
-            self.prev_z = z.copy()
-            self.prev_ok = True
-            U = z[self.n_dyn:].reshape(self.N, NU)
-            status = 0
-        else:
-            self.n_fail += 1
-            U = None
-            status = 1
         self.solve_s = time.perf_counter() - t0
-        return U, status
-
-    def qp_matrices(self):
-        """Current QP data (P, q-less): for the qpOASES comparison in bench.py."""
-        Ax = self.W[self._rows, self._cols]
-        A = sparse.csc_matrix((Ax, self._rows, self._indptr), shape=self._A_shape)
-        P = sparse.diags(self.Pdiag, format="csc")
-        return P, A, self.l.copy(), self.u.copy()
+        if not ok:
+            self.n_fail += 1
+            return None, 1
+        self.prev_z = res.x.copy()
+        return res.x[self.n_dyn:].reshape(self.N, NU).copy(), 0
