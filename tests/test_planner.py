@@ -137,9 +137,12 @@ def test_poses_differ_physically(planner, paper_solutions):
     # larger boxes instead of hanging straight (elbow at its -10 deg limit on the small box)
     assert a["z_h"] < b["z_h"] and a["z_h"] < 0.3
     assert a["elbow"] > b["elbow"] and a["elbow"] > c["elbow"]
-    # no deep crouch any more: the CoM stays near standing height (home 0.452 m)
-    for r in (a, b, c):
+    # the larger boxes are pushed from near standing height (home CoM 0.452 m); the light,
+    # grippy 0.3 m box would tip if pushed high (F z_h <= N * 0.8 l/2), so the hands go low
+    # and the robot crouches for it
+    for r in (b, c):
         assert r["com_z"] > 0.43
+    assert a["com_z"] < b["com_z"] - 0.05
 
 
 def test_random_setups_converge_and_verify(planner):

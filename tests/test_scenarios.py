@@ -77,3 +77,32 @@ def test_stand_25hz_is_still(stand):
     fz = np.array([w.F_foot_W[[2, 5]] for w in r.wrenches])
     assert fz.min() > 30.0 and fz.max() < 150.0
     assert all(w.qp_status == 0 for w in r.wrenches)
+
+
+@pytest.fixture(scope="module")
+def push_10kg():
+    return _run("push_10kg.toml")
+
+
+def test_push_10kg_moves_the_box_2m_straight_and_stays_upright(push_10kg):
+    """Issue 4: proposed approach, 10 kg / 0.5 m cube, mu_g 0.5, push along +x at 0.2 m/s, 25 Hz."""
+    sc, r, a = push_10kg
+    assert sc.controller.rate_hz == 25.0 and sc.command.approach == "loco_manip+pose"
+    assert r.plan.ok
+    # the box moves >= 2 m along +x (only through the hand contacts), stays on its line
+    d = a["p_WO"][-1, :2] - a["p_WO"][0, :2]
+    assert d[0] >= 2.0 and abs(d[1]) < 0.1
+    assert np.degrees(np.max(np.abs(a["yaw_WO"]))) < 5.0
+    # robot upright throughout: trunk height within 0.05 m of the start (= pose) height,
+    # roll/pitch < 10 deg; heading kept
+    _upright(a, a["p_WB"][0, 2])
+    assert np.degrees(np.max(np.abs(a["rpy_WB"][:, 2]))) < 15.0
+    # it pushes with both hands: true hand-box contact force along +x while the box moves
+    f = a["f_hand_box_W"].reshape(-1, 2, 3)
+    ticks = np.array([dg.tick for dg in r.diags])
+    moving = a["v_WO_W"][ticks, 0] > 0.1
+    assert moving.sum() > 300
+    assert np.median(f[moving, :, 0].sum(axis=1)) > 0.8 * sc.box.mu_ground * sc.box.mass * 9.81
+    # torques within the limits (applied and commanded)
+    assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
+    assert np.max(a["tau_cmd_ratio"]) <= 1.0 + 1e-9

@@ -9,7 +9,8 @@ into desired hand positions and foot offsets). Output: JointCommand every plant 
   swing trajectory with a 0.08 m lift; Cartesian PD force plus a foot-orientation PD moment
   (flat, heading yaw) through the same Jacobian.
 * Hands: ``tau = J_h^T (F_hand + F_PD)``, the MPC hand force BY the hand ON the box plus a
-  Cartesian PD toward the desired contact point.
+  Cartesian PD toward the desired contact point; while the MPC commands a contact force the PD
+  acts only along the face normal (hybrid force/position control, see ``hand_tangential_pd``).
 * Every joint gets its gravity torque g(q) (joint rows of the floating-base gravity vector:
   the torque that holds the links below each joint), and all torques are clipped to the limits.
 """
@@ -58,6 +59,12 @@ class MapperCore:
         self.kp_h, self.kd_h = kp_hand, kd_hand
         self.h_sw = swing_height
         self.f_pd_max = 25.0
+        #: gain factor of the hand PD along the box face while in contact (0 = hybrid control:
+        #: force along the face, PD only along the normal). A tangential PD fights the MPC's hand
+        #: force: MuJoCo's soft friction lets a loaded contact creep (~3.5 cm/s down the face at
+        #: 14 N tangential, 25-30 N normal), the PD error grows and cancels the commanded
+        #: tangential force (measured: the hand z-force went from -14 N to ~0/positive in 2 s).
+        self.hand_tangential_pd = 0.0
         self.fid = {f"{s}_{p}": self.robot.frame_id(f"{s}_{p}") for s in SIDES for p in ("foot", "hand")}
         self.prev_stance = [1, 1]
         self.p_lift = [None, None]
@@ -129,7 +136,15 @@ class MapperCore:
             npd = float(np.linalg.norm(Fpd))
             if npd > self.f_pd_max:  # unreachable targets must not yank the trunk
                 Fpd *= self.f_pd_max / npd
-            F = F_hand[3 * n:3 * n + 3] + Fpd
+            Ff = F_hand[3 * n:3 * n + 3]
+            fn = float(np.hypot(Ff[0], Ff[1]))
+            if fn > 1.0 and self.hand_tangential_pd < 1.0:
+                # in contact (the MPC commands a contact force): force control along the face,
+                # the PD acts only along the face normal (hybrid force/position control)
+                nrm = np.array([Ff[0] / fn, Ff[1] / fn, 0.0])
+                Fn = float(Fpd @ nrm) * nrm
+                Fpd = Fn + self.hand_tangential_pd * (Fpd - Fn)
+            F = Ff + Fpd
             tau[10 + 3 * n:13 + 3 * n] += J.T @ F
         tau[10:] -= 0.3 * np.asarray(state.qd)[10:]
         return _T["JointCommand"].make(tick=state.tick, tau=np.clip(tau, -TAU_MAX, TAU_MAX))

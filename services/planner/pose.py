@@ -174,8 +174,12 @@ class PlannerOptions:
     box_normal_cop: bool = True
     box_cop_margin: float = 0.2
     #: hand friction cone used by the NLP: mu_hand * scale (sqrt(2)/2 = the MPC's inscribed
-    #: pyramid, so the reference hand force is one the MPC can track)
-    hand_cone_scale: float = math.sqrt(2) / 2
+    #: pyramid). Default 0.05: hands push nearly horizontally. A sustained tangential hand
+    #: force is not held by the simulated contact (MuJoCo soft friction: the hand creeps down
+    #: the face at ~3.5 cm/s under the sqrt(2)/2 reference, -14 N per hand), so a pose that
+    #: relies on it loses that support within seconds (push_10kg: pitch 12 deg, trunk yaw 30
+    #: deg by 12 s with sqrt(2)/2; pitch < 4 deg, box yaw < 0.5 deg with 0.05).
+    hand_cone_scale: float = 0.05
     #: clearance of hips, knees, ankles, toes and elbows from the box face, m
     body_clearance: float = 0.02
     tol: float = 1e-8
