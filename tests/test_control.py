@@ -5,7 +5,9 @@ import numpy as np
 import pytest
 
 from kinopush.controller.gait import foothold, phase_at, stance_of_phase, swing_point
-from kinopush.controller.mpc import NU, NX, LocoManipMPC, MpcParams, StageData
+from kinopush.controller.mpc import NU, NX, LocoManipMPC, MpcParams, S_inv, SparseLocoManipMPC, StageData
+
+TIGHT = dict(eps_abs=1e-9, eps_rel=1e-9, max_iter=200000, polishing=True)
 
 
 def _stage(N, *, stance=(1, 1), hand_on=(0, 0), m=16.721):
@@ -57,9 +59,9 @@ def test_standing_solution_balances_gravity(mpc):
 
 
 def test_fixed_sparsity_and_swing_constraints(mpc):
-    nnz = len(mpc._rows)
+    nnz = len(mpc._A_rows)
     U, st = mpc.solve(_x0(), _stage(10, stance=(0, 1)), I_c_world=np.diag([0.65, 0.59, 0.18]))
-    assert st == 0 and len(mpc._rows) == nnz
+    assert st == 0 and len(mpc._A_rows) == nnz
     assert np.allclose(U[:, 6:9], 0, atol=0.05) and np.allclose(U[:, 12:14], 0, atol=0.05)
     fz = U[:, 11]
     assert np.all(fz >= 5.0 - 0.05)
@@ -109,3 +111,126 @@ def test_srbd_inertia_is_the_upper_body_about_the_com():
     assert np.allclose(I, I.T) and np.all(np.linalg.eigvalsh(I) > 0)
     ratio = np.diag(I) / np.diag(I_full)
     assert np.all(ratio > 0.45) and np.all(ratio < 0.65)
+
+
+# ---------------------------------------------------------------- condensed QP vs references
+def _varied_stage(N, seed, *, hand_on=(0, 0)):
+    """Walking-like stage data: alternating stance, yawed feet/box, S^-1 blocks, box friction."""
+    rng = np.random.default_rng(seed)
+    sd = _stage(N, hand_on=hand_on)
+    ph = rng.integers(0, 5)
+    for i in range(N):
+        k = (i + ph) // 5 % 2
+        sd.stance[i] = (k == 1, k == 0) if rng.random() < 0.8 else (True, True)
+        yaw = 0.3 * rng.standard_normal()
+        sd.A[i][0:3, 6:9] = S_inv([0.02, 0.05, yaw])
+        sd.A[i][12:15, 18:21] = S_inv([0.0, 0.0, yaw])
+        if any(hand_on):
+            sd.A[i][18:21, 26] = [0.3 * math.sin(yaw), -0.3 * math.cos(yaw), 0]
+            sd.A[i][21:24, 26] = [0.5 * math.cos(yaw), 0.5 * math.sin(yaw), 0]
+        sd.box_yaw[i] = yaw
+        sd.foot_yaw[i] = yaw + 0.1 * rng.standard_normal(2)
+    sd.r_f = sd.r_f + 0.05 * rng.standard_normal(sd.r_f.shape)
+    sd.r_h = sd.r_h + 0.02 * rng.standard_normal(sd.r_h.shape)
+    sd.x_ref[:, 9] = 0.3
+    sd.x_ref[:, 3] = 0.3 * 0.04 * np.arange(1, N + 1)
+    sd.J_leg = sd.J_leg + 0.05 * rng.standard_normal(sd.J_leg.shape)
+    return sd
+
+
+def _x0_moving(seed):
+    rng = np.random.default_rng(seed)
+    x0 = _x0()
+    x0[0:3] += 0.02 * rng.standard_normal(3)
+    x0[6:9] += 0.1 * rng.standard_normal(3)
+    x0[9:12] += [0.25, 0.02, 0.0]
+    return x0
+
+
+def _new(cls, use_box=True, **kw):
+    return cls(MpcParams(tau_max=np.full(16, 60.0)), box_mass=10.0, box_h=0.5, mu_ground=0.5,
+               box_inertia=np.eye(3) * 0.4, use_box=use_box, **kw)
+
+
+@pytest.mark.parametrize("seed,use_box,hand_on", [(0, False, (0, 0)), (1, False, (0, 0)),
+                                                  (2, True, (0, 0)), (3, True, (1, 1))])
+def test_condensed_matches_sparse_reference(seed, use_box, hand_on):
+    """Condensation: the condensed QP (tight solve) has the sparse QP's solution and states."""
+    sd, x0, I = _varied_stage(10, seed, hand_on=hand_on), _x0_moving(seed), np.diag([0.36, 0.33, 0.1])
+    tau = np.linspace(-3, 3, 16)
+    c = _new(LocoManipMPC, use_box, osqp_settings=TIGHT)
+    s = _new(SparseLocoManipMPC, use_box, osqp_settings=TIGHT)
+    Uc, stc = c.solve(x0, sd, I_c_world=I, tau_offset=tau)
+    Us, sts = s.solve(x0, sd, I_c_world=I, tau_offset=tau)
+    assert stc == 0 and sts == 0
+    assert np.max(np.abs(Uc[0] - Us[0])) < 0.2
+    X_sparse = s.prev_z[:s.n_dyn].reshape(10, NX)
+    assert np.allclose(c.predict(Us), X_sparse, atol=1e-5)
+
+
+@pytest.mark.parametrize("seed,use_box,hand_on", [(4, False, (0, 0)), (5, True, (1, 1)),
+                                                  (6, True, (0, 0))])
+def test_default_settings_match_tight_solve_over_a_sequence(seed, use_box, hand_on):
+    """Controller settings (warm-started, shifted) vs a tight solve: u_0 within max(1 N, 2%)."""
+    I = np.diag([0.36, 0.33, 0.1])
+    fast = _new(LocoManipMPC, use_box)
+    tight = _new(LocoManipMPC, use_box, osqp_settings=TIGHT)
+    for k in range(8):
+        sd, x0 = _varied_stage(10, seed * 100 + k, hand_on=hand_on), _x0_moving(seed * 100 + k)
+        Uf, stf = fast.solve(x0, sd, I_c_world=I)
+        Ut, stt = tight.solve(x0, sd, I_c_world=I)
+        assert stf == 0 and stt == 0
+        assert np.max(np.abs(Uf[0] - Ut[0])) <= max(1.0, 0.02 * np.max(np.abs(Ut[0])))
+
+
+@pytest.mark.parametrize("use_box,hand_on", [(False, (0, 0)), (True, (1, 1))])
+def test_constraints_hold_on_returned_inputs(use_box, hand_on):
+    p = MpcParams(tau_max=np.full(16, 60.0))
+    mpc = _new(LocoManipMPC, use_box)
+    sd = _varied_stage(10, 7, hand_on=hand_on)
+    tau = np.linspace(-3, 3, 16)
+    U, st = mpc.solve(_x0_moving(7), sd, I_c_world=np.diag([0.36, 0.33, 0.1]), tau_offset=tau)
+    assert st == 0 and U.shape == (10, NU)
+    tol = 0.02
+    mu_f = p.mu_foot * math.sqrt(2) / 2
+    for i in range(10):
+        u = U[i]
+        for m in range(2):
+            F, Mf = u[6 + 3 * m:9 + 3 * m], u[12 + 2 * m:14 + 2 * m]
+            if not sd.stance[i, m]:
+                assert np.allclose(F, 0, atol=tol) and np.allclose(Mf, 0, atol=tol)   # swing
+                continue
+            assert p.f_foot_min - tol <= F[2] <= p.f_foot_max + tol
+            assert abs(F[0]) <= mu_f * F[2] + tol and abs(F[1]) <= mu_f * F[2] + tol
+            assert -p.toe * F[2] - tol <= Mf[0] <= p.heel * F[2] + tol               # CoP
+            assert abs(Mf[1]) <= p.torsion * mu_f * F[2] + tol                        # torsion
+            # leg torques tau = -J^T [F; L M] (+ gravity offset) within the margin
+            c, s = math.cos(sd.foot_yaw[i, m]), math.sin(sd.foot_yaw[i, m])
+            L = np.array([[-s, 0], [c, 0], [0, 1.0]])
+            t_leg = -sd.J_leg[m].T @ np.concatenate([F, L @ Mf]) + tau[5 * m:5 * m + 5]
+            assert np.all(np.abs(t_leg) <= 60.0 * p.tau_margin + tol)
+        for n in range(2):
+            Fh = u[3 * n:3 * n + 3]
+            if not (use_box and hand_on[n]):
+                assert np.allclose(Fh, 0, atol=tol)
+                continue
+            c, s = math.cos(sd.box_yaw[i]), math.sin(sd.box_yaw[i])
+            f = np.array([[c, s, 0], [-s, c, 0], [0, 0, 1.0]]) @ Fh                  # box frame
+            assert p.f_hand_min - tol <= f[0] <= p.f_hand_max + tol and abs(f[1]) <= tol
+            assert abs(f[2]) <= p.mu_hand * math.sqrt(2) / 2 * f[0] + tol
+            t_arm = sd.J_arm[n].T @ Fh + tau[10 + 3 * n:13 + 3 * n]
+            assert np.all(np.abs(t_arm) <= 60.0 * p.tau_margin + tol)
+
+
+def test_infeasible_qp_reports_failure():
+    """Status semantics: (None, 1) when OSQP has no solution (infeasible, invalid data); recovers."""
+    mpc = _new(LocoManipMPC, False)
+    I = np.diag([0.36, 0.33, 0.1])
+    U, st = mpc.solve(_x0(), _stage(10), I_c_world=I, tau_offset=np.full(16, 1000.0))  # infeasible
+    assert U is None and st == 1 and mpc.n_fail == 1
+    mpc.p.f_foot_min, fmin = 500.0, mpc.p.f_foot_min                                   # l > u
+    U, st = mpc.solve(_x0(), _stage(10), I_c_world=I)
+    assert U is None and st == 1 and mpc.n_fail == 2
+    mpc.p.f_foot_min = fmin
+    U, st = mpc.solve(_x0(), _stage(10), I_c_world=I)
+    assert st == 0 and U is not None

@@ -1,7 +1,14 @@
-"""MPC benchmark: build + OSQP solve time over a run, and the same QPs solved by qpOASES.
+"""MPC benchmark: MPC update time (QP build + OSQP solve) and controller step time over a run,
+and the same condensed QPs solved by qpOASES (CasADi ``conic``, dense) for comparison.
 
 ``main_bench_mpc(argv) -> int``; the CLI hooks it to ``kinopush bench mpc``.
-Usage: ``python -m kinopush.controller.bench [scenario.toml] [--duration S]``.
+Usage: ``python -m kinopush.controller.bench [scenario.toml] [--duration S] [--tol-n N] [--tol-rel R]``.
+
+Printed: median and p99 of the MPC update (``LocoManipMPC.solve``: build from the current state +
+OSQP update/solve) and of the whole controller step (``ControllerCore.step``, without the
+benchmark's qpOASES solve), the qpOASES solve time of the same QPs and the ratio, and the
+agreement of u_0 between the two solvers. Exit code 1 if some u_0 differ by more than
+max(tol_n, tol_rel * max|u_0|) or a solver failed where the other did not; else 0.
 """
 from __future__ import annotations
 
@@ -14,6 +21,7 @@ import numpy as np
 def main_bench_mpc(argv=None) -> int:
     import casadi as ca
 
+    from kinopush.controller import core as C
     from kinopush.controller import mpc as M
     from kinopush.runner import make_cores, run_inprocess
     from kinopush.scenario import load_scenario
@@ -21,45 +29,84 @@ def main_bench_mpc(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="kinopush bench mpc")
     ap.add_argument("scenario", nargs="?", default="scenarios/walk_forward.toml")
     ap.add_argument("--duration", type=float, default=4.0)
+    ap.add_argument("--tol-n", type=float, default=1.0, help="u_0 agreement, absolute (N, N m)")
+    ap.add_argument("--tol-rel", type=float, default=0.02, help="u_0 agreement, relative to max|u_0|")
     a = ap.parse_args(argv)
     sc = load_scenario(a.scenario).with_overrides(run={"duration": a.duration})
-    osqp_t, qpoases_t, obj_gap = [], [], []
-    state = {"solver": None}
-    orig = M.LocoManipMPC.solve
+    upd_t, build_t, step_t, qpoases_t, iters, du, bad = [], [], [], [], [], [], []
+    state = {"solver": None, "qp_s": 0.0, "osqp_fail": 0, "qpoases_fail": 0}
+    orig_solve = M.LocoManipMPC.solve
+    orig_step = C.ControllerCore.step
 
     def solve(self, x0, sd, **kw):
-        out = orig(self, x0, sd, **kw)
-        osqp_t.append(self.solve_s)
-        P, A, l, u = self.qp_matrices()
-        q = self._last_q
-        H = ca.DM(P)
-        Ad = ca.DM(A)
+        U, status = orig_solve(self, x0, sd, **kw)
+        upd_t.append(self.solve_s)
+        build_t.append(self.build_s)
+        iters.append(self.last_iter)
+        H, q, A, lo, hi = self.qp_matrices()
+        t0 = time.perf_counter()
         if state["solver"] is None:
-            state["solver"] = ca.conic("s", "qpoases", {"h": H.sparsity(), "a": Ad.sparsity()},
+            state["solver"] = ca.conic("s", "qpoases", {"h": ca.Sparsity.dense(*H.shape),
+                                                        "a": ca.DM(A != 0).sparsity()},
                                        {"printLevel": "none", "error_on_fail": False})
         big = 1e20
+        r = state["solver"](h=ca.DM(H), g=q, a=ca.DM(A), lba=np.clip(lo, -big, big),
+                            uba=np.clip(hi, -big, big))
+        dt = time.perf_counter() - t0
+        qpoases_t.append(dt)
+        state["qp_s"] += dt
+        ok_q = bool(state["solver"].stats()["success"])
+        if status != 0:
+            state["osqp_fail"] += 1
+        if not ok_q:
+            state["qpoases_fail"] += 1
+        if status == 0 and ok_q:
+            u0_q = self._expand(np.asarray(r["x"]).ravel())[0]
+            d = float(np.max(np.abs(U[0] - u0_q)))
+            du.append(d)
+            if d > max(a.tol_n, a.tol_rel * float(np.max(np.abs(u0_q)))):
+                bad.append((len(upd_t) - 1, d))
+        elif status != int(not ok_q):
+            bad.append((len(upd_t) - 1, float("nan")))
+        return U, status
+
+    def step(self, **kw):
+        state["qp_s"] = 0.0
         t0 = time.perf_counter()
-        r = state["solver"](h=H, g=q, a=Ad, lba=np.clip(l, -big, big), uba=np.clip(u, -big, big))
-        qpoases_t.append(time.perf_counter() - t0)
-        if out[0] is not None and self.prev_z is not None:
-            z1 = np.asarray(r["x"]).ravel()
-            f = lambda z: 0.5 * z @ (self.Pdiag * z) + q @ z
-            obj_gap.append(f(self.prev_z) - f(z1))
+        out = orig_step(self, **kw)
+        step_t.append(time.perf_counter() - t0 - state["qp_s"])
         return out
 
     M.LocoManipMPC.solve = solve
+    C.ControllerCore.step = step
     try:
-        run_inprocess(sc, cores=make_cores(sc), keep=False)
+        cores = make_cores(sc)
+        run_inprocess(sc, cores=cores, keep=False)
     finally:
-        M.LocoManipMPC.solve = orig
-    o = np.asarray(osqp_t) * 1e3
-    qa = np.asarray(qpoases_t) * 1e3
-    print(f"scenario {sc.run.name}: {len(o)} MPC updates")
-    print(f"OSQP   (build+solve) median {np.median(o):.3f} ms  p99 {np.percentile(o, 99):.3f} ms")
-    print(f"qpOASES (solve only) median {np.median(qa):.3f} ms  p99 {np.percentile(qa, 99):.3f} ms")
-    print(f"ratio qpOASES/OSQP median {np.median(qa) / np.median(o):.2f}")
-    if obj_gap:
-        print(f"objective OSQP - qpOASES: median {np.median(obj_gap):.3g}")
+        M.LocoManipMPC.solve = orig_solve
+        C.ControllerCore.step = orig_step
+    ms = lambda x: np.asarray(x) * 1e3
+    o, b, s, qa = ms(upd_t), ms(build_t), ms(step_t), ms(qpoases_t)
+    mpc = cores[1].mpc
+    print(f"scenario {sc.run.name}: {len(o)} MPC updates, condensed QP {mpc.nu} variables x "
+          f"{mpc.nc} constraints (OSQP eps {mpc.settings['eps_abs']:g}, polishing "
+          f"{'on' if mpc.settings['polishing'] else 'off'})")
+    print(f"MPC update (build+OSQP solve) median {np.median(o):.3f} ms  p99 {np.percentile(o, 99):.3f} ms"
+          f"  max {o.max():.3f} ms   (build median {np.median(b):.3f} ms; OSQP iterations median "
+          f"{np.median(iters):.0f}, max {max(iters)})")
+    print(f"controller step (whole)      median {np.median(s):.3f} ms  p99 {np.percentile(s, 99):.3f} ms"
+          f"  max {s.max():.3f} ms")
+    print(f"qpOASES (same QPs, solve)    median {np.median(qa):.3f} ms  p99 {np.percentile(qa, 99):.3f} ms")
+    print(f"ratio qpOASES/OSQP-update median {np.median(qa) / np.median(o):.2f}")
+    print(f"failures: OSQP {state['osqp_fail']}, qpOASES {state['qpoases_fail']}")
+    if du:
+        du = np.asarray(du)
+        print(f"u_0 |OSQP - qpOASES| max-abs: median {np.median(du):.3g}  p99 {np.percentile(du, 99):.3g}"
+              f"  max {du.max():.3g}  (tolerance max({a.tol_n:g}, {a.tol_rel:g} max|u_0|))")
+    if bad:
+        print(f"DISAGREE at {len(bad)} updates: " + ", ".join(f"#{k} {d:.3g}" for k, d in bad[:10]))
+        return 1
+    print("u_0 agree: OK")
     return 0
 
 

@@ -38,21 +38,27 @@ positive definite), q = Su_w^T Q (X_free - X_ref) - S F_h_ref.
 Constraints (per stage, on u_i only, block diagonal; rows in this order, fixed sparsity; a swing
 foot or a hand that is not in contact gets l = u = 0 on its inputs, so the structure never
 changes): 16 input bounds; per foot: 4 inscribed-pyramid rows, 2 CoP rows (line foot,
--toe Fz <= M_y <= heel Fz), 2 torsion rows; per hand (box frame, f = R_oz^T F):
-F_min <= f_x <= F_max, f_y = 0, |f_z| <= mu_h' f_x; 16 joint torque rows tau = J^T u
-(Jacobians at the current configuration, gravity torques moved to the bounds).
+-toe Fz <= M_y <= heel Fz), 2 torsion rows (a swing foot's 8 rows get -inf..inf: they are implied
+by its zero inputs, and redundant active rows would make the active set degenerate and the
+polishing fail); per hand (box frame, f = R_oz^T F): F_min <= f_x <= F_max, f_y = 0,
+|f_z| <= mu_h' f_x; 16 joint torque rows tau = J^T u (Jacobians at the current configuration,
+gravity torques moved to the bounds). Without the box in the MPC (``use_box=False``) the hand
+inputs are always zero and are left out with their rows (100 variables, 36 rows per stage).
 
 OSQP is set up ONCE with the dense upper-triangle pattern of H and the fixed block-diagonal
 pattern of the constraints; every solve updates q, l, u, Px, Ax and warm-starts from the previous
-solution shifted by one stage (primal and dual). All numbers are built with vectorised numpy.
+solution shifted by one stage (primal and dual); settings in :data:`OSQP_SETTINGS` (polishing on,
+see there why). All numbers are built with vectorised numpy; the only per-stage Python loops are
+the 10-step free response (27-vectors) and one small product per stage block of H.
 
 Status semantics of ``solve``: (U (N, 16), 0) when OSQP reports solved (or solved inaccurate)
-with a finite solution; (None, 1) otherwise (infeasible, max_iter, non-finite); the caller
-(ControllerCore.step) then falls back (shifted previous solution or a static distribution).
+with a finite solution; (None, 1) otherwise (infeasible, max_iter, non-finite, invalid data);
+the caller (ControllerCore.step) then falls back (shifted previous solution or a static
+distribution). ``solve_s`` (build + solve) and ``build_s`` hold the last update's wall times.
 
 :class:`SparseLocoManipMPC` is the previous sparse formulation (z = [x_1..x_N, u_0..u_{N-1}],
 dynamics as equality rows, per-stage Python loops). It is not used by the controller; it is kept
-as an independent reference for the condensation (tests, ``kinopush bench mpc --check``).
+as an independent reference for the condensation (tests/test_control.py).
 """
 from __future__ import annotations
 
@@ -84,9 +90,13 @@ ROWS_PER_STAGE = 16 + 2 * 8 + 2 * 4 + 16
 # row offsets inside a stage block
 R_BOUND, R_FOOT, R_HAND, R_TAU = 0, 16, 32, 40
 
-#: OSQP settings of the condensed QP (checked against tight reference solves on recorded runs,
-#: see tests/test_control.py and ``kinopush bench mpc``).
-OSQP_SETTINGS = dict(verbose=False, warm_starting=True, polishing=False, eps_abs=1e-3, eps_rel=1e-3,
+#: OSQP settings of the condensed QP. The paper's cost is nearly flat along "move force from
+#: stage 0 to stage 1" (curvature ~R = 1e-4 against ~300 for the stiff directions, cond(H) ~3e6),
+#: so ADMM alone leaves u_0 off by tens of N at eps 1e-3..1e-4 (the old sparse QP at eps 1e-3
+#: was off by up to 65 N walking). Polishing (an exact solve on the active set ADMM finds) fixes
+#: that once the active set is right: at eps 1e-5 the stage-0 forces match a tight reference
+#: (eps 1e-9) to < 0.4 N walking (recorded runs; tests/test_control.py checks it).
+OSQP_SETTINGS = dict(verbose=False, warm_starting=True, polishing=True, eps_abs=1e-5, eps_rel=1e-5,
                      max_iter=4000, scaling=10, adaptive_rho=True, check_termination=10,
                      check_dualgap=False)
 
@@ -99,6 +109,7 @@ _A_MASK[V_O, 26] = True
 # velocity-type rows (affected by u directly) and the integrator pairs (row block, velocity block)
 _VEL_ROWS = np.r_[6:12, 18:24]
 _INTEGRATORS = ((TH_C, W_C), (P_C, V_C), (TH_O, W_O), (P_O, V_O))
+_INT_ROWS = np.r_[0:6, 12:18]
 
 
 def skew(r):
@@ -290,6 +301,11 @@ class _MpcBase:
             for k in (o, o + 1, U_M[f], U_M[f] + 1):
                 lo[:, k] = np.where(sw, 0.0, -np.inf)
                 hi[:, k] = np.where(sw, 0.0, np.inf)
+            # a swing foot's pyramid/CoP/torsion rows are implied by its zero bounds: drop them
+            # (redundant active rows make the active set degenerate)
+            r = R_FOOT + 8 * f
+            lo[:, r:r + 8] = np.where(sw[:, None], -np.inf, lo[:, r:r + 8])
+            hi[:, r:r + 8] = np.where(sw[:, None], np.inf, hi[:, r:r + 8])
         on = np.asarray(sd.hand_on, bool) & self.use_box
         h_lo_on = np.array([p.f_hand_min, 0.0, -np.inf, 0.0])
         h_hi_on = np.array([p.f_hand_max, 0.0, 0.0, np.inf])
@@ -308,20 +324,34 @@ class _MpcBase:
 
 
 class LocoManipMPC(_MpcBase):
-    """Condensed MPC (the controller's). ``solve(x0, sd, I_c_world=, tau_offset=) -> (U, status)``."""
+    """Condensed MPC (the controller's). ``solve(x0, sd, I_c_world=, tau_offset=) -> (U, status)``.
+
+    Without the box (``use_box=False``) the hand inputs are always zero: they and their rows
+    (hand bounds, box-frame rows, arm torque rows) are left out of the QP (100 variables instead
+    of 160); U still has 16 columns (hands 0).
+    """
 
     def __init__(self, p: MpcParams, *, box_mass: float, box_h: float, mu_ground: float,
                  box_inertia: np.ndarray, use_box: bool = True, osqp_settings: dict | None = None):
         super().__init__(p, box_mass=box_mass, box_h=box_h, mu_ground=mu_ground,
                          box_inertia=box_inertia, use_box=use_box)
         N = self.N
-        self.nu = nu = N * NU
-        self.nc = N * ROWS_PER_STAGE
         self.settings = dict(OSQP_SETTINGS, **(osqp_settings or {}))
+        # inputs and stage rows in the QP
+        if use_box:
+            self._ic = np.arange(NU)
+            self._ir = np.arange(ROWS_PER_STAGE)
+        else:
+            self._ic = np.arange(6, NU)
+            hand_rows = np.r_[R_BOUND:R_BOUND + 6, R_HAND:R_HAND + 8, R_TAU + 10:R_TAU + 16]
+            self._ir = np.setdiff1d(np.arange(ROWS_PER_STAGE), hand_rows)
+        self.nus, self.ncs = len(self._ic), len(self._ir)
+        self.nu = nu = N * self.nus
+        self.nc = N * self.ncs
         # weighted predicted rows (Q > 0 among the u-dependent rows 0..23)
         self._w = np.flatnonzero(self.Qd[:24] > 0)
         self._sqQ = np.sqrt(self.Qd[self._w])
-        self._Rbar = np.maximum(np.tile(self.Rd, N), 1e-8)
+        self._Rbar = np.maximum(np.tile(self.Rd[self._ic], N), 1e-8)
         self._S6 = np.tile(self.p.S, 2)
         # lower-triangular stage masks: j <= i (velocity rows), j < i (integrator rows)
         ii, jj = np.meshgrid(np.arange(N), np.arange(N), indexing="ij")
@@ -334,31 +364,35 @@ class LocoManipMPC(_MpcBase):
         self._P_indptr = np.concatenate([[0], np.cumsum(np.arange(1, nu + 1))])
         self._P_flat = rows * nu + cols
         # A: block diagonal, stage pattern; CSC order: stage, column, row
-        kk, rr = np.nonzero(self._mask_s.T)
-        self._As_r, self._As_c = rr, kk
-        nnz_s = len(rr)
-        self._A_rows = (np.arange(N)[:, None] * ROWS_PER_STAGE + rr[None]).ravel()
-        counts = np.tile(self._mask_s.sum(axis=0), N)
+        mask = self._mask_s[np.ix_(self._ir, self._ic)]
+        kk, rr = np.nonzero(mask.T)
+        self._As_r, self._As_c = self._ir[rr], self._ic[kk]     # into the full (56, 16) block
+        self._A_rows = (np.arange(N)[:, None] * self.ncs + rr[None]).ravel()
+        counts = np.tile(mask.sum(axis=0), N)
         self._A_indptr = np.concatenate([[0], np.cumsum(counts)])
-        assert self._A_indptr[-1] == N * nnz_s
         self.prev_U = None
         self.prev_y = None
 
     # ------------------------------------------------------------------ build
     def build(self, x0, sd: StageData, *, I_c_world, tau_offset=None):
-        """Condensed QP data: (H (160, 160), q, C_blocks (N, 56, 16), lo (N*56), hi (N*56))."""
-        N, dt = self.N, self.p.dt
+        """Condensed QP data: (H (nu, nu) upper triangle, q (nu), C (N, 56, 16) stage blocks, lo, hi (N, 56))."""
+        N, dt, ic = self.N, self.p.dt, self._ic
         I_inv = np.linalg.inv(I_c_world)
         A = np.asarray(sd.A, float)                            # (N, 27, 27)
-        Bv = self._vel_input_matrix(sd, I_inv)                 # (N, 12, 16)
-        # Su over the u-dependent rows 0..23: (N, 24, N, 16)
-        Su = np.zeros((N, 24, N, NU))
+        Bv = self._vel_input_matrix(sd, I_inv)[:, :, ic]       # (N, 12, nus)
+        # Su over the u-dependent rows 0..23: (N, 24, N, nus)
+        Su = np.empty((N, 24, N, self.nus))
         Su[:, _VEL_ROWS] = (self._le[:, :, None, None] * Bv[None]).transpose(0, 2, 1, 3)
+        # integrator rows: Su[i, int, j] = (C_i - C_j) Bv_j (j < i), C_k = dt sum_{m<=k} K_m,
+        # K block diagonal over the four (integrator, velocity) pairs
+        K = np.zeros((N, 12, 12))
         for k, (rs, cs) in enumerate(_INTEGRATORS):
-            Ck = np.cumsum(A[:, rs, cs], axis=0) * dt          # (N, 3, 3)
-            D = (Ck[:, None] - Ck[None, :]) * self._lt[:, :, None, None]   # (i, j, 3, 3)
-            vrow = cs.start - 6 if cs.start < 12 else cs.start - 12      # row in Bv
-            Su[:, rs] = np.einsum("ijab,jbc->iajc", D, Bv[:, vrow:vrow + 3])
+            K[:, 3 * k:3 * k + 3, 3 * k:3 * k + 3] = A[:, rs, cs]
+        Ck = np.cumsum(K, axis=0) * dt                                     # (N, 12, 12)
+        Pi = (Ck.reshape(N * 12, 12) @ Bv.transpose(1, 0, 2).reshape(12, N * self.nus))
+        Qj = np.matmul(Ck, Bv)                                             # (N, 12, nus)
+        Su[:, _INT_ROWS] = (Pi.reshape(N, 12, N, self.nus) - Qj.transpose(1, 0, 2)[None]) \
+            * self._lt[:, None, :, None]
         # free response (stage 0 with the whole A_0, then the model's blocks)
         Am = A * _A_MASK
         xf = np.empty((N, NX))
@@ -368,23 +402,36 @@ class LocoManipMPC(_MpcBase):
             x = x + dt * (Am[i] @ x)
             xf[i] = x
         w, sq = self._w, self._sqQ
-        M = (Su[:, w] * sq[None, :, None, None]).reshape(N * len(w), self.nu)
-        H = M.T @ M
-        H[np.diag_indices_from(H)] += self._Rbar
+        nw, nus = len(w), self.nus
+        M = (Su[:, w] * sq[None, :, None, None]).reshape(N * nw, self.nu)
         e = ((xf[:, w] - sd.x_ref[:, w]) * sq).ravel()
-        q = M.T @ e
-        q.reshape(N, NU)[:, :6] -= self._S6 * np.asarray(sd.F_h_ref)
+        # H = M^T M + R, q = M^T e using the block-lower-triangular structure of M (stage j's
+        # inputs only act on x_{i+1}, i >= j): upper block triangle, one small product per stage
+        # (small enough that OpenBLAS stays single-threaded: its threads spin on a 2-core machine)
+        H = np.zeros((self.nu, self.nu))
+        q = np.empty(self.nu)
+        for j in range(N):
+            Mj = M[j * nw:]
+            c = slice(j * nus, (j + 1) * nus)
+            H[:(j + 1) * nus, c] = Mj[:, :(j + 1) * nus].T @ Mj[:, c]
+            q[c] = e[j * nw:] @ Mj[:, c]
+        H[np.diag_indices_from(H)] += self._Rbar               # upper triangle only (OSQP's P)
+        if self.use_box:
+            q.reshape(N, self.nus)[:, :6] -= self._S6 * np.asarray(sd.F_h_ref)
         C, lo, hi = self._stage_constraints(sd, tau_offset)
         self._xf, self._Su = xf, Su
-        return H, q, C, lo.ravel(), hi.ravel()
+        return H, q, C, lo, hi
 
-    def _Ax(self, C):
-        return C[:, self._As_r, self._As_c].ravel()
+    def _expand(self, z):
+        U = np.zeros((self.N, NU))
+        U[:, self._ic] = z.reshape(self.N, self.nus)
+        return U
 
     def predict(self, U):
         """Predicted states x_1..x_N (N, 27) of the last build for inputs U (N, 16)."""
         X = self._xf.copy()
-        X[:, :24] += self._Su.reshape(self.N * 24, self.nu).dot(np.asarray(U).ravel()).reshape(self.N, 24)
+        z = np.asarray(U)[:, self._ic].ravel()
+        X[:, :24] += self._Su.reshape(self.N * 24, self.nu).dot(z).reshape(self.N, 24)
         return X
 
     # ------------------------------------------------------------------ solve
@@ -393,31 +440,45 @@ class LocoManipMPC(_MpcBase):
         t0 = time.perf_counter()
         H, q, C, lo, hi = self.build(x0, sd, I_c_world=I_c_world, tau_offset=tau_offset)
         Px = H.ravel()[self._P_flat]
-        Ax = self._Ax(C)
+        Ax = C[:, self._As_r, self._As_c].ravel()
+        lo, hi = lo[:, self._ir].ravel(), hi[:, self._ir].ravel()
         self._last = (H, q, C, lo, hi)
         t1 = time.perf_counter()
-        if self.solver is None:
-            P = sparse.csc_matrix((Px, self._P_rows, self._P_indptr), shape=(self.nu, self.nu))
-            A = sparse.csc_matrix((Ax, self._A_rows, self._A_indptr), shape=(self.nc, self.nu))
-            self.solver = osqp.OSQP()
-            self.solver.setup(P=P, q=q, A=A, l=lo, u=hi, **self.settings)
-        else:
-            self.solver.update(q=q, l=lo, u=hi, Px=Px, Ax=Ax)
-            if self.prev_ok:
-                # shift the previous solution by one stage (primal and dual)
-                x = np.concatenate([self.prev_U[1:].ravel(), self.prev_U[-1]])
-                y = self.prev_y.reshape(self.N, ROWS_PER_STAGE)
-                y = np.concatenate([y[1:].ravel(), y[-1]])
-                self.solver.warm_start(x=x, y=y)
-        res = self.solver.solve(raise_error=False)
-        st = res.info.status_val
-        ok = st in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE) and \
-            res.x is not None and np.all(np.isfinite(res.x))
-        self.last_status = res.info.status
-        self.last_iter = res.info.iter
+        try:
+            if self.solver is None:
+                P = sparse.csc_matrix((Px, self._P_rows, self._P_indptr), shape=(self.nu, self.nu))
+                A = sparse.csc_matrix((Ax, self._A_rows, self._A_indptr), shape=(self.nc, self.nu))
+                solver = osqp.OSQP()
+                solver.setup(P=P, q=q, A=A, l=lo, u=hi, **dict(self.settings, polishing=False))
+                self.solver, self._polishing = solver, False
+            else:
+                self.solver.update(q=q, l=lo, u=hi, Px=Px, Ax=Ax)
+                # polish only when the previous solution had active constraints: OSQP prints
+                # "Polishing not needed" to stdout for every solve without (standing)
+                pol = bool(self.settings["polishing"]) and self.prev_ok and \
+                    bool(np.any(np.abs(self.prev_y) > 1e-7))
+                if pol != self._polishing:
+                    self.solver.update_settings(polishing=pol)
+                    self._polishing = pol
+                if self.prev_ok:
+                    # shift the previous solution by one stage (primal and dual)
+                    x = self.prev_x.reshape(self.N, self.nus)
+                    y = self.prev_y.reshape(self.N, self.ncs)
+                    self.solver.warm_start(x=np.concatenate([x[1:].ravel(), x[-1]]),
+                                           y=np.concatenate([y[1:].ravel(), y[-1]]))
+            res = self.solver.solve(raise_error=False)
+            st = res.info.status_val
+            ok = st in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE) \
+                and res.x is not None and np.all(np.isfinite(res.x))
+            self.last_status = res.info.status
+            self.last_iter = res.info.iter
+        except osqp.OSQPException as exc:    # invalid data (e.g. l > u): a failed solve
+            ok = False
+            self.last_status, self.last_iter = f"data error {exc}", 0
         if ok:
-            U = res.x.reshape(self.N, NU).copy()
-            self.prev_U, self.prev_y = U, res.y.copy()
+            self.prev_x, self.prev_y = res.x.copy(), res.y.copy()
+            U = self._expand(res.x)
+            self.prev_U = U
             self.prev_ok = True
             status = 0
         else:
@@ -430,16 +491,19 @@ class LocoManipMPC(_MpcBase):
         return U, status
 
     def qp_matrices(self):
-        """Data of the last solved QP (dense H, q, dense C (N*56, 160), l, u): for bench/tests."""
+        """Last QP (dense H, q, dense constraint matrix (nc, nu), l, u) over the QP's variables."""
         H, q, C, lo, hi = self._last
+        H = np.triu(H) + np.triu(H, 1).T
         Cd = np.zeros((self.nc, self.nu))
+        blk = C[:, self._ir][:, :, self._ic]
         for i in range(self.N):
-            Cd[i * ROWS_PER_STAGE:(i + 1) * ROWS_PER_STAGE, i * NU:(i + 1) * NU] = C[i]
+            Cd[i * self.ncs:(i + 1) * self.ncs, i * self.nus:(i + 1) * self.nus] = blk[i]
         return H, q, Cd, lo, hi
 
     def objective(self, U):
-        H, q = self._last[:2]
-        z = np.asarray(U).ravel()
+        """QP objective (up to a constant) of inputs U (N, 16) for the last build."""
+        H, q = self.qp_matrices()[:2]
+        z = np.asarray(U)[:, self._ic].ravel()
         return 0.5 * z @ H @ z + q @ z
 
 
