@@ -10,5 +10,5 @@ COPY models models
 COPY fmu fmu
 COPY scenarios scenarios
 RUN pip install --no-cache-dir . && kinopush fmu build
-ENV MUJOCO_GL=egl PYTHONUNBUFFERED=1
+ENV MUJOCO_GL=egl PYTHONUNBUFFERED=1 OPENBLAS_NUM_THREADS=1 OMP_NUM_THREADS=1
 ENTRYPOINT ["kinopush"]

@@ -115,6 +115,10 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
 
     env = dict(os.environ)
     env.setdefault("PYTHONUNBUFFERED", "1")
+    # Five processes share the cores: BLAS worker threads would only spin against each other
+    # (the MPC's small dense products went from 0.4 ms to 14 ms with OpenBLAS threads on).
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        env.setdefault(var, "1")
     procs: dict[str, subprocess.Popen] = {}
     logs = {}
     error: RunFailed | None = None
