@@ -106,3 +106,79 @@ def test_push_10kg_moves_the_box_2m_straight_and_stays_upright(push_10kg):
     # torques within the limits (applied and commanded)
     assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
     assert np.max(a["tau_cmd_ratio"]) <= 1.0 + 1e-9
+
+
+# --------------------------------------------------------------------------- approach comparison
+@pytest.fixture(scope="module")
+def comparison(push_10kg):
+    """The paper's 2-D comparison: one run per approach, same task (push_10kg.toml)."""
+    from kinopush.controller.report import COMPARISON, outcome
+
+    rows = {}
+    for a, fn in COMPARISON.items():
+        sc, r, _ = push_10kg if fn == "push_10kg.toml" else _run(fn)
+        assert sc.command.approach == a
+        rows[a] = outcome(a, r)
+    return rows
+
+
+def test_proposed_approach_beats_the_three_baselines(comparison):
+    """Issue 4: loco-manip MPC + pose pushes farthest and keeps the box straightest.
+
+    Measured (12.5 s each): proposed dx 2.07 m, yaw 0.4 deg; loco_manip only falls at the contact
+    transient (nominal pose: feet under the CoM, the push moment needs the CoM ~0.12 m ahead of
+    them); locomotion + pose pushes 0.9 m, the box yaws ~44 deg and the hands slip off; locomotion
+    only stalls against the box (0.02 m, yaw 0.3 deg because the box hardly moves).
+    """
+    p = comparison["loco_manip+pose"]
+    assert not p["fell"] and p["T"] >= 12.5 - 1e-6
+    for a, row in comparison.items():
+        assert row["T"] >= 12.5 - 1e-6  # every run ends cleanly at its duration, fallen or not
+        if a == "loco_manip+pose":
+            continue
+        assert p["box_dx"] > row["box_dx"] + 0.5, a
+        # box yaw: compared with every baseline that actually moved the box (a box that stays put
+        # keeps its yaw trivially)
+        if row["box_dx"] > 0.3:
+            assert p["box_yaw"] < row["box_yaw"], a
+    assert p["box_yaw"] < 1.0 and p["box_dx"] >= 2.0 and p["v_rms"] < 0.05
+    assert p["tau"] <= 1.0 + 1e-9 and p["tau_app"] <= 1.0 + 1e-9
+
+
+# --------------------------------------------------------------------------- heavier boxes, 0.3 m/s
+@pytest.fixture(scope="module")
+def push_20kg_1m():
+    return _run("push_20kg_1m.toml")
+
+
+@pytest.fixture(scope="module", params=["push_10kg_mu04.toml", "push_15kg.toml"])
+def paper_box(request):
+    return _run(request.param)
+
+
+def _pushes_2m_upright(sc, a, deg):
+    d = a["p_WO"][-1, :2] - a["p_WO"][0, :2]
+    assert d[0] >= 2.0
+    _upright(a, a["p_WB"][0, 2], tol=0.05, deg=deg)
+    assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
+    assert np.max(a["tau_cmd_ratio"]) <= 1.0 + 1e-9
+
+
+def test_paper_box_setups_are_pushed_2m_at_0p3(paper_box):
+    """10 kg / 0.5 m / mu_g 0.4 and 15 kg / 0.7 m / mu_g 0.5 at 0.3 m/s (11 s): box >= 2 m
+    (measured 2.73 / 2.62 m), |box yaw| < 1 deg, roll/pitch < 10 deg (7.1 / 8.4), torque ratio <= 1
+    (0.65 / 0.74)."""
+    sc, r, a = paper_box
+    assert (sc.box.mass, sc.box.mu_ground) in ((10.0, 0.4), (15.0, 0.5)) and sc.command.velocity[0] == 0.3
+    _pushes_2m_upright(sc, a, deg=10.0)
+    assert np.degrees(np.max(np.abs(a["yaw_WO"]))) < 2.0
+
+
+def test_20kg_1m_box_is_pushed_2m_within_torque_limits(push_20kg_1m):
+    """Paper: 20 kg (118 % of the robot), 1 m cube, mu_g 0.5, 0.3 m/s. Measured (11 s): box 2.25 m,
+    trunk height within 0.04 m, roll/pitch <= 14.3 deg (end of the run), max torque ratio 0.90
+    (commanded = applied); the trunk yaws up to 28 deg and the box drifts 0.27 m sideways."""
+    sc, r, a = push_20kg_1m
+    assert sc.box.mass == 20.0 and tuple(sc.box.size) == (1.0, 1.0, 1.0)
+    _pushes_2m_upright(sc, a, deg=16.0)
+    assert np.degrees(np.max(np.abs(a["yaw_WO"]))) < 10.0

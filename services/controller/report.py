@@ -3,12 +3,13 @@
 The CLI hooks it to ``kinopush report``. Usage:
 ``python -m kinopush.controller.report [--quick] [--only NAME ...]``.
 
-Rows: the locomotion scenarios (stand, walk in place, walk 0.3 m/s) and the pushing scenario
-with the four approaches (the paper's comparison). Columns, all from the recorded trajectory:
+Rows: the locomotion scenarios (stand, walk in place, walk 0.3 m/s), the pushing task with the
+four approaches (the paper's comparison, one scenario file each, see COMPARISON) and the further
+pushing scenarios (paper box setups, 20 kg / 1 m box, disturbance, 90-degree turn). Columns, all from the recorded trajectory:
 fell (trunk below 0.3 m or roll/pitch > 45 deg), trunk height deviation, roll/pitch max, forward
 speed tracking RMS (after the command starts + 1 s), box displacement, box |yaw| max, hand slip
 (range of the hand contact point along the face, box frame y and z, while in contact), max
-commanded torque / limit, MPC build+solve median and p99.
+commanded / applied torque over the limit, MPC build+solve median and p99.
 """
 from __future__ import annotations
 
@@ -22,11 +23,22 @@ ROOT = Path(__file__).resolve().parents[2]
 APPROACHES = ("loco_manip+pose", "loco_manip", "locomotion+pose", "locomotion")
 
 
+#: the paper's 2-D comparison: approach -> scenario file (same task, 10 kg / 0.5 m / mu_g 0.5)
+COMPARISON = {"loco_manip+pose": "push_10kg.toml", "loco_manip": "push_10kg_loco_manip.toml",
+              "locomotion+pose": "push_10kg_locomotion_pose.toml",
+              "locomotion": "push_10kg_locomotion.toml"}
+#: further pushing scenarios (proposed approach)
+PUSH_SCENARIOS = ("push_5kg", "push_10kg_mu04", "push_15kg", "push_20kg_1m", "push_disturbance",
+                  "push_turn")
+
+
 def _runs(quick: bool):
     out = [("stand", "stand.toml", {}), ("walk_in_place", "walk_in_place.toml", {}),
            ("walk_forward", "walk_forward.toml", {})]
     for a in APPROACHES:
-        out.append((f"push_10kg [{a}]", "push_10kg.toml", {"command": {"approach": a}}))
+        out.append((f"push_10kg [{a}]", COMPARISON[a], {}))
+    for n in PUSH_SCENARIOS:
+        out.append((n, f"{n}.toml", {}))
     if quick:
         out = [(n, f, {**o, "run": {"duration": 4.0}}) for n, f, o in out]
     return out
@@ -61,6 +73,7 @@ def hand_slip(states, diags, box_size) -> float:
 
 
 def outcome(name, r) -> dict:
+    from kinopush.models import TAU_MAX
     from kinopush.summary import trajectory_arrays
 
     sc = r.scenario
@@ -79,6 +92,7 @@ def outcome(name, r) -> dict:
     row = dict(name=name, rate=sc.controller.rate_hz, T=float(a["t"][-1]), fell=fell,
                dz=float(np.max(np.abs(z - z[0]))), rp=float(rp), v_rms=rms,
                tau=float(np.max(a["tau_cmd_ratio"])) if "tau_cmd_ratio" in a else float("nan"),
+               tau_app=float(np.max(np.abs(a["tau"]) / TAU_MAX)),
                mpc_med=float(np.median(st)), mpc_p99=float(np.percentile(st, 99)),
                qp_fail=int(sum(w.qp_status != 0 for w in r.wrenches)))
     if sc.box.enabled:
@@ -92,7 +106,7 @@ def format_table(rows) -> str:
     def f(v, fmt):
         return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else fmt.format(v)
     head = (f"{'run':32s} {'Hz':>4s} {'T s':>5s} {'fell':>5s} {'|dz| m':>7s} {'r/p deg':>7s} "
-            f"{'v RMS':>6s} {'box dx':>7s} {'yaw deg':>7s} {'slip m':>7s} {'tau/lim':>7s} "
+            f"{'v RMS':>6s} {'box dx':>7s} {'yaw deg':>7s} {'slip m':>7s} {'tau cmd/app':>11s} "
             f"{'MPC ms med/p99':>15s} {'QP fail':>7s}")
     lines = [head, "-" * len(head)]
     for r in rows:
@@ -100,7 +114,7 @@ def format_table(rows) -> str:
             f"{r['name']:32s} {r['rate']:4.0f} {r['T']:5.1f} {str(r['fell']):>5s} {r['dz']:7.3f} "
             f"{r['rp']:7.1f} {f(r['v_rms'], '{:6.3f}'):>6s} {f(r.get('box_dx'), '{:7.3f}'):>7s} "
             f"{f(r.get('box_yaw'), '{:7.1f}'):>7s} {f(r.get('slip'), '{:7.3f}'):>7s} "
-            f"{f(r['tau'], '{:7.2f}'):>7s} {r['mpc_med']:7.2f}/{r['mpc_p99']:<7.2f} {r['qp_fail']:7d}")
+            f"{f(r['tau'], '{:5.2f}'):>5s}/{r['tau_app']:<5.2f} {r['mpc_med']:7.2f}/{r['mpc_p99']:<7.2f} {r['qp_fail']:7d}")
     return "\n".join(lines)
 
 
