@@ -29,4 +29,4 @@ def test_ci_runs_the_readme_test_command():
     cmds = re.findall(r"^(python3 -m venv .*)$", readme, flags=re.M)
     assert len(cmds) == 2
     assert cmds[1] in ci  # the test command, verbatim
-    assert "kinopush run scenarios/stand.toml" in cmds[0]
+    assert "kinopush run scenarios/push_10kg.toml" in cmds[0]
