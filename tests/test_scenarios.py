@@ -182,3 +182,43 @@ def test_20kg_1m_box_is_pushed_2m_within_torque_limits(push_20kg_1m):
     assert sc.box.mass == 20.0 and tuple(sc.box.size) == (1.0, 1.0, 1.0)
     _pushes_2m_upright(sc, a, deg=16.0)
     assert np.degrees(np.max(np.abs(a["yaw_WO"]))) < 10.0
+
+
+# --------------------------------------------------------------------------- disturbance
+@pytest.fixture(scope="module")
+def push_disturbance():
+    return _run("push_disturbance.toml")
+
+
+def test_disturbance_box_let_go_re_approached_and_pushed_on(push_disturbance):
+    """Paper: 120 N for 0.3 s on the 10 kg box while pushing (here lateral, at the box CoM, 6 s).
+    The box slides ~0.85 m sideways out from under the hands; the robot lets go, stays upright,
+    walks back behind it and keeps pushing. Measured (14 s): box yaw <= 2.9 deg throughout,
+    contact again at 9.8 s, box pushed 0.59 m at 0.2 m/s afterwards; roll <= 10.0 deg, pitch <=
+    4.2 deg, trunk height within 0.12 m; torque ratio 0.84."""
+    sc, r, a = push_disturbance
+    assert len(sc.disturbance) == 1
+    d = sc.disturbance[0]
+    assert tuple(d.force) == (0.0, 120.0, 0.0) and d.duration == 0.3 and d.start == 6.0
+    t = a["t"]
+    assert t[-1] >= 14.0 - 1e-6
+    # the disturbance really displaced the box (it is not simply held by the hands)
+    i6, i9 = np.searchsorted(t, 6.0), np.searchsorted(t, 9.3)
+    assert a["p_WO"][i9, 1] - a["p_WO"][i6, 1] > 0.5
+    # box yaw back within 3 deg of the reference (0) within 3 s of the disturbance's end
+    # (measured: it never leaves 3 deg)
+    assert np.degrees(np.max(np.abs(a["yaw_WO"][i9:]))) < 3.0
+    # robot upright throughout (no fall): roll/pitch < 12 deg, trunk height within 0.15 m
+    _upright(a, a["p_WB"][0, 2], tol=0.15, deg=12.0)
+    # pushing continues: both hands push along +x again and the box moves at the commanded speed
+    f = a["f_hand_box_W"].reshape(-1, 2, 3)
+    ticks = np.array([dg.tick for dg in r.diags])
+    late = t[ticks] >= 11.0
+    assert np.median(f[late, :, 0].sum(axis=1)) > 0.8 * sc.box.mu_ground * sc.box.mass * 9.81
+    assert np.median(np.min(f[late, :, 0], axis=1)) > 5.0
+    i11 = np.searchsorted(t, 11.0)
+    dx = a["p_WO"][-1, 0] - a["p_WO"][i11, 0]
+    assert dx > 0.8 * 0.2 * (t[-1] - t[i11])
+    assert np.degrees(np.max(np.abs(a["yaw_WO"][i11:]))) < 1.0
+    assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
+    assert np.max(a["tau_cmd_ratio"]) <= 1.0 + 1e-9

@@ -55,6 +55,11 @@ PRELOAD = 0.01      # m, hand PD target inside the face while in contact
 K_POS_FOOT = 4.0    # 1/s, CoM position feedback in the foothold velocity
 V_POS_MAX = 0.4     # m/s, its bound
 BOX_LEAD = 0.05     # m, max lead of the box reference over the measured box
+T_LOST = 0.12       # s, both hands off the face this long while pushing -> re-approach
+V_REAPPROACH = 0.3  # m/s, CoM reference speed when walking back behind a displaced box
+T_RECOVER = 0.8     # s, after letting go: regain balance in place before walking back
+V_SLIP = 0.3        # m/s, box faster than commanded by more (along the push) -> it got away: let go
+V_SLIP_LAT = 0.25   # m/s, box sliding across the push direction faster -> it got away: let go
 
 
 def home_q():
@@ -179,6 +184,9 @@ class ControllerCore:
         self.prev_stance = None
         self.fails = 0
         self.push_state, self.t_contact = "approach", None
+        self.t_lost = None          # first tick both hands were off the face while pushing
+        self.reapproach = False     # approach after a contact loss (faster, see V_REAPPROACH)
+        self.t_release = None
         self.p_anchor = None
         self.last_info = {}
 
@@ -228,7 +236,7 @@ class ControllerCore:
         return self.yaw_des + r * self.ctrl_dt, r
 
     # ------------------------------------------------------------------ pushing references
-    def _push_references(self, *, t, com, p_o, yaw_o, R_rel, v_des, walking, yaw):
+    def _push_references(self, *, t, com, p_o, yaw_o, R_rel, v_des, walking, yaw, hand_on, v_o):
         """Approach -> contact -> push state machine (mode push). Updates p_c_des, p_o_des.
 
         approach: the CoM reference moves toward the pose location relative to the measured box
@@ -257,16 +265,42 @@ class ControllerCore:
             hands = com + (Rz(yaw) @ self.pose.hand_rel_com.T).T - PRE_GAP * n_o
             self.p_o_des = p_o.copy()
             return hands, v_c_ref, v_o_ref, False
+        if self.push_state == "push":
+            # contact loss (e.g. the box was knocked sideways out from under the hands): walk
+            # back behind the box (approach state) and make contact again
+            if hand_on.any():
+                self.t_lost = None
+            elif self.t_lost is None:
+                self.t_lost = t
+            e = v_o[:2] - v_des[:2]
+            e_fwd = float(e @ n_o[:2])
+            got_away = e_fwd > V_SLIP or float(np.linalg.norm(e - e_fwd * n_o[:2])) > V_SLIP_LAT
+            if got_away or (self.t_lost is not None and t - self.t_lost >= T_LOST - 1e-9):
+                self.push_state, self.t_contact, self.t_lost = "approach", None, None
+                self.reapproach, self.t_release = True, t
+                self.p_c_des[:2] = com[:2]
         if self.push_state == "approach":
             d = target[:2] - self.p_c_des[:2]
             nd = float(np.linalg.norm(d))
-            step = min(nd, V_APPROACH * dtc)
+            step = min(nd, (V_REAPPROACH if self.reapproach else V_APPROACH) * dtc)
+            if self.reapproach and t - self.t_release < T_RECOVER:
+                # just let go: step under the CoM first (the pose leaned it on the box)
+                step = 0.0
+                self.p_c_des[:2] = com[:2]
             if nd > 1e-9:
                 self.p_c_des[:2] += d / nd * step
                 v_c_ref[:2] = d / nd * step / dtc
             hands = hand_face - PRE_GAP * n_o
+            if self.reapproach:
+                # far from the face: hands at their pose location relative to the CoM
+                far = float(np.linalg.norm(com[:2] - target[:2]))
+                b = float(np.clip((far - 0.05) / 0.1, 0.0, 1.0))
+                if float(np.linalg.norm(v_o[:2])) > 0.05:
+                    b = 1.0   # the box is still sliding: keep the hands off it
+                hands = (1 - b) * hands + b * (com + (Rz(yaw) @ self.pose.hand_rel_com.T).T - PRE_GAP * n_o)
             self.p_o_des = p_o.copy()
-            if nd < 0.005 and np.linalg.norm(com[:2] - target[:2]) < 0.06:
+            box_still = not self.reapproach or float(np.linalg.norm(v_o[:2])) < 0.05
+            if nd < 0.005 and np.linalg.norm(com[:2] - target[:2]) < 0.06 and box_still:
                 self.push_state, self.t_contact = "contact", t
         elif self.push_state == "contact":
             s = min(1.0, (t - self.t_contact) / T_CONTACT)
@@ -346,7 +380,7 @@ class ControllerCore:
             z_ref = (1 - a) * self.com_home[2] + a * self.pose.com_z
             p_hand_des, v_c_ref, v_o_ref, use_hands = self._push_references(
                 t=t, com=com, p_o=p_o, yaw_o=rpy_o[2], R_rel=R_rel, v_des=v_des, walking=walking,
-                yaw=rpy[2])
+                yaw=rpy[2], hand_on=hand_on, v_o=v_o)
         else:
             p_hand_des = com + (Rz(rpy[2]) @ self.pose.hand_rel_com.T).T
             use_hands = False
