@@ -81,7 +81,8 @@ class MessageType:
         name_b = self.schema.encode("ascii")
         self.header = MAGIC + struct.pack("<BB", wire_version, len(name_b)) + name_b + struct.pack(
             "<H", self.version)
-        # Group consecutive fixed-size fields into one struct for speed.
+        # Segments: runs of consecutive fixed-size fields (one struct each: its size is the
+        # truncation check) and strings; see _plan for how they are encoded and decoded.
         self._segments: list[tuple[str, object, list[_Field]]] = []
         cur: list[_Field] = []
         for f in self.fields:
@@ -96,77 +97,162 @@ class MessageType:
         if cur:
             self._segments.append(("fixed", struct.Struct("<" + "".join(
                 (str(x.count) if x.count > 1 else "") + x.fmt for x in cur)), cur))
-        self._layout: dict[int, list] = {}
-        self._float_idx: dict[int, object] = {}
-        for kind, st, flist in self._segments:
-            if kind != "fixed":
-                continue
-            lay, i, fl = [], 0, []
-            for f in flist:
-                if f.kind == "array":
-                    lay.append((f, slice(i, i + f.count)))
-                    fl.extend(range(i, i + f.count))
-                    i += f.count
-                else:
-                    lay.append((f, i))
-                    if f.is_float:
-                        fl.append(i)
-                    i += 1
-            self._layout[id(st)] = lay
-            self._float_idx[id(st)] = np.array(fl, dtype=int) if fl else None
         self.cls = make_dataclass(
             name, [(f.name, object, field(default=None)) for f in self.fields],
             bases=(Message,), kw_only=True, eq=False)
         self.cls.TYPE = self
         self.cls.__doc__ = self.doc
+        self._names = frozenset(f.name for f in self.fields)
+        self._make_plan = [(f.name, f.kind, f.count, f.is_float) for f in self.fields]
+        self._header_len = len(self.header)
+        self._plans = [self._plan(kind, st, flist) for kind, st, flist in self._segments]
+        self._dplans = [(k, st.size if st is not None else 0, dec if k == "fixed" else enc)
+                        for (k, enc, dec), (_k, st, _f) in zip(self._plans, self._segments)]
+
+    @staticmethod
+    def _plan(kind, st, flist):
+        """Encode/decode plan of one segment. Encoding: one op per field (arrays as one
+        little-endian float64 block, scalars with a 1-item struct). Decoding: runs of f64
+        fields (one numpy block each) and integer scalars (struct)."""
+        if kind == "str":
+            return ("str", flist[0].name, None)
+        enc = []  # (name, count of an array or 0 for a scalar, struct of a scalar, is_float)
+        dec = []  # ("f64", n_values, [(name, count or 0 for a scalar, start)]) | ("int", Struct, name)
+        for f in flist:
+            sc = struct.Struct("<" + f.fmt)
+            enc.append((f.name, f.count if f.kind == "array" else 0, sc, f.is_float))
+            if f.is_float:
+                if not dec or dec[-1][0] != "f64":
+                    dec.append(("f64", 0, []))
+                _, n, members = dec[-1]
+                members.append((f.name, f.count if f.kind == "array" else 0, n))
+                dec[-1] = ("f64", n + f.count, members)
+            else:
+                dec.append(("int", sc, f.name))
+        return ("fixed", enc, dec)
+
+    def _new(self, values: dict) -> Message:
+        # same object the dataclass __init__ builds (no __post_init__, not frozen), without
+        # the keyword-argument overhead
+        msg = object.__new__(self.cls)
+        msg.__dict__.update(values)
+        return msg
 
     # -- construction -------------------------------------------------------------------
     def make(self, **values) -> Message:
         """Build a message; arrays become float64 numpy arrays, missing fields zero/empty."""
-        unknown = set(values) - {f.name for f in self.fields}
-        if unknown:
+        if not self._names.issuperset(values):
+            unknown = set(values) - self._names
             raise TypeError(f"{self.name}: unknown field(s) {sorted(unknown)}")
         out = {}
-        for f in self.fields:
-            v = values.get(f.name)
-            if f.kind == "array":
+        get = values.get
+        for name, kind, count, is_float in self._make_plan:
+            v = get(name)
+            if kind == "array":
                 # always a copy: callers pass views into simulator buffers that change later
-                a = np.zeros(f.count) if v is None else np.array(v, dtype=np.float64).reshape(-1)
-                if a.shape != (f.count,):
-                    raise ValueError(f"{self.name}.{f.name}: expected {f.count} values, got {a.size}")
-                out[f.name] = a
-            elif f.kind == "str":
-                out[f.name] = "" if v is None else str(v)
+                if v is None:
+                    a = np.zeros(count)
+                else:
+                    a = np.array(v, dtype=np.float64)
+                    if a.ndim != 1:
+                        a = a.reshape(-1)
+                if a.shape[0] != count:
+                    raise ValueError(f"{self.name}.{name}: expected {count} values, got {a.size}")
+                out[name] = a
+            elif kind == "str":
+                out[name] = "" if v is None else str(v)
             else:
-                out[f.name] = (0.0 if f.is_float else 0) if v is None else (
-                    float(v) if f.is_float else int(v))
-        return self.cls(**out)
+                out[name] = (0.0 if is_float else 0) if v is None else (
+                    float(v) if is_float else int(v))
+        return self._new(out)
+
+    def make_owned(self, **values) -> Message:
+        """Trusted fast path of :meth:`make` for hot loops: no conversion, no copy, no check.
+
+        The caller passes EVERY field, already of the right type (float64 1-D numpy arrays
+        of the declared length, Python int/float, str) and hands the arrays over: they must
+        not be views of buffers that change later (copy them first, e.g. into one fresh
+        array and pass slices of it). Equal to ``make(**values)`` for such values.
+        """
+        return self._new(values)
 
     # -- codec --------------------------------------------------------------------------
     def encode(self, msg: Message) -> bytes:
-        parts = []
-        for kind, st, flist in self._segments:
+        parts = [self.header, b""]
+        d = msg.__dict__
+        for kind, enc, _dec in self._plans:
             if kind == "str":
-                b = getattr(msg, flist[0].name).encode("utf-8")
-                parts.append(struct.pack("<I", len(b)) + b)
-            else:
-                vals = []
-                for f in flist:
-                    v = getattr(msg, f.name)
-                    if f.kind == "array":
-                        a = np.asarray(v, dtype=np.float64).reshape(-1)
-                        if a.size != f.count:
-                            raise ValueError(f"{self.name}.{f.name}: expected {f.count} values")
-                        vals.extend(a.tolist())
-                    else:
-                        vals.append(float(v) if f.is_float else int(v))
-                parts.append(st.pack(*vals))
-        body = b"".join(parts)
-        return self.header + struct.pack("<I", len(body)) + body
+                b = d[enc].encode("utf-8")
+                parts.append(struct.pack("<I", len(b)))
+                parts.append(b)
+                continue
+            for name, count, sc, is_float in enc:
+                v = d[name]
+                if count:
+                    a = np.asarray(v, dtype="<f8")
+                    if a.size != count:
+                        raise ValueError(f"{self.name}.{name}: expected {count} values")
+                    parts.append(a.tobytes())  # C order == reshape(-1)
+                else:
+                    parts.append(sc.pack(float(v) if is_float else int(v)))
+        parts[1] = struct.pack("<I", sum(map(len, parts)) - self._header_len)
+        return b"".join(parts)
 
     def decode(self, data: bytes | bytearray | memoryview) -> Message:
         data = bytes(data)
-        hlen = len(self.header)
+        hlen = self._header_len
+        if not data.startswith(self.header):
+            self._reject_header(data)
+        if len(data) < hlen + 4:
+            raise DecodeError("truncated", "header cut short", schema=self.schema)
+        (blen,) = struct.unpack_from("<I", data, hlen)
+        off = hlen + 4
+        if len(data) - off != blen:
+            raise DecodeError("truncated" if len(data) - off < blen else "trailing_bytes",
+                              f"body is {len(data) - off} bytes, header says {blen}",
+                              schema=self.schema)
+        out = {}
+        for kind, st_size, dec in self._dplans:
+            if kind == "str":
+                name = dec
+                if off + 4 > len(data):
+                    raise DecodeError("truncated", f"string {name} cut short", schema=self.schema)
+                (n,) = struct.unpack_from("<I", data, off)
+                off += 4
+                if off + n > len(data):
+                    raise DecodeError("truncated", f"string {name} cut short", schema=self.schema)
+                try:
+                    out[name] = data[off:off + n].decode("utf-8")
+                except UnicodeDecodeError as exc:
+                    raise DecodeError("bad_string", f"{name}: {exc}", schema=self.schema) from None
+                off += n
+                continue
+            if off + st_size > len(data):
+                raise DecodeError("truncated", "fixed fields cut short", schema=self.schema)
+            for op in dec:
+                if op[0] == "int":
+                    out[op[2]] = op[1].unpack_from(data, off)[0]
+                    off += op[1].size
+                    continue
+                _, n, members = op
+                # a writable native float64 copy; arrays are views of it (as make() builds)
+                arr = np.frombuffer(data, dtype="<f8", count=n, offset=off).astype(np.float64)
+                off += 8 * n
+                # a finite sum means every value is finite (NaN/inf propagate); a sum that
+                # overflows is checked value by value
+                if not math.isfinite(np.add.reduce(arr)) and not np.isfinite(arr).all():
+                    bad = [name for name, count, start in members
+                           if not np.isfinite(arr[start:start + max(count, 1)]).all()]
+                    raise DecodeError("non_finite", f"{self.name}.{bad[0]} holds NaN/inf",
+                                      schema=self.schema)
+                for name, count, start in members:
+                    out[name] = arr[start:start + count] if count else float(arr[start])
+        if off != len(data):
+            raise DecodeError("trailing_bytes", f"{len(data) - off} bytes left over", schema=self.schema)
+        return self._new(out)
+
+    def _reject_header(self, data: bytes) -> None:
+        """Raise the DecodeError of a frame whose header is not this type's (a slow path)."""
         if len(data) < 4 or data[:4] != MAGIC:
             raise DecodeError("bad_magic", "payload does not start with KPSH", schema=self.schema)
         schema, version, wire = peek_schema(data)
@@ -178,44 +264,7 @@ class MessageType:
         if version != self.version:
             raise DecodeError("schema_version", f"{schema} v{version}, expected v{self.version}",
                               schema=schema)
-        if len(data) < hlen + 4:
-            raise DecodeError("truncated", "header cut short", schema=schema)
-        (blen,) = struct.unpack_from("<I", data, hlen)
-        off = hlen + 4
-        if len(data) - off != blen:
-            raise DecodeError("truncated" if len(data) - off < blen else "trailing_bytes",
-                              f"body is {len(data) - off} bytes, header says {blen}", schema=schema)
-        out = {}
-        for kind, st, flist in self._segments:
-            if kind == "str":
-                if off + 4 > len(data):
-                    raise DecodeError("truncated", f"string {flist[0].name} cut short", schema=schema)
-                (n,) = struct.unpack_from("<I", data, off)
-                off += 4
-                if off + n > len(data):
-                    raise DecodeError("truncated", f"string {flist[0].name} cut short", schema=schema)
-                try:
-                    out[flist[0].name] = data[off:off + n].decode("utf-8")
-                except UnicodeDecodeError as exc:
-                    raise DecodeError("bad_string", f"{flist[0].name}: {exc}", schema=schema) from None
-                off += n
-            else:
-                if off + st.size > len(data):
-                    raise DecodeError("truncated", "fixed fields cut short", schema=schema)
-                vals = st.unpack_from(data, off)
-                off += st.size
-                arr = np.array(vals, dtype=np.float64)
-                fidx = self._float_idx[id(st)]
-                if fidx is not None and not np.isfinite(arr[fidx]).all():
-                    bad = [f.name for f, sl in self._layout[id(st)] if f.is_float
-                           and not np.isfinite(arr[sl]).all()]
-                    raise DecodeError("non_finite", f"{self.name}.{bad[0]} holds NaN/inf",
-                                      schema=schema)
-                for f, sl in self._layout[id(st)]:
-                    out[f.name] = arr[sl] if f.kind == "array" else vals[sl]
-        if off != len(data):
-            raise DecodeError("trailing_bytes", f"{len(data) - off} bytes left over", schema=schema)
-        return self.cls(**out)
+        raise DecodeError("bad_header", "malformed header", schema=schema)  # not reached
 
     def to_dict(self, msg: Message) -> dict:
         return {f.name: (getattr(msg, f.name).tolist() if f.kind == "array" else getattr(msg, f.name))

@@ -186,22 +186,30 @@ def test_echo_and_malformed_messages_during_a_run(tmp_path):
     """`kinopush echo` decodes a live key; garbage on a key is dropped and counted, not fatal."""
     from kinopush.transport import ZenohTransport
 
-    sc = load_scenario(STAND).with_overrides(run={"duration": 3.0, "name": "echo"})
+    sc = load_scenario(STAND).with_overrides(run={"duration": 8.0, "name": "echo"})
     port = __import__("kinopush.launcher", fromlist=["free_port"]).free_port()
     ep = f"tcp/127.0.0.1:{port}"
     out = {}
 
     def on_start(procs):
+        def started():  # the plant is ticking once the recording grows
+            deadline = time.time() + 60
+            while time.time() < deadline:
+                f = tmp_path / "run.mcap"
+                if f.exists() and f.stat().st_size > 200_000:
+                    return
+                time.sleep(0.05)
+
         def go():
-            time.sleep(2.0)
+            started()
             echo = subprocess.run([sys.executable, "-m", "kinopush.cli", "echo",
-                                   "kinopush/echo/plant/state", "--connect", ep, "--count", "2",
+                                   "kinopush/echo/plant/state", "--connect", ep, "--count", "50",
                                    "--timeout", "20", "--json"], capture_output=True, text=True)
             out["echo"] = echo.stdout
         threading.Thread(target=go, daemon=True).start()
 
         def spam():
-            time.sleep(1.5)
+            started()
             t = ZenohTransport(connect=[ep])
             for _ in range(20):
                 t.publish("kinopush/echo/mapper/joint_cmd", b"KPSH\x01garbage")
@@ -213,8 +221,11 @@ def test_echo_and_malformed_messages_during_a_run(tmp_path):
     assert summary["error"] is None
     assert summary["dropped_messages"] >= 20  # the plant dropped (and counted) the garbage
     assert summary["ticks"] == sc.n_ticks
-    lines = [l for l in out.get("echo", "").splitlines() if l.startswith("{")]
-    assert len(lines) == 2 and '"type": "PlantState"' in lines[0]
+    # echo decodes the live key; the garbage spammed on the same key shows as "undecodable"
+    lines = out.get("echo", "").splitlines()
+    good = [l for l in lines if l.startswith("{")]
+    assert len(good) >= 40 and all('"type": "PlantState"' in l for l in good)
+    assert all(l.startswith("{") or "undecodable" in l for l in lines)
 
 
 def test_realtime_mode_paces_to_the_wall_clock(tmp_path):

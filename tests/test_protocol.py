@@ -127,3 +127,31 @@ def test_make_rejects_unknown_fields_and_wrong_lengths():
         TYPES["JointCommand"].make(tick=1, torque=np.zeros(16))
     with pytest.raises(ValueError):
         TYPES["JointCommand"].make(tick=1, tau=np.zeros(15))
+
+
+@pytest.mark.parametrize("name", sorted(TYPES))
+def test_make_owned_equals_make(name):
+    """The trusted fast path builds the same message (same wire bytes) as make()."""
+    rng = np.random.default_rng(7)
+    mt = TYPES[name]
+    msg = _random_message(mt, rng)
+    owned = mt.make_owned(**{f.name: getattr(msg, f.name) for f in mt.fields})
+    assert type(owned) is mt.cls
+    assert owned.encode() == msg.encode()
+    assert decode(owned.encode()).encode() == msg.encode()
+
+
+def test_encode_checks_array_length_and_decode_rejects_non_finite_sum_overflow():
+    mt = TYPES["JointCommand"]
+    bad = mt.make(tick=1, tau=np.zeros(16))
+    bad.tau = np.zeros(15)
+    with pytest.raises(ValueError):
+        bad.encode()
+    # finite values whose sum overflows must still be accepted (the sum is only a shortcut)
+    big = mt.make(tick=1, tau=np.full(16, 1e308))
+    np.testing.assert_array_equal(decode(big.encode()).tau, big.tau)
+    nan = mt.make(tick=1, tau=np.zeros(16)).encode()
+    nan = nan[:-8] + struct.pack("<d", math.nan)
+    with pytest.raises(DecodeError) as e:
+        decode(nan)
+    assert e.value.reason == "non_finite"

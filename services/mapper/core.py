@@ -25,16 +25,34 @@ import pinocchio as pin
 from kinopush.controller.gait import SWING_TIME, foothold, swing_point
 from kinopush.models import HECTOR_XML, JOINT_NAMES, TAU_MAX
 from kinopush.protocol import message_types
-from kinopush.robot import PinRobot, mj_to_pin_q, mj_to_pin_v
+from kinopush.robot import PinRobot
 from kinopush.scenario import Scenario
 
 _T = message_types()
+_JointCommand = _T["JointCommand"]
+_TAU_LO = -TAU_MAX
 SIDES = ("left", "right")
 
 
 def home_joint_angles() -> np.ndarray:
     m = mujoco.MjModel.from_xml_path(str(HECTOR_XML))
     return np.array(m.key("home").qpos[7:7 + len(JOINT_NAMES)])
+
+
+def _R_from_quat_wxyz(quat):
+    """Rotation matrix of a w-x-y-z quaternion: :func:`kinopush.robot.R_from_quat_wxyz` with
+    the same arithmetic (identical bits), without its per-element conversions."""
+    w, x, y, z = quat.tolist()
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def _clip_tau(tau):
+    """``np.clip(tau, -TAU_MAX, TAU_MAX)`` (same values) without np.clip's dispatch overhead."""
+    return np.minimum(np.maximum(tau, _TAU_LO), TAU_MAX)
 
 
 def _rz(psi):
@@ -66,6 +84,8 @@ class MapperCore:
         #: tangential force (measured: the hand z-force went from -14 N to ~0/positive in 2 s).
         self.hand_tangential_pd = 0.0
         self.fid = {f"{s}_{p}": self.robot.frame_id(f"{s}_{p}") for s in SIDES for p in ("foot", "hand")}
+        self._foot_fid = [self.fid[f"{s}_foot"] for s in SIDES]
+        self._hand_fid = [self.fid[f"{s}_hand"] for s in SIDES]
         self.prev_stance = [1, 1]
         self.p_lift = [None, None]
         self.LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
@@ -74,34 +94,40 @@ class MapperCore:
     def step(self, *, state, wrench, plan=None):
         r = self.robot
         model, data = r.model, r.data
-        qpos = np.concatenate([state.p_WB, state.quat_WB_wxyz, state.q])
-        qvel = np.concatenate([state.v_WB_W, state.omega_WB_B, state.qd])
-        q = mj_to_pin_q(qpos)
-        v = mj_to_pin_v(qpos, qvel)
+        # Pinocchio q, v from the MuJoCo state (as kinopush.robot.mj_to_pin_q / mj_to_pin_v):
+        # quaternion w-x-y-z -> x-y-z-w, base linear velocity from world into body axes
+        quat = state.quat_WB_wxyz
+        q = np.concatenate((state.p_WB, quat[1:4], quat[0:1], state.q))
+        R_WB = _R_from_quat_wxyz(quat)
+        v = np.concatenate((R_WB.T @ state.v_WB_W, state.omega_WB_B, state.qd))
         r.update(q_pin=q, v_pin=v)
-        tau = r.gravity_torques()[6:].copy()
+        tau = r.gravity_torques()[6:]  # (a fresh copy)
         if wrench is None:
-            return _T["JointCommand"].make(tick=state.tick, tau=np.clip(tau, -TAU_MAX, TAU_MAX))
-        stance = [int(round(x)) for x in wrench.stance]
+            return _JointCommand.make_owned(tick=int(state.tick), tau=_clip_tau(tau))
+        stance = [int(round(x)) for x in np.asarray(wrench.stance).tolist()]
         T = float(wrench.gait_period)
         if T > 0:
             phase = (float(wrench.phase) + (state.tick - wrench.tick) * self.dt / T) % 1.0
             s_sw = (phase % 0.5) / 0.5
         else:
             phase, s_sw = 0.0, 0.0
-        need_com = any(st == 0 for st in stance)
+        need_com = 0 in stance
         if need_com:
-            pin.centerOfMass(model, self.data2, q, v)
-            com, vcom = self.data2.com[0], self.data2.vcom[0]
-        F_foot = np.asarray(wrench.F_foot_W)
-        M_foot = np.asarray(wrench.M_foot)
+            # data already holds the kinematics of (q, v) (r.update): no second forward pass
+            pin.centerOfMass(model, data, pin.KinematicLevel.VELOCITY, True)
+            com, vcom = data.com[0], data.vcom[0]
+        oMf = data.oMf
+        LWA = self.LWA
+        F_foot = np.asarray(wrench.F_foot_W).tolist()
+        M_foot = np.asarray(wrench.M_foot).tolist()
         yaw_des = float(wrench.yaw_des)
         v_des = np.asarray(wrench.v_des_W)
         offs = np.asarray(wrench.p_com_offset_foot).reshape(2, 3)
         for m, s in enumerate(SIDES):
-            fid = self.fid[f"{s}_foot"]
-            J = pin.getFrameJacobian(model, data, fid, self.LWA)[:, 6 + 5 * m:11 + 5 * m]
-            Rf = data.oMf[fid].rotation
+            fid = self._foot_fid[m]
+            J = pin.getFrameJacobian(model, data, fid, LWA)[:, 6 + 5 * m:11 + 5 * m]
+            X = oMf[fid]
+            Rf = X.rotation
             if stance[m]:
                 yaw_f = math.atan2(Rf[1, 0], Rf[0, 0])
                 c, sn = math.cos(yaw_f), math.sin(yaw_f)
@@ -110,14 +136,14 @@ class MapperCore:
                 tau[5 * m:5 * m + 5] -= J.T @ w
                 self.p_lift[m] = None
             else:
-                p = data.oMf[fid].translation
+                p = X.translation
                 if self.p_lift[m] is None or self.prev_stance[m] == 1:
                     self.p_lift[m] = p.copy()
                 t_rem = (1.0 - s_sw) * SWING_TIME
                 p1 = foothold(p_c=com, v_c=vcom, v_des=v_des, offset=offs[m], t_remaining=t_rem)
                 p1[2] = -0.003
                 pd, vd = swing_point(self.p_lift[m], p1, s_sw, height=self.h_sw, duration=SWING_TIME)
-                vel = pin.getFrameVelocity(model, data, fid, self.LWA)
+                vel = pin.getFrameVelocity(model, data, fid, LWA)
                 F = self.kp_sw * (pd - p) + self.kd_sw * (vd - vel.linear)
                 Rd = _rz(yaw_des)
                 e = Rf @ pin.log3(Rf.T @ Rd)
@@ -127,13 +153,13 @@ class MapperCore:
         self.prev_stance = stance
         F_hand = np.asarray(wrench.F_hand_W)
         p_hd = np.asarray(wrench.p_hand_des_W).reshape(2, 3)
-        for n, s in enumerate(SIDES):
-            fid = self.fid[f"{s}_hand"]
-            J = pin.getFrameJacobian(model, data, fid, self.LWA)[:3, 16 + 3 * n:19 + 3 * n]
-            p = data.oMf[fid].translation
-            vh = pin.getFrameVelocity(model, data, fid, self.LWA).linear
+        for n in (0, 1):
+            fid = self._hand_fid[n]
+            J = pin.getFrameJacobian(model, data, fid, LWA)[:3, 16 + 3 * n:19 + 3 * n]
+            p = oMf[fid].translation
+            vh = pin.getFrameVelocity(model, data, fid, LWA).linear
             Fpd = self.kp_h * (p_hd[n] - p) - self.kd_h * vh
-            npd = float(np.linalg.norm(Fpd))
+            npd = math.sqrt(Fpd.dot(Fpd))  # == np.linalg.norm(Fpd) (its code for a vector)
             if npd > self.f_pd_max:  # unreachable targets must not yank the trunk
                 Fpd *= self.f_pd_max / npd
             Ff = F_hand[3 * n:3 * n + 3]
@@ -147,4 +173,4 @@ class MapperCore:
             F = Ff + Fpd
             tau[10 + 3 * n:13 + 3 * n] += J.T @ F
         tau[10:] -= 0.3 * np.asarray(state.qd)[10:]
-        return _T["JointCommand"].make(tick=state.tick, tau=np.clip(tau, -TAU_MAX, TAU_MAX))
+        return _JointCommand.make_owned(tick=int(state.tick), tau=_clip_tau(tau))

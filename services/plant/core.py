@@ -9,6 +9,7 @@ asks, a scheduled external force and FMU ground friction applied to the box.
 """
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -21,6 +22,17 @@ from kinopush.protocol import message_types
 from kinopush.scenario import Scenario
 
 _T = message_types()
+_TAU_LO = -TAU_MAX
+#: box part of the PlantState of a scene without a box: p, quat (identity), v, omega
+_NO_BOX = np.array([0.0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0, 0, 0, 0])
+
+
+def _as_slice(idx):
+    """``idx`` (integer array) as an equivalent slice when it is a contiguous range, else as is."""
+    idx = np.asarray(idx)
+    if idx.size and np.array_equal(idx, np.arange(idx[0], idx[0] + idx.size)):
+        return slice(int(idx[0]), int(idx[0]) + idx.size)
+    return idx
 
 
 def _box_geometry(sc: Scenario) -> BoxGeometry | None:
@@ -65,6 +77,9 @@ class PlantCore:
         self.jnt_qadr = np.array([m.jnt_qposadr[m.joint(n).id] for n in JOINT_NAMES])
         self.jnt_vadr = np.array([m.jnt_dofadr[m.joint(n).id] for n in JOINT_NAMES])
         self.act_ids = np.array([m.actuator(n).id for n in JOINT_NAMES])
+        # the same indices as slices when contiguous (they are: robot first): cheaper copies
+        self._jq, self._jv, self._act = (_as_slice(self.jnt_qadr), _as_slice(self.jnt_vadr),
+                                         _as_slice(self.act_ids))
         self.has_box = scenario.box.enabled
         if self.has_box:
             self.box_body = m.body(BOX_BODY).id
@@ -83,6 +98,8 @@ class PlantCore:
         self._f_fric_W = np.zeros(3)
         self._m_fric_W = np.zeros(3)
         self._cf = np.zeros(6)
+        self._R_WO = np.empty(9)
+        self._state_msg = _T["PlantState"]
         self.reset()
 
     # -- life cycle -------------------------------------------------------------------------
@@ -106,11 +123,15 @@ class PlantCore:
         """Apply joint torques ``tau`` (N m, manifest joint order) for one tick and advance."""
         m, d = self.model, self.data
         tau = np.asarray(tau, dtype=np.float64)
-        if tau.shape != (len(JOINT_NAMES),) or not np.all(np.isfinite(tau)):
+        if tau.shape != (len(JOINT_NAMES),):
             raise ValueError(f"tau must be {len(JOINT_NAMES)} finite values")
-        ratio = float(np.max(np.abs(tau) / TAU_MAX))
-        self.tau_applied = np.clip(tau, -TAU_MAX, TAU_MAX)  # motor limits: never disabled
-        d.ctrl[self.act_ids] = self.tau_applied
+        # max |tau| / tau_max is NaN/inf exactly when some tau is (tau_max > 0 and finite)
+        ratio = float((np.abs(tau) / TAU_MAX).max())
+        if not math.isfinite(ratio):
+            raise ValueError(f"tau must be {len(JOINT_NAMES)} finite values")
+        # motor limits: never disabled (== np.clip(tau, -TAU_MAX, TAU_MAX), without its overhead)
+        self.tau_applied = np.minimum(np.maximum(tau, _TAU_LO), TAU_MAX)
+        d.ctrl[self._act] = self.tau_applied
         t0 = time.perf_counter()
         f_dist = np.zeros(3)
         for _ in range(self.sc.plant.substeps):
@@ -121,7 +142,8 @@ class PlantCore:
                     f_dist = f_dist + f
             if self.has_box:
                 d.xfrc_applied[self.box_body, :] = 0.0
-                d.xfrc_applied[self.box_body, :3] += f_dist
+                if self.dist:  # (+= zeros would leave the zeros unchanged)
+                    d.xfrc_applied[self.box_body, :3] += f_dist
                 if self.friction_model is not None:
                     self._apply_fmu_friction(t)
             mujoco.mj_step(m, d)
@@ -163,18 +185,24 @@ class PlantCore:
     # -- outputs --------------------------------------------------------------------------------
     def _state(self):
         d = self.data
-        kw = dict(tick=self.tick, t=self.tick * self.sc.plant.dt,
-                  p_WB=d.qpos[0:3], quat_WB_wxyz=d.qpos[3:7], v_WB_W=d.qvel[0:3],
-                  omega_WB_B=d.qvel[3:6], q=d.qpos[self.jnt_qadr], qd=d.qvel[self.jnt_vadr],
-                  tau_applied=self.tau_applied)
+        qpos, qvel = d.qpos, d.qvel
+        # One fresh array holds every f64 field after ``t`` (a copy: MuJoCo's buffers change in
+        # place); the message's arrays are views of it, in manifest order.
         if self.has_box:
             qa, va = self.box_qadr, self.box_vadr
-            R = _quat_to_R(d.qpos[qa + 3:qa + 7])
-            kw.update(p_WO=d.qpos[qa:qa + 3], quat_WO_wxyz=d.qpos[qa + 3:qa + 7],
-                      v_WO_W=d.qvel[va:va + 3], omega_WO_W=R @ d.qvel[va + 3:va + 6])
+            R = self._R_WO
+            mujoco.mju_quat2Mat(R, qpos[qa + 3:qa + 7])
+            w = R.reshape(3, 3) @ qvel[va + 3:va + 6]
+            buf = np.concatenate((qpos[0:7], qvel[0:6], qpos[self._jq], qvel[self._jv],
+                                  self.tau_applied, qpos[qa:qa + 7], qvel[va:va + 3], w))
         else:
-            kw.update(quat_WO_wxyz=[1.0, 0, 0, 0])
-        return _T["PlantState"].make(**kw)
+            buf = np.concatenate((qpos[0:7], qvel[0:6], qpos[self._jq], qvel[self._jv],
+                                  self.tau_applied, _NO_BOX))
+        return self._state_msg.make_owned(
+            tick=self.tick, t=self.tick * self.sc.plant.dt,
+            p_WB=buf[0:3], quat_WB_wxyz=buf[3:7], v_WB_W=buf[7:10], omega_WB_B=buf[10:13],
+            q=buf[13:29], qd=buf[29:45], tau_applied=buf[45:61],
+            p_WO=buf[61:64], quat_WO_wxyz=buf[64:68], v_WO_W=buf[68:71], omega_WO_W=buf[71:74])
 
     def _diag(self, f_dist, ratio, wall):
         m, d = self.model, self.data
@@ -193,29 +221,37 @@ class PlantCore:
                 f_on2[i] = cf[:3]
             # contact frame rows: normal (geom1 -> geom2), tangent1, tangent2
             f_on2 = np.einsum("nij,ni->nj", frames, f_on2)  # force of geom1 on geom2, world
-            g1, g2 = geoms[:, 0], geoms[:, 1]
+            # Contacts of each geom pair, in contact order, with the sign that makes the force
+            # the one ON the second-named geom (Python lists: n is small; the sums below are
+            # the numpy reductions over exactly the rows a boolean mask would select).
+            pairs = {}
+            for i, (a, b) in enumerate(geoms.tolist()):
+                pairs.setdefault((a, b), []).append((i, 1.0))
+                pairs.setdefault((b, a), []).append((i, -1.0))
+
+            def total(on, other):
+                rows = pairs.get((other, on))
+                if not rows:
+                    return None, None
+                idx = [i for i, _s in rows]
+                return idx, np.array([sg for _i, sg in rows])[:, None] * f_on2[idx]
+
+            fl = self.floor_geom
             for side in (0, 1):
-                fg = self.foot_geoms[side]
-                sel = ((g1 == fg) & (g2 == self.floor_geom)) | ((g2 == fg) & (g1 == self.floor_geom))
-                if sel.any():
-                    sign = np.where(g2[sel] == fg, 1.0, -1.0)
-                    foot[3 * side:3 * side + 3] = (sign[:, None] * f_on2[sel]).sum(0)
+                idx, f = total(self.foot_geoms[side], fl)  # floor on foot
+                if idx:
+                    foot[3 * side:3 * side + 3] = f.sum(0)
                 if self.has_box:
-                    hg = self.hand_geoms[side]
-                    sel = ((g1 == hg) & (g2 == self.box_geom)) | ((g2 == hg) & (g1 == self.box_geom))
-                    if sel.any():
-                        sign = np.where(g2[sel] == self.box_geom, 1.0, -1.0)
-                        hand[3 * side:3 * side + 3] = (sign[:, None] * f_on2[sel]).sum(0)
+                    idx, f = total(self.box_geom, self.hand_geoms[side])  # hand on box
+                    if idx:
+                        hand[3 * side:3 * side + 3] = f.sum(0)
             if self.has_box and self.friction_model is None:
-                bg, fl = self.box_geom, self.floor_geom
-                sel = ((g1 == bg) & (g2 == fl)) | ((g2 == bg) & (g1 == fl))
-                if sel.any():
-                    sign = np.where(g2[sel] == bg, 1.0, -1.0)
-                    f_box = sign[:, None] * f_on2[sel]
+                idx, f_box = total(self.box_geom, fl)  # floor on box
+                if idx:
                     f_t = f_box.copy()
                     f_t[:, 2] = 0.0
                     f_fric = f_t.sum(0)
-                    m_fric = np.cross(d.contact.pos[sel] - d.xipos[self.box_body], f_t).sum(0)
+                    m_fric = np.cross(d.contact.pos[idx] - d.xipos[self.box_body], f_t).sum(0)
         if self.friction_model is not None:
             f_fric, m_fric = self._f_fric_W.copy(), self._m_fric_W.copy()
         return _T["PlantDiag"].make(tick=self.tick, f_dist_box_W=f_dist, f_friction_box_W=f_fric,
