@@ -7,6 +7,7 @@ Files follow MuJoCo Menagerie's layout: ``hector/hector.xml`` (the robot) and
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +32,20 @@ SITES = tuple(f"{s}_{p}" for s in SIDES for p in ("hand", "foot", "hip", "should
 BOX_BODY = "box"
 BOX_GEOM = "box"
 FLOOR_GEOM = "floor"
+
+
+@lru_cache(maxsize=1)
+def _home_qpos() -> tuple:
+    import mujoco
+
+    m = mujoco.MjModel.from_xml_path(str(HECTOR_XML))
+    return tuple(m.key("home").qpos[:7 + NJ])
+
+
+def home_qpos() -> np.ndarray:
+    """Robot qpos of the ``home`` keyframe: trunk position (m), quaternion (w-x-y-z), 16 joints
+    (rad, JOINT_NAMES order). A fresh copy each call."""
+    return np.array(_home_qpos())
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -115,6 +115,12 @@ def rpy_from_R(R_WB) -> np.ndarray:
     return np.array([roll, pitch, yaw])
 
 
+def Rz(psi: float) -> np.ndarray:
+    """Rotation about world z by ``psi`` rad."""
+    c, s_ = math.cos(psi), math.sin(psi)
+    return np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1.0]])
+
+
 def R_from_rpy(rpy) -> np.ndarray:
     """``R_WB = Rz(yaw) Ry(pitch) Rx(roll)`` from ``rpy = (roll, pitch, yaw)`` in rad."""
     r, p, y = (float(c) for c in rpy)

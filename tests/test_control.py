@@ -99,7 +99,8 @@ def test_srbd_inertia_is_the_upper_body_about_the_com():
     """The MPC's SRBD inertia: trunk + arms + hip housings about the whole-body CoM (see core)."""
     import pinocchio as pin
 
-    from kinopush.controller.core import home_q, srbd_inertia
+    from kinopush.controller.core import srbd_inertia
+    from kinopush.models import home_qpos as home_q
     from kinopush.robot import PinRobot, mj_to_pin_q
 
     robot = PinRobot.load()

@@ -35,7 +35,7 @@ import time
 import numpy as np
 import pinocchio as pin
 
-from kinopush.models import TAU_MAX
+from kinopush.models import TAU_MAX, home_qpos
 from kinopush.protocol import message_types
 from kinopush.robot import PinRobot, R_from_quat_wxyz, mj_to_pin_q, mj_to_pin_v, rpy_from_R
 from kinopush.scenario import Scenario
@@ -60,14 +60,6 @@ V_REAPPROACH = 0.3  # m/s, CoM reference speed when walking back behind a displa
 T_RECOVER = 0.8     # s, after letting go: regain balance in place before walking back
 V_SLIP = 0.3        # m/s, box faster than commanded by more (along the push) -> it got away: let go
 V_SLIP_LAT = 0.25   # m/s, box sliding across the push direction faster -> it got away: let go
-
-
-def home_q():
-    import mujoco
-
-    from kinopush.models import HECTOR_XML, JOINT_NAMES
-    m = mujoco.MjModel.from_xml_path(str(HECTOR_XML))
-    return np.array(m.key("home").qpos[:7 + len(JOINT_NAMES)])
 
 
 def wrap(a):
@@ -165,7 +157,7 @@ class ControllerCore:
         self.ctrl_dt = scenario.decimation * scenario.plant.dt
         self.N = scenario.controller.horizon
         self.mpc_dt = 0.04  # MPC stage length (paper), independent of the update rate
-        qh = home_q()
+        qh = home_qpos()
         q = mj_to_pin_q(qh)
         self.robot.update(q_pin=q)
         pin.ccrba(self.robot.model, self.data2, q, np.zeros(self.robot.model.nv))

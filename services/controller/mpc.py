@@ -70,6 +70,8 @@ import numpy as np
 import osqp
 from scipy import sparse
 
+from kinopush.robot import Rz  # noqa: F401  (re-exported for the controller)
+
 NX, NU = 27, 16
 # state slices
 TH_C, P_C, W_C, V_C = slice(0, 3), slice(3, 6), slice(6, 9), slice(9, 12)
@@ -124,11 +126,6 @@ def skew_batch(r):
     K[..., 1, 0], K[..., 1, 2] = r[..., 2], -r[..., 0]
     K[..., 2, 0], K[..., 2, 1] = -r[..., 1], r[..., 0]
     return K
-
-
-def Rz(psi):
-    c, s = math.cos(psi), math.sin(psi)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
 
 
 def S_inv(theta):

@@ -18,25 +18,19 @@ from __future__ import annotations
 
 import math
 
-import mujoco
 import numpy as np
 import pinocchio as pin
 
 from kinopush.controller.gait import SWING_TIME, foothold, swing_point
-from kinopush.models import HECTOR_XML, JOINT_NAMES, TAU_MAX
+from kinopush.models import TAU_MAX
 from kinopush.protocol import message_types
-from kinopush.robot import PinRobot
+from kinopush.robot import PinRobot, Rz
 from kinopush.scenario import Scenario
 
 _T = message_types()
 _JointCommand = _T["JointCommand"]
 _TAU_LO = -TAU_MAX
 SIDES = ("left", "right")
-
-
-def home_joint_angles() -> np.ndarray:
-    m = mujoco.MjModel.from_xml_path(str(HECTOR_XML))
-    return np.array(m.key("home").qpos[7:7 + len(JOINT_NAMES)])
 
 
 def _R_from_quat_wxyz(quat):
@@ -55,11 +49,6 @@ def _clip_tau(tau):
     return np.minimum(np.maximum(tau, _TAU_LO), TAU_MAX)
 
 
-def _rz(psi):
-    c, s = math.cos(psi), math.sin(psi)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1.0]])
-
-
 class MapperCore:
     inputs = {"state": "PlantState", "wrench": "MpcWrench"}
     outputs = {"joint_cmd": "JointCommand"}
@@ -70,7 +59,6 @@ class MapperCore:
         self.dt = scenario.plant.dt
         self.robot = PinRobot.load()
         self.data2 = self.robot.model.createData()
-        self.q_home = home_joint_angles()
         self.kp_sw = np.asarray(kp_swing)
         self.kd_sw = np.asarray(kd_swing)
         self.kp_rot, self.kd_rot = kp_rot, kd_rot
@@ -145,7 +133,7 @@ class MapperCore:
                 pd, vd = swing_point(self.p_lift[m], p1, s_sw, height=self.h_sw, duration=SWING_TIME)
                 vel = pin.getFrameVelocity(model, data, fid, LWA)
                 F = self.kp_sw * (pd - p) + self.kd_sw * (vd - vel.linear)
-                Rd = _rz(yaw_des)
+                Rd = Rz(yaw_des)
                 e = Rf @ pin.log3(Rf.T @ Rd)
                 M = self.kp_rot * e - self.kd_rot * vel.angular
                 tau[5 * m:5 * m + 5] += J.T @ np.concatenate([F, M])
