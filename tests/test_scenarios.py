@@ -1,4 +1,5 @@
 """Scenario outcome tests: physics read from the recorded trajectory (in-process runner)."""
+import math
 from pathlib import Path
 
 import numpy as np
@@ -220,5 +221,38 @@ def test_disturbance_box_let_go_re_approached_and_pushed_on(push_disturbance):
     dx = a["p_WO"][-1, 0] - a["p_WO"][i11, 0]
     assert dx > 0.8 * 0.2 * (t[-1] - t[i11])
     assert np.degrees(np.max(np.abs(a["yaw_WO"][i11:]))) < 1.0
+    assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
+    assert np.max(a["tau_cmd_ratio"]) <= 1.0 + 1e-9
+
+
+# --------------------------------------------------------------------------- 3-D: turn
+@pytest.fixture(scope="module")
+def push_turn():
+    return _run("push_turn.toml")
+
+
+def test_push_turn_box_follows_the_90deg_yaw_command_upright(push_turn):
+    """Paper (3-D loco-manipulation): 10 kg / 0.5 m cube, mu_g 0.4, pushed at 0.2 m/s through a
+    90-degree turn (yaw waypoints: 0 at 4 s -> 90 deg at 19 s, held to 24 s). Measured: box yaw
+    lags the command by <= 6.1 deg during the ramp and is 87.3..89.8 deg after it (89.6 at the
+    end); roll/pitch <= 7.4 / 14.3 deg, trunk height within 0.052 m; torque ratio 0.87."""
+    sc, r, a = push_turn
+    assert sc.box.mass == 10.0 and sc.box.mu_ground == 0.4 and sc.command.approach == "loco_manip+pose"
+    assert r.plan.ok and a["t"][-1] >= sc.run.duration - 1e-6
+    t = a["t"]
+    (t0, y0), (t1, y1) = sc.command.yaw_waypoints
+    assert abs(y1 - math.pi / 2) < 1e-6
+    # the box yaw follows the command (linear ramp, then held) ...
+    cmd = np.interp(t, [t0, t1], [y0, y1])
+    err = np.degrees(np.abs(a["yaw_WO"] - cmd))
+    assert np.max(err[t >= t0]) < 10.0
+    # ... and ends within 10 deg of 90 deg, after turning at least 80 deg
+    assert abs(np.degrees(a["yaw_WO"][-1]) - 90.0) < 10.0
+    assert np.degrees(np.min(a["yaw_WO"][t >= t1 + 1.0])) > 80.0
+    # the box was pushed along the arc (not just spun in place): ~2.9 m in x, 3.2 m in y
+    d = a["p_WO"][-1, :2] - a["p_WO"][0, :2]
+    assert d[0] > 2.0 and d[1] > 2.0
+    # robot upright throughout (no fall): roll/pitch < 15 deg, trunk height within 0.08 m
+    _upright(a, a["p_WB"][0, 2], tol=0.08, deg=15.0)
     assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
     assert np.max(a["tau_cmd_ratio"]) <= 1.0 + 1e-9

@@ -60,6 +60,12 @@ V_REAPPROACH = 0.3  # m/s, CoM reference speed when walking back behind a displa
 T_RECOVER = 0.8     # s, after letting go: regain balance in place before walking back
 V_SLIP = 0.3        # m/s, box faster than commanded by more (along the push) -> it got away: let go
 V_SLIP_LAT = 0.25   # m/s, box sliding across the push direction faster -> it got away: let go
+#: pushing: the trunk heading reference is the measured box heading, led toward the commanded
+#: heading by at most this (rad); the hands must stay square to the face the box actually shows
+YAW_LEAD_MAX = 0.0
+#: MPC stance-foot torsion bound (m) with the box model: the mapper limits the torsion about the
+#: centre of pressure while pushing (see services/mapper/core.py), so the MPC does not plan on it
+TORSION_PUSH = 0.0
 
 
 def wrap(a):
@@ -197,6 +203,15 @@ class ControllerCore:
         p = MpcParams(horizon=self.N, dt=self.mpc_dt, mass=self.m, inertia_B=self.I_B,
                       mu_foot=float(task.mu_foot), mu_hand=float(task.mu_hand),
                       tau_max=TAU_MAX.copy())
+        try:
+            self.waypoints = [tuple(map(float, w)) for w in json.loads(task.waypoints or "[]")]
+        except (ValueError, TypeError):
+            self.waypoints = []
+        self.v_cmd_B = np.array(task.v_cmd_B, float)
+        #: pushing through a heading change (yaw waypoints or a yaw rate)
+        self.turning = bool(self.waypoints) or abs(float(self.v_cmd_B[2])) > 0
+        if self.loco_manip and self.turning:
+            p.torsion = TORSION_PUSH
         self.mpc = LocoManipMPC(p, box_mass=mo, box_h=h, mu_ground=float(task.mu_ground),
                                 box_inertia=I_o, use_box=self.loco_manip)
         self.t_gait0 = gait_start_time(float(task.t_start), self.ctrl_dt)
@@ -204,11 +219,6 @@ class ControllerCore:
         self.yaw0 = float(rpy[2])
         self.yaw_des = self.yaw0
         self.box_yaw0 = float(task.yaw_box0)
-        try:
-            self.waypoints = [tuple(map(float, w)) for w in json.loads(task.waypoints or "[]")]
-        except (ValueError, TypeError):
-            self.waypoints = []
-        self.v_cmd_B = np.array(task.v_cmd_B, float)
 
     # ------------------------------------------------------------------ references
     def _yaw_command(self, t):
@@ -332,6 +342,12 @@ class ControllerCore:
         phase = phase_at(t + 1e-6, self.t_gait0) if walking else 0.0
         yaw_des, yaw_rate = self._yaw_command(t)
         self.yaw_des = yaw_des
+        box_yaw_des = self.box_yaw0 + (yaw_des - self.yaw0)
+        if self.has_box and self.turning and self.push_state == "push":
+            # trunk heading: the measured box heading, led toward the command by at most
+            # YAW_LEAD_MAX (the hands must stay square to the face the box actually shows)
+            yb = self.yaw0 + wrap(rpy_from_R(R_from_quat_wxyz(state.quat_WO_wxyz))[2] - self.box_yaw0)
+            yaw_des = yb + float(np.clip(wrap(yaw_des - yb), -YAW_LEAD_MAX, YAW_LEAD_MAX))
         moving = self.mode in (MODE_WALK, MODE_PUSH) and walking
         vB = self.v_cmd_B if moving else np.zeros(3)
         Ry = Rz(yaw_des)
@@ -346,7 +362,6 @@ class ControllerCore:
             v_o = np.array(state.v_WO_W)
         else:
             p_o, rpy_o, w_o, v_o = np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)
-        box_yaw_des = self.box_yaw0 + (yaw_des - self.yaw0)
         R_box_des = Rz(box_yaw_des - self.box_yaw0)   # rotation of the plan geometry
 
         # --- hands: contact detection (measured hand sites against the measured box face)

@@ -4,7 +4,8 @@ Inputs: PlantState, MpcWrench (and the PosePlan, unused here: the controller alr
 into desired hand positions and foot offsets). Output: JointCommand every plant tick.
 
 * Stance leg m: ``tau = -J_f^T [F_f; L_f M_f]`` with the foot site's 6-D Jacobian (LOCAL_WORLD_ALIGNED,
-  5 leg columns), ``L_f = Rz(yaw_foot)[:, 1:3]``.
+  5 leg columns), ``L_f = Rz(yaw_foot)[:, 1:3]``. Turning pushes: ``M_z`` is limited so that
+  the torsion about the centre of pressure stays within ``cop_torsion * F_z`` (else the foot spins).
 * Swing leg: Raibert foothold with the pose's capture-point offset (``gait.foothold``), cubic
   swing trajectory with a 0.08 m lift; Cartesian PD force plus a foot-orientation PD moment
   (flat, heading yaw) through the same Jacobian.
@@ -65,6 +66,12 @@ class MapperCore:
         self.kp_h, self.kd_h = kp_hand, kd_hand
         self.h_sw = swing_height
         self.f_pd_max = 25.0
+        #: stance-foot torsion bound about the centre of pressure while pushing through a heading
+        #: change (m, times F_z; None: off). Only for turning pushes (yaw waypoints or a yaw
+        #: rate): the straight pushes (15/20 kg, disturbance) need the site torsion the MPC plans.
+        cmd = scenario.command
+        turning = bool(cmd.yaw_waypoints) or abs(float(cmd.velocity[2])) > 0
+        self.cop_torsion = 0.002 if turning else None
         #: gain factor of the hand PD along the box face while in contact (0 = hybrid control:
         #: force along the face, PD only along the normal). A tangential PD fights the MPC's hand
         #: force: MuJoCo's soft friction lets a loaded contact creep (~3.5 cm/s down the face at
@@ -111,6 +118,9 @@ class MapperCore:
         yaw_des = float(wrench.yaw_des)
         v_des = np.asarray(wrench.v_des_W)
         offs = np.asarray(wrench.p_com_offset_foot).reshape(2, 3)
+        F_hand = np.asarray(wrench.F_hand_W)
+        # pushing: the MPC commands a hand contact force
+        pushing = math.hypot(F_hand[0], F_hand[1]) > 1.0 or math.hypot(F_hand[3], F_hand[4]) > 1.0
         for m, s in enumerate(SIDES):
             fid = self._foot_fid[m]
             J = pin.getFrameJacobian(model, data, fid, LWA)[:, 6 + 5 * m:11 + 5 * m]
@@ -120,6 +130,17 @@ class MapperCore:
                 yaw_f = math.atan2(Rf[1, 0], Rf[0, 0])
                 c, sn = math.cos(yaw_f), math.sin(yaw_f)
                 My, Mz = M_foot[2 * m], M_foot[2 * m + 1]
+                Fz = F_foot[3 * m + 2]
+                if pushing and self.cop_torsion is not None and Fz > 1.0:
+                    # torsion about the centre of pressure (x_c = -My / Fz along the foot) kept
+                    # within cop_torsion * Fz: the line foot's contacts (condim 3) hold little
+                    # torsion about a loaded toe/heel, and the pushing pose's large horizontal
+                    # foot forces at the site ahead of/behind the CoP made the stance foot spin
+                    # (1-3 deg per step in a turn, then tens of degrees)
+                    x_c = -My / Fz
+                    fy_f = -sn * F_foot[3 * m] + c * F_foot[3 * m + 1]
+                    lim = self.cop_torsion * Fz
+                    Mz = x_c * fy_f + min(max(Mz - x_c * fy_f, -lim), lim)
                 w = np.array([F_foot[3 * m], F_foot[3 * m + 1], F_foot[3 * m + 2], -sn * My, c * My, Mz])
                 tau[5 * m:5 * m + 5] -= J.T @ w
                 self.p_lift[m] = None
@@ -139,7 +160,6 @@ class MapperCore:
                 tau[5 * m:5 * m + 5] += J.T @ np.concatenate([F, M])
                 self.last[f"swing_{s}"] = (pd, p.copy())
         self.prev_stance = stance
-        F_hand = np.asarray(wrench.F_hand_W)
         p_hd = np.asarray(wrench.p_hand_des_W).reshape(2, 3)
         for n in (0, 1):
             fid = self._hand_fid[n]
