@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 import struct
-from dataclasses import dataclass, field, fields as dc_fields, make_dataclass
+from dataclasses import dataclass, field, make_dataclass
 from functools import lru_cache
 
 import numpy as np

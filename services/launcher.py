@@ -22,7 +22,7 @@ from pathlib import Path
 from kinopush.node import DONE, ERROR, STATE_NAMES
 from kinopush.protocol import DecodeError, decode, load_manifest, peek_tick
 from kinopush.recording import Recorder
-from kinopush.scenario import Scenario, to_toml
+from kinopush.scenario import Scenario
 from kinopush.tasks import task_from_scenario
 
 log = logging.getLogger("kinopush.launcher")

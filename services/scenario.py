@@ -214,20 +214,17 @@ def from_dict(data: dict, *, source: str = "") -> Scenario:
 
 def _cross_checks(sc: Scenario) -> None:
     l, w, h = sc.box.size
-    if sc.box.enabled:
-        gap = sc.box.position[0] - l / 2
-        if math.hypot(*sc.box.position) < 0.2 + max(l, w) / 2:
-            raise ScenarioError("box.position", list(sc.box.position),
-                                "a box that does not overlap the robot (centre >= 0.2 m + half side from the origin)")
-        del gap
+    if sc.box.enabled and math.hypot(*sc.box.position) < 0.2 + max(l, w) / 2:
+        raise ScenarioError("box.position", list(sc.box.position),
+                            "a box that does not overlap the robot (centre >= 0.2 m + half side from the origin)")
     if sc.plant.friction == "fmu" and sc.plant.mu_static and sc.plant.mu_static < sc.box.mu_ground:
         raise ScenarioError("plant.mu_static", sc.plant.mu_static,
                             f">= box.mu_ground ({sc.box.mu_ground}) or 0 for the default")
     for i, d in enumerate(sc.disturbance):
         if d.start >= sc.run.duration:
             raise ScenarioError(f"disturbance[{i}].start", d.start, f"< run.duration ({sc.run.duration})")
-    if sc.decimation * sc.plant.dt * sc.controller.rate_hz > 1.0 + 1e-9 and sc.decimation < 1:
-        raise ScenarioError("controller.rate_hz", sc.controller.rate_hz, "<= 1/plant.dt")
+    if sc.controller.rate_hz * sc.plant.dt > 1.0 + 1e-9:  # the controller cannot outrun the plant tick
+        raise ScenarioError("controller.rate_hz", sc.controller.rate_hz, f"<= 1/plant.dt ({1 / sc.plant.dt:g} Hz)")
 
 
 def load_scenario(path: str | Path) -> Scenario:

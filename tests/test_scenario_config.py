@@ -34,6 +34,7 @@ def test_every_shipped_scenario_loads_and_round_trips():
     ({"run": {"duration": 5, "name": 3}}, "run.name", "a string"),
     ({"box": {"enabled": 1}}, "box.enabled", "true or false"),
     ({"disturbance": [{"force": [0, 1, 0], "start": 99.0}]}, "disturbance[0].start", "run.duration"),
+    ({"plant": {"dt": 0.005}, "controller": {"rate_hz": 400.0}}, "controller.rate_hz", "1/plant.dt"),
 ])
 def test_bad_values_name_the_field_and_range(data, field, allowed):
     with pytest.raises(ScenarioError) as ei:

@@ -40,7 +40,7 @@ from kinopush.protocol import message_types
 from kinopush.robot import PinRobot, R_from_quat_wxyz, mj_to_pin_q, mj_to_pin_v, rpy_from_R
 from kinopush.scenario import Scenario
 
-from .gait import GAIT_PERIOD, SWING_TIME, foothold, gait_start_time, phase_at, stance_of_phase
+from .gait import GAIT_PERIOD, foothold, gait_start_time, phase_at, stance_of_phase
 from .mpc import NU, NX, LocoManipMPC, MpcParams, Rz, S_inv, StageData
 
 _T = message_types()
@@ -362,7 +362,6 @@ class ControllerCore:
             v_o = np.array(state.v_WO_W)
         else:
             p_o, rpy_o, w_o, v_o = np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(3)
-        R_box_des = Rz(box_yaw_des - self.box_yaw0)   # rotation of the plan geometry
 
         # --- hands: contact detection (measured hand sites against the measured box face)
         hand_site = np.array([robot.site_position_W(f"{s}_hand") for s in ("left", "right")])

@@ -198,7 +198,7 @@ class _MpcBase:
     def __init__(self, p: MpcParams, *, box_mass: float, box_h: float, mu_ground: float,
                  box_inertia: np.ndarray, use_box: bool = True):
         self.p = p
-        self.N = N = p.horizon
+        self.N = p.horizon
         self.m_o, self.h_o, self.mu_g = box_mass, box_h, mu_ground
         self.I_o_inv = np.linalg.inv(box_inertia)
         self.use_box = use_box
