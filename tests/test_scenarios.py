@@ -51,6 +51,18 @@ def test_walk_in_place_stays_upright_and_in_place(walk_in_place):
     assert all(w.qp_status == 0 for w in r.wrenches)
 
 
+@pytest.mark.parametrize("fixture", ["walk_in_place", "walk_forward"])
+def test_walking_has_no_lateral_lean(fixture, request):
+    """Gait initiation (ControllerCore._weight_shift): without the sway before the first step
+    the first single support let the CoM fall toward the swing side and the robot walked with a
+    persistent lean (walk in place: roll mean -3.7 deg, max 6.4 deg; walk forward max 6.6 deg).
+    Measured with it: max 1.9 / 2.7 deg, mean after 2 s -0.25 / -1.10 deg."""
+    sc, r, a = request.getfixturevalue(fixture)
+    roll = np.degrees(a["rpy_WB"][:, 0])
+    assert np.max(np.abs(roll)) < 4.0
+    assert abs(np.mean(roll[a["t"] >= 2.0])) < 1.5
+
+
 def test_walk_forward_tracks_speed(walk_forward):
     sc, r, a = walk_forward
     _upright(a, a["p_WB"][0, 2])

@@ -51,6 +51,7 @@ MODE_STAND, MODE_WIP, MODE_WALK, MODE_PUSH = 0, 1, 2, 3
 V_APPROACH = 0.15   # m/s, CoM reference speed while walking up to the pose location
 PRE_GAP = 0.04      # m, hands this far behind the face during the approach
 T_CONTACT = 0.4     # s, hands move onto the face
+T_WS = 0.4          # s, gait initiation: lateral CoM sway before the first step (_weight_shift)
 PRELOAD = 0.01      # m, hand PD target inside the face while in contact
 K_POS_FOOT = 4.0    # 1/s, CoM position feedback in the foothold velocity
 V_POS_MAX = 0.4     # m/s, its bound
@@ -186,6 +187,7 @@ class ControllerCore:
         self.reapproach = False     # approach after a contact loss (faster, see V_REAPPROACH)
         self.t_release = None
         self.p_anchor = None
+        self.p_ws0 = None           # CoM reference at the start of the gait-initiation sway
         self.last_info = {}
 
     # ------------------------------------------------------------------ setup
@@ -236,6 +238,44 @@ class ControllerCore:
             return wp[-1][1], 0.0
         r = float(self.v_cmd_B[2])
         return self.yaw_des + r * self.ctrl_dt, r
+
+    def _weight_shift(self, t, *, yaw, extend=False):
+        """Gait initiation: lateral CoM sway (offset (2,), velocity (2,), W) before the first step.
+
+        Single support on a line foot cannot hold the CoM laterally; from standing (CoM midway
+        between the feet, at rest) the first stance lets it fall toward the swing side (measured:
+        0.5 m/s, a 0.14 m outward first step, the hip roll at its 18 deg limit, and a lateral
+        lean that then persists for the whole walk, mirror-symmetric if the other foot starts).
+        In the steady gait the CoM crosses the midpoint moving toward the new stance foot at
+        v0 = a w tanh(w T_s / 2) (LIP, a = half the stance width, w = sqrt(g / z), T_s the
+        stance time). So over T_WS before the gait starts (double support) the CoM reference
+        sways d sin(pi s) toward the first swing foot and back, d = v0 T_WS / pi, arriving at
+        the midpoint with that velocity. None outside the window or without a gait;
+        ``extend``: the MPC's preview, zero before the window and continuing at -v0 after it.
+        """
+        if self.mode not in (MODE_WIP, MODE_WALK):
+            # pushing scenarios: not used (measured with it: roll max 6.1 -> 2.3 deg on the 10 kg
+            # push, but the 15 kg push pitched 11.4 deg (5.9 without) and the 20 kg one fell)
+            return None
+        t0 = self.t_gait0 - T_WS
+        if t0 < 0:
+            return None
+        inside = t0 - 1e-9 <= t < self.t_gait0 - 1e-9
+        if not inside and not extend:
+            return None
+        z = self.pose.com_z if self.has_box else self.com_home[2]
+        w = math.sqrt(GRAVITY / z)
+        a = abs(float(self.foot_off_cur[0, 1] - self.foot_off_cur[1, 1])) / 2
+        v0 = a * w * math.tanh(w * GAIT_PERIOD / 4)
+        d = v0 * T_WS / math.pi
+        sft = (t - t0) / T_WS
+        # the first stance is the right foot (gait phase 0 = left swing): sway toward +y first
+        e_y = Rz(yaw)[:2, 1]
+        if sft < 0:
+            return 0.0 * e_y, 0.0 * e_y
+        if sft >= 1:
+            return -v0 * (t - self.t_gait0) * e_y, -v0 * e_y
+        return d * math.sin(math.pi * sft) * e_y, d * math.pi / T_WS * math.cos(math.pi * sft) * e_y
 
     # ------------------------------------------------------------------ pushing references
     def _push_references(self, *, t, com, p_o, yaw_o, R_rel, v_des, walking, yaw, hand_on, v_o):
@@ -400,6 +440,17 @@ class ControllerCore:
                 feet = np.array([robot.site_position_W(f"{s}_foot") for s in ("left", "right")])
                 self.p_anchor[:2] = feet.mean(axis=0)[:2] - (self.feet_home.mean(axis=0) - self.com_home)[:2]
             self.p_c_des[:2] = com[:2] + np.clip(self.p_anchor[:2] - com[:2], -0.05, 0.05)
+        ws = self._weight_shift(t, yaw=yaw_des)
+        ws_prev = None
+        if ws is not None:
+            if self.p_ws0 is None:
+                self.p_ws0 = (self.p_anchor if not self.has_box else com)[:2].copy()
+            self.p_c_des[:2] = self.p_ws0 + ws[0]
+            v_c_ref = v_c_ref.copy()
+            v_c_ref[:2] += ws[1]
+            # the MPC previews the sway itself (a straight-line extrapolation lags it)
+            ws_prev = [self._weight_shift(t + (i + 1) * self.mpc_dt, yaw=yaw_des, extend=True)
+                       for i in range(self.N)]
         hand_on_mpc = hand_on & use_hands
         v_des = v_c_ref
         # foot placement: Raibert velocity feedback toward a velocity that also corrects the CoM
@@ -443,6 +494,10 @@ class ControllerCore:
             st = stance_of_phase(ph) if walking else (1, 1)
             pc_i = self.p_c_des + v_des * dt * (i + 1)
             pc_i[2] = z_ref
+            vc_i = v_des
+            if ws_prev is not None:
+                pc_i[:2] = self.p_ws0 + ws_prev[i][0]
+                vc_i = np.array([ws_prev[i][1][0], ws_prev[i][1][1], 0.0])
             for m in range(2):
                 stance[i, m] = bool(st[m])
                 if not st[m]:
@@ -480,7 +535,7 @@ class ControllerCore:
             xr[0:3] = [0.0, self.pose.pitch, yaw_i]
             xr[3:6] = pc_i
             xr[6:9] = [0, 0, yaw_rate]
-            xr[9:12] = [v_des[0], v_des[1], 0.0]
+            xr[9:12] = [vc_i[0], vc_i[1], 0.0]
             xr[12:15] = [0, 0, box_yaw[i]]
             xr[15:18] = po_i
             xr[18:21] = [0, 0, yaw_rate]
