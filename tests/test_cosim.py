@@ -72,6 +72,24 @@ def test_inprocess_equals_multiprocess_to_the_bit(stand_runs):
     assert np.array_equal(B, C)
 
 
+def test_pushing_through_the_cosimulation_equals_the_inprocess_run(tmp_path):
+    """The 10 kg push (planner plan, hand contact, box friction) through the four processes:
+    the box is pushed, and the trajectory equals the in-process runner's bit for bit. 6 s:
+    approach, contact at ~2.8 s, ~3 s of pushing (the full 12.5 s run: kinopush run)."""
+    sc = load_scenario(ROOT / "scenarios" / "push_10kg.toml").with_overrides(run={"duration": 6.0})
+    summary = run_multiprocess(sc, run_dir=tmp_path / "mp")
+    assert summary["error"] is None and summary["ticks"] == sc.n_ticks
+    rec = read_recording(tmp_path / "mp")
+    mp_states = sorted({s.tick: s for s in rec[f"kinopush/{sc.run.name}/plant/state"]}.values(),
+                       key=lambda s: s.tick)
+    a = trajectory_arrays(mp_states)
+    assert a["p_WO"][-1, 0] - a["p_WO"][0, 0] > 0.3          # pushed (0.2 m/s, ~3 s)
+    assert np.degrees(np.max(np.abs(a["rpy_WB"][:, :2]))) < 10.0
+    assert rec[f"kinopush/{sc.run.name}/planner/plan"][0].ok == 1
+    ip = run_inprocess(sc)
+    assert np.array_equal(_state_matrix(mp_states), _state_matrix(ip.states))
+
+
 def test_killing_the_controller_ends_the_run_naming_it(tmp_path):
     sc = load_scenario(STAND).with_overrides(run={"duration": 30.0, "name": "killtest"})
     killed = {}
