@@ -50,7 +50,9 @@ def test_standing_multiprocess_physics(stand_runs):
     z = a["p_WB"][:, 2]
     assert np.max(np.abs(z - z[0])) < 0.03
     assert np.degrees(np.max(np.abs(a["rpy_WB"][:, :2]))) < 3.0
-    assert np.max(np.abs(a["p_WO"] - a["p_WO"][0])) < 1e-4  # the box is untouched
+    # the box is untouched: no horizontal motion; it only settles into the soft floor contact
+    assert np.max(np.abs(a["p_WO"][:, :2] - a["p_WO"][0, :2])) < 1e-4
+    assert np.max(np.abs(a["p_WO"][:, 2] - a["p_WO"][0, 2])) < 1e-3
     assert np.all(np.abs(a["tau"]) <= np.array([67.0 if i % 5 == 3 and i < 10 else 33.5 for i in range(16)]) + 1e-12)
     assert summary["error"] is None and summary["ticks"] == sc.n_ticks
     assert summary["real_time_factor"] > 0.3

@@ -70,6 +70,9 @@ def test_plant_is_deterministic_to_the_bit():
 def _slide(sc, force=120.0, n=1500):
     """Push the box with a scheduled force (no robot contact); return box x and diags."""
     p = PlantCore(scenario=sc, friction_model=friction_model_for(sc))
+    # diagnostics every tick: the cube's four soft corner contacts chatter (elliptic cones:
+    # friction std ~120 N about its -49 N mean), so 100 Hz samples alias the mean
+    p.DIAG_EVERY = 1
     p.reset()
     xs, diags = [], []
     for _ in range(n):
@@ -96,7 +99,7 @@ def test_box_slides_against_coulomb_friction(friction):
     coef = np.linalg.lstsq(np.vstack([np.ones_like(tt), tt, 0.5 * tt**2]).T, xs[s], rcond=None)[0]
     assert coef[2] == pytest.approx(a_exp, rel=0.05)
     fr = np.array([d.f_friction_box_W[0] for d in diags if 0.3 < d.tick * 0.001 < 1.1])
-    assert np.mean(fr) == pytest.approx(-mu * m * 9.81, rel=0.15)
+    assert np.mean(fr) == pytest.approx(-mu * m * 9.81, rel=0.05)
     assert np.all(fr <= 1e-9)  # friction never pushes the box forward
 
 

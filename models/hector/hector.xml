@@ -3,7 +3,11 @@
 <mujoco model="hector">
   <compiler angle="degree" autolimits="true"/>
 
-  <option timestep="0.001" integrator="implicitfast"/>
+  <!-- Elliptic friction cones with impratio 10: with MuJoCo's default pyramidal cones the soft
+       contacts let a loaded hand creep down the box face (1.4 cm/s on the 10 kg push: hands
+       0.42 -> 0.28 m in 10 s, trunk pitch 9 deg), which friction mu_hand 0.8 would not allow.
+       impratio > 1 makes the frictional constraint stiffer than the normal one (MuJoCo docs). -->
+  <option timestep="0.001" integrator="implicitfast" cone="elliptic" impratio="10"/>
 
   <default>
     <default class="hector">

@@ -69,9 +69,11 @@ class MapperCore:
         #: stance-foot torsion bound about the centre of pressure while pushing through a heading
         #: change (m, times F_z; None: off). Only for turning pushes (yaw waypoints or a yaw
         #: rate): the straight pushes (15/20 kg, disturbance) need the site torsion the MPC plans.
+        #: 0.005 m with elliptic friction cones (measured on push_turn: 0.004-0.005 pass, 0.002
+        #: and 0.01 fall; with the MPC planning foot torsion > 0 every variant fell at ~6 s).
         cmd = scenario.command
         turning = bool(cmd.yaw_waypoints) or abs(float(cmd.velocity[2])) > 0
-        self.cop_torsion = 0.002 if turning else None
+        self.cop_torsion = 0.005 if turning else None
         #: gain factor of the hand PD along the box face while in contact (0 = hybrid control:
         #: force along the face, PD only along the normal). A tangential PD fights the MPC's hand
         #: force: MuJoCo's soft friction lets a loaded contact creep (~3.5 cm/s down the face at
