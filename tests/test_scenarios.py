@@ -137,6 +137,20 @@ def test_hands_do_not_creep_down_the_box_face(push_10kg):
     assert np.max(np.abs(np.subtract(z[sc.run.duration], z[3.0]))) < 0.02
 
 
+def test_long_push_stays_upright():
+    """30 s of the 10 kg push (27 s of pushing at 0.2 m/s): no slow degradation. Before the
+    elliptic friction cones the hands crept down the face and the trunk pitched ~9 deg by 11 s
+    (falls followed at ~14 s in some runs). Measured now: box 5.57 m, roll/pitch 6.3 / 4.0 deg,
+    trunk height within 0.026 m, box yaw < 0.4 deg."""
+    sc = load_scenario(ROOT / "scenarios" / "push_10kg.toml").with_overrides(run={"duration": 30.0})
+    r = run_inprocess(sc)
+    a = trajectory_arrays(r.states, r.diags)
+    assert a["p_WO"][-1, 0] - a["p_WO"][0, 0] > 5.0
+    _upright(a, a["p_WB"][0, 2])
+    assert np.degrees(np.max(np.abs(a["yaw_WO"]))) < 5.0
+    assert np.max(a["tau_cmd_ratio"]) <= 1.0 + 1e-9
+
+
 # --------------------------------------------------------------------------- approach comparison
 @pytest.fixture(scope="module")
 def comparison(push_10kg):
