@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from kinopush.controller.gait import foothold, phase_at, stance_of_phase, swing_point
-from kinopush.controller.mpc import NU, NX, LocoManipMPC, MpcParams, S_inv, SparseLocoManipMPC, StageData
+from kinopush.controller.mpc import (NU, NX, CondensedLocoManipMPC, LocoManipMPC, MpcParams, S_inv,
+                                     SparseLocoManipMPC, StageData)
 
 TIGHT = dict(eps_abs=1e-9, eps_rel=1e-9, max_iter=200000, polishing=True)
 
@@ -153,13 +154,14 @@ def _new(cls, use_box=True, **kw):
                box_inertia=np.eye(3) * 0.4, use_box=use_box, **kw)
 
 
+@pytest.mark.parametrize("cls", [LocoManipMPC, CondensedLocoManipMPC])
 @pytest.mark.parametrize("seed,use_box,hand_on", [(0, False, (0, 0)), (1, False, (0, 0)),
                                                   (2, True, (0, 0)), (3, True, (1, 1))])
-def test_condensed_matches_sparse_reference(seed, use_box, hand_on):
-    """Condensation: the condensed QP (tight solve) has the sparse QP's solution and states."""
+def test_matches_sparse_reference(cls, seed, use_box, hand_on):
+    """Banded and condensed QPs (tight solves) have the sparse reference QP's solution and states."""
     sd, x0, I = _varied_stage(10, seed, hand_on=hand_on), _x0_moving(seed), np.diag([0.36, 0.33, 0.1])
     tau = np.linspace(-3, 3, 16)
-    c = _new(LocoManipMPC, use_box, osqp_settings=TIGHT)
+    c = _new(cls, use_box, osqp_settings=TIGHT)
     s = _new(SparseLocoManipMPC, use_box, osqp_settings=TIGHT)
     Uc, stc = c.solve(x0, sd, I_c_world=I, tau_offset=tau)
     Us, sts = s.solve(x0, sd, I_c_world=I, tau_offset=tau)
@@ -169,13 +171,40 @@ def test_condensed_matches_sparse_reference(seed, use_box, hand_on):
     assert np.allclose(c.predict(Us), X_sparse, atol=1e-5)
 
 
-@pytest.mark.parametrize("seed,use_box,hand_on", [(4, False, (0, 0)), (5, True, (1, 1)),
-                                                  (6, True, (0, 0))])
-def test_default_settings_match_tight_solve_over_a_sequence(seed, use_box, hand_on):
-    """Controller settings (warm-started, shifted) vs a tight solve: u_0 within max(1 N, 2%)."""
+@pytest.mark.parametrize("seed,use_box,hand_on", [(8, False, (0, 0)), (9, True, (1, 1)), (10, True, (1, 0))])
+def test_banded_is_the_condensed_qp(seed, use_box, hand_on):
+    """The banded QP (states as variables, fewer stage rows, its own scaling) has the condensed
+    QP's optimum: same inputs over the whole horizon, same objective, and its state variables
+    are the model's prediction."""
+    sd, x0, I = _varied_stage(10, seed, hand_on=hand_on), _x0_moving(seed), np.diag([0.36, 0.33, 0.1])
+    tau = np.linspace(-3, 3, 16)
+    b = _new(LocoManipMPC, use_box, osqp_settings=TIGHT)
+    c = _new(CondensedLocoManipMPC, use_box, osqp_settings=TIGHT)
+    Ub, stb = b.solve(x0, sd, I_c_world=I, tau_offset=tau)
+    Uc, stc = c.solve(x0, sd, I_c_world=I, tau_offset=tau)
+    assert stb == 0 and stc == 0
+    assert np.max(np.abs(Ub - Uc)) < 0.01
+    assert b.objective(Ub) == pytest.approx(c.objective(Uc), abs=1e-6)
+    dev = b.prev_x.reshape(10, b.nv)[:, b.nus:]               # the QP's state variables
+    assert np.allclose(b.predict(Ub)[:, b._d], b._xf[:, b._d] + dev, atol=1e-8)
+    # the condensed form handed to the benchmark's qpOASES solve is the QP just solved
+    for mb, mc in zip(b.qp_matrices(), c.qp_matrices()):
+        assert np.array_equal(mb, mc)
+
+
+_SEQ = [(4, False, (0, 0)), (5, True, (1, 1)), (6, True, (0, 0))]
+_SEQ_MORE = [(14, False, (0, 0)), (15, True, (1, 1)), (16, True, (0, 0))]
+
+
+# the condensed QP's settings (eps 1e-5 + polishing) miss the tolerance once on _SEQ_MORE
+@pytest.mark.parametrize("cls,seed,use_box,hand_on", [(LocoManipMPC, *c) for c in _SEQ + _SEQ_MORE]
+                         + [(CondensedLocoManipMPC, *c) for c in _SEQ])
+def test_default_settings_match_tight_solve_over_a_sequence(cls, seed, use_box, hand_on):
+    """Default settings (warm-started, shifted) vs a tight solve of the condensed QP: u_0 within
+    max(1 N, 2%) over a sequence of unrelated problems (a poor warm start, harder than a run)."""
     I = np.diag([0.36, 0.33, 0.1])
-    fast = _new(LocoManipMPC, use_box)
-    tight = _new(LocoManipMPC, use_box, osqp_settings=TIGHT)
+    fast = _new(cls, use_box)
+    tight = _new(CondensedLocoManipMPC, use_box, osqp_settings=TIGHT)
     for k in range(8):
         sd, x0 = _varied_stage(10, seed * 100 + k, hand_on=hand_on), _x0_moving(seed * 100 + k)
         Uf, stf = fast.solve(x0, sd, I_c_world=I)

@@ -1,4 +1,4 @@
-"""Loco-manipulation MPC (paper "Humanoid Loco-manipulation MPC"), condensed dense QP on OSQP.
+"""Loco-manipulation MPC (paper "Humanoid Loco-manipulation MPC"), banded QP on OSQP.
 
 State (27): x = [Theta_c, p_c, omega_c, v_c, Theta_o, p_o, omega_o, v_o, g]
   Theta = roll, pitch, yaw (ZYX); omega in world axes; g = (0, 0, -9.81) (constant state, so the
@@ -26,8 +26,39 @@ Continuous model (forward Euler, x[i+1] = (I + A_i dt) x[i] + B_i dt u[i]):
 Cost (1/2 scaled): sum_i ||x_{i+1} - x_ref,i||_Q^2 + ||u_f,i||_R^2 + ||F_h,i - F_h_ref,i||_S^2, all
 diagonal.
 
-Condensed QP (:class:`LocoManipMPC`, the controller's): the decision vector is U = [u_0 ..
-u_{N-1}] only (160). The predicted states are X = X_free + Su U; the model's structure gives Su
+The same QP is written in two exact forms (same model, cost and feasible set, so the same
+optimum; tests/test_control.py checks it): the banded QP that the controller solves and the
+condensed QP it was solving before, kept as the reference and handed to qpOASES by the benchmark.
+
+Banded QP (:class:`LocoManipMPC`, the controller's): per stage the variables are [u_i, d_{i+1}],
+d = x - X_free the deviation of the predicted state from the free response (below), so the
+dynamics rows f (d_{i+1} - d_i - dt K_i d_i,vel - B_i dt u_i) = 0 (d_0 = 0, f = DYN_ROW_SCALE)
+have zero bounds and g drops out. Only the deviations that matter are variables: those the cost
+weights or that feed one through an integrator block, less the ones no input moves (v_o,z): 20 of
+24 with the paper's Q, 12 without the box. P = diag(R, Q) is constant, so an update changes only
+q, l, u and Ax, and the KKT matrix is banded: its refactorisation costs ~0.07 ms, against ~1 ms
+for the dense 160x160 block that every Px update of the condensed QP refactorised. Stage rows:
+the input bounds that are -inf..inf unless the input is fixed at zero (foot F_x, F_y, M; hand
+forces) are left out, and a fixed-zero input is expressed by the remaining rows instead: a swing
+foot by F_z = 0 and one row each of pyramid x, y, CoP and torsion at 0..0 (the other four rows
+-inf..inf, so no redundant active rows), a hand off contact by its box-frame rows f_x = f_y = 0,
+f_z - mu f_x = 0. Same feasible set; 42 stage rows + 20 dynamics rows per stage: 360 variables x
+620 rows with the box, 220 x 400 without. Scaling: OSQP's own is off (scaling=0); the class
+equilibrates the QP once, on the first QP, with OSQP's modified Ruiz iteration except that the
+cost scale comes from P alone. OSQP's takes max(mean |P col|, |q|_inf), and |q| is Q times the
+tracking error (1e2..1e3 here), so its cost scale shrinks and its dual tolerance loosens exactly
+along the nearly flat directions of the cost (see CONDENSED_OSQP_SETTINGS): that, not ADMM, is
+why the condensed QP needed eps 1e-5 + polishing. With the P-only cost scale ADMM at eps_rel
+1e-4 is already within ~0.04 N of the tight solve and has found the active set, so polishing (an
+exact solve on it) succeeds on 97-99% of the push QPs and u_0 is the QP's optimum; when it fails
+ADMM goes on to eps_rel 1e-5 and polishes again (why exact: OSQP_SETTINGS). A fixed scaling also
+spares the Ruiz passes OSQP re-runs on every matrix update. Cost per update pushing (medians):
+build 0.2 ms, update + refactorisation 0.1 ms, ~30 iterations 0.4 ms, polishing 0.37 ms. The build writes the varying
+entries into a preallocated (stage, row, column) array and gathers Ax with one precomputed
+index; the only per-stage loop is the 10-step free response.
+
+Condensed QP (:class:`CondensedLocoManipMPC`, the previous controller's): the decision vector
+is U = [u_0 .. u_{N-1}] only (160). The predicted states are X = X_free + Su U; the model's structure gives Su
 in closed form (no per-stage recursion over matrices): the velocity-type rows (omega, v of robot
 and box) are pure sums, Su[i, vel, j] = B_j (j <= i), and the integrator rows (Theta, p) are
 Su[i, pos, j] = (C_i - C_j) B_j,vel (j < i) with C_k = dt sum_{m<=k} K_m the running sum of the
@@ -45,20 +76,19 @@ polishing fail); per hand (box frame, f = R_oz^T F): F_min <= f_x <= F_max, f_y 
 gravity torques moved to the bounds). Without the box in the MPC (``use_box=False``) the hand
 inputs are always zero and are left out with their rows (100 variables, 36 rows per stage).
 
-OSQP is set up ONCE with the dense upper-triangle pattern of H and the fixed block-diagonal
-pattern of the constraints; every solve updates q, l, u, Px, Ax and warm-starts from the previous
-solution shifted by one stage (primal and dual); settings in :data:`OSQP_SETTINGS` (polishing on,
-see there why). All numbers are built with vectorised numpy; the only per-stage Python loops are
-the 10-step free response (27-vectors) and one small product per stage block of H.
+Both classes set OSQP up ONCE (fixed sparsity: for the condensed QP the dense upper triangle of
+H and the block-diagonal constraints) and then update it (banded: q, l, u, Ax; condensed: also
+Px) and warm-start it from the previous solution shifted by one stage (primal and dual);
+settings in :data:`OSQP_SETTINGS` and :data:`CONDENSED_OSQP_SETTINGS`.
 
 Status semantics of ``solve``: (U (N, 16), 0) when OSQP reports solved (or solved inaccurate)
 with a finite solution; (None, 1) otherwise (infeasible, max_iter, non-finite, invalid data);
 the caller (ControllerCore.step) then falls back (shifted previous solution or a static
 distribution). ``solve_s`` (build + solve) and ``build_s`` hold the last update's wall times.
 
-:class:`SparseLocoManipMPC` is the previous sparse formulation (z = [x_1..x_N, u_0..u_{N-1}],
-dynamics as equality rows, per-stage Python loops). It is not used by the controller; it is kept
-as an independent reference for the condensation (tests/test_control.py).
+:class:`SparseLocoManipMPC` is an older sparse formulation (z = [x_1..x_N, u_0..u_{N-1}], full
+states, dynamics as equality rows, per-stage Python loops: slow to build). It is not used by the
+controller; it is kept as an independent reference for both forms (tests/test_control.py).
 """
 from __future__ import annotations
 
@@ -92,15 +122,65 @@ ROWS_PER_STAGE = 16 + 2 * 8 + 2 * 4 + 16
 # row offsets inside a stage block
 R_BOUND, R_FOOT, R_HAND, R_TAU = 0, 16, 32, 40
 
-#: OSQP settings of the condensed QP. The paper's cost is nearly flat along "move force from
+#: OSQP settings of the condensed QP (:class:`CondensedLocoManipMPC`). The paper's cost is nearly flat along "move force from
 #: stage 0 to stage 1" (curvature ~R = 1e-4 against ~300 for the stiff directions, cond(H) ~3e6),
 #: so ADMM alone leaves u_0 off by tens of N at eps 1e-3..1e-4 (the old sparse QP at eps 1e-3
 #: was off by up to 65 N walking). Polishing (an exact solve on the active set ADMM finds) fixes
 #: that once the active set is right: at eps 1e-5 the stage-0 forces match a tight reference
-#: (eps 1e-9) to < 0.4 N walking (recorded runs; tests/test_control.py checks it).
+#: (eps 1e-9) to < 0.4 N walking (recorded runs; tests/test_control.py checks it). (Much of the
+#: error at eps 1e-3..1e-4 comes from OSQP's cost scaling, not from ADMM: see the module docstring.)
+#: Cost per update pushing: build 0.55 ms, Px/Ax update (re-equilibration + refactorisation of the
+#: dense KKT block) 1.3 ms, ~70 iterations 0.9 ms, polishing 0.76 ms: median 4.4 ms.
+CONDENSED_OSQP_SETTINGS = dict(verbose=False, warm_starting=True, polishing=True, eps_abs=1e-5, eps_rel=1e-5,
+                     max_iter=4000, scaling=10, adaptive_rho=True, check_termination=10,
+                     check_dualgap=False)
+
+#: OSQP settings of the banded QP (:class:`LocoManipMPC`, the controller's); scaling=0 because the
+#: class scales the QP itself (module docstring). ADMM to eps_rel 1e-4, then polishing: u_0 is the
+#: QP's optimum (the benchmark's qpOASES solve of the condensed form agrees to ~1e-9 N). When
+#: polishing fails (active set not found yet: 2-3% of the push QPs; most push_turn QPs, where it
+#: fails at any eps) ADMM goes on from its iterate to eps_rel RETRY_EPS_REL and polishes again;
+#: polished or not, u_0 is then within ~0.02 N. Why exact rather than close: the closed loop is
+#: chaotic. 1 mN of noise on an exact u_0 (4 seeds) spreads push_disturbance's final box yaw over
+#: 1.8..4.0 deg (its test allows 3), and before the elliptic-cone plant it made the 20 kg push fall
+#: in 3 of 4 runs; so every inexact solver gives a trajectory of its own, the exact one the
+#: tight-solve closed loop. Alternatives measured on recorded closed-loop QPs (push_10kg,
+#: walk_forward, push_turn, push_disturbance; error = max |u_0 - tight| / max(1 N, 2% max|u_0|)):
+#: ADMM alone at eps 1e-4: errors <= 0.14, 0.11 on the random problems of tests/test_control.py,
+#: median 0.95 ms pushing (30 iterations) but an arbitrary trajectory; ADMM alone at eps 1e-3: 0.98
+#: on the random problems (no margin); eps 1e-5 + polishing: every push QP polished, 50-80 iterations
+#: (1.5-1.9 ms); alpha 1.8, sigma 1e-4, rho 1e-2 / 1e-3, adaptive_rho_interval 10 / 20 / 25,
+#: check_termination 5 / 25, polish_refine_iter 10: no better.
 OSQP_SETTINGS = dict(verbose=False, warm_starting=True, polishing=True, eps_abs=1e-5, eps_rel=1e-5,
                      max_iter=4000, scaling=10, adaptive_rho=True, check_termination=10,
                      check_dualgap=False)
+
+#: OSQP settings of the banded QP (:class:`LocoManipMPC`, the controller's); scaling=0 because the
+#: class scales the QP itself (module docstring). Measured on recorded closed-loop QP sequences
+#: (push_10kg, walk_forward, push_turn, push_disturbance) against a tight solve of the condensed QP
+#: (eps 1e-9), as max |u_0 error| / max(1 N, 2% max|u_0|): eps 1e-4 (these settings) 0.013 / 0.14 /
+#: 0.06 / 0.05, pushing in 30 iterations median (max 90), and 0.11 on the unrelated random problems
+#: of tests/test_control.py (80 median); eps 1e-3: the same 30 median pushing but 0.98 on the
+#: random problems (no margin); eps 1e-5: 50 iterations pushing, errors 10x smaller. Polishing
+#: brings nothing here: +0.4 ms (its reduced KKT is factorised from scratch) and OSQP's active-set
+#: guess failed on ~40% of the push QPs at eps 1e-4. alpha 1.8, rho 1e-2 / 1e-3,
+#: adaptive_rho_interval 25, check_termination 25: no better (within the timing noise).
+OSQP_SETTINGS = dict(verbose=False, warm_starting=True, polishing=True, eps_abs=1e-5, eps_rel=1e-4,
+                     max_iter=4000, scaling=0, adaptive_rho=True, check_termination=10,
+                     check_dualgap=False)
+#: Scale of the banded QP's dynamics rows before the equilibration (10 Ruiz passes do not undo it):
+#: it sets how hard ADMM holds the dynamics against the cost. Push iterations at eps 1e-4, median /
+#: max: 1e2 60/110, 1e3 30/110, 1e4 30/90, 1e5 40/80 (1e5 also less accurate).
+DYN_ROW_SCALE = 1e4
+#: Ruiz passes of the banded QP's own (fixed) equilibration
+RUIZ_ITER = 10
+#: eps_rel of the banded QP's second ADMM pass when polishing fails on the first (None: no retry)
+RETRY_EPS_REL = 1e-5
+
+# stage rows of the banded QP, as indices into the 56-row stage block of _stage_constraints: the
+# F_z bounds, the foot rows, the hand rows, the torque rows (module docstring)
+_BANDED_ROWS_BOX = np.r_[8, 11, R_FOOT:ROWS_PER_STAGE]
+_BANDED_ROWS_NOBOX = np.r_[8, 11, R_FOOT:R_FOOT + 16, R_TAU:R_TAU + 10]
 
 # the blocks of A the model reads for stages 1..N-1 (see the module docstring)
 _A_MASK = np.zeros((NX, NX), bool)
@@ -112,6 +192,7 @@ _A_MASK[V_O, 26] = True
 _VEL_ROWS = np.r_[6:12, 18:24]
 _INTEGRATORS = ((TH_C, W_C), (P_C, V_C), (TH_O, W_O), (P_O, V_O))
 _INT_ROWS = np.r_[0:6, 12:18]
+_VEL_OF = {int(s): k for k, s in enumerate(_VEL_ROWS)}      # state -> row of B's velocity rows
 
 
 def skew(r):
@@ -320,8 +401,9 @@ class _MpcBase:
         return C, lo, hi
 
 
-class LocoManipMPC(_MpcBase):
-    """Condensed MPC (the controller's). ``solve(x0, sd, I_c_world=, tau_offset=) -> (U, status)``.
+class CondensedLocoManipMPC(_MpcBase):
+    """Condensed MPC (the previous controller's; now the reference form of the same QP and the
+    one the benchmark hands to qpOASES). ``solve(x0, sd, I_c_world=, tau_offset=) -> (U, status)``.
 
     Without the box (``use_box=False``) the hand inputs are always zero: they and their rows
     (hand bounds, box-frame rows, arm torque rows) are left out of the QP (100 variables instead
@@ -333,7 +415,7 @@ class LocoManipMPC(_MpcBase):
         super().__init__(p, box_mass=box_mass, box_h=box_h, mu_ground=mu_ground,
                          box_inertia=box_inertia, use_box=use_box)
         N = self.N
-        self.settings = dict(OSQP_SETTINGS, **(osqp_settings or {}))
+        self.settings = dict(CONDENSED_OSQP_SETTINGS, **(osqp_settings or {}))
         # inputs and stage rows in the QP
         if use_box:
             self._ic = np.arange(NU)
@@ -502,6 +584,357 @@ class LocoManipMPC(_MpcBase):
         H, q = self.qp_matrices()[:2]
         z = np.asarray(U)[:, self._ic].ravel()
         return 0.5 * z @ H @ z + q @ z
+
+
+class LocoManipMPC(_MpcBase):
+    """Banded MPC (the controller's). ``solve(x0, sd, I_c_world=, tau_offset=) -> (U, status)``.
+
+    Same QP as :class:`CondensedLocoManipMPC` (same model, cost and feasible set), written with
+    the predicted state deviations as variables so that P is constant and the KKT matrix banded;
+    see the module docstring. Without the box (``use_box=False``) the hand inputs, the box states
+    and their rows are left out; U still has 16 columns (hands 0). ``last_iter`` counts the ADMM
+    iterations of both passes; ``last_polished`` tells whether the returned solution is polished.
+    """
+
+    def __init__(self, p: MpcParams, *, box_mass: float, box_h: float, mu_ground: float,
+                 box_inertia: np.ndarray, use_box: bool = True, osqp_settings: dict | None = None,
+                 dyn_scale: float = DYN_ROW_SCALE, ruiz_iter: int = RUIZ_ITER,
+                 retry_eps_rel: float | None = RETRY_EPS_REL):
+        super().__init__(p, box_mass=box_mass, box_h=box_h, mu_ground=mu_ground,
+                         box_inertia=box_inertia, use_box=use_box)
+        N = self.N
+        self._init_args = (p, dict(box_mass=box_mass, box_h=box_h, mu_ground=mu_ground,
+                                   box_inertia=box_inertia, use_box=use_box))
+        self.settings = dict(OSQP_SETTINGS, **(osqp_settings or {}))
+        self.dyn_scale, self.ruiz_iter = float(dyn_scale), int(ruiz_iter)
+        self.retry_eps_rel = retry_eps_rel
+        self.last_polished = False
+        f = self.dyn_scale
+        self._ic = ic = np.arange(NU) if use_box else np.arange(6, NU)
+        self._rows = rows = _BANDED_ROWS_BOX if use_box else _BANDED_ROWS_NOBOX
+        nus, ncs = len(ic), len(rows)
+        rpos = {r: k for k, r in enumerate(rows)}              # 56-row index -> banded stage row
+        cpos = {c: k for k, c in enumerate(ic)}                # input index -> QP column
+        # state deviations kept as variables: those the cost sees (Q > 0) or that feed one through
+        # an integrator block, among those the inputs can move (v_o,z has no input: it stays 0)
+        Bp = self._vel_input_pattern()[:, ic]                  # (12, nus) structural nonzeros
+        live = np.zeros(24, bool)
+        live[_VEL_ROWS] = Bp.any(axis=1)
+        for rs, cs in _INTEGRATORS:
+            live[rs] = live[cs].any()
+        need = self.Qd[:24] > 0
+        for rs, cs in _INTEGRATORS:
+            if need[rs].any():
+                need[cs] = True
+        d = np.flatnonzero(live & need)
+        nd = len(d)
+        kpos = {s: k for k, s in enumerate(d)}
+        nv, nrl = nus + nd, ncs + nd
+        self._d = d
+        self.nus, self.ncs, self.nd, self.nv, self.nrl = nus, ncs, nd, nv, nrl
+        self.nu = N * nus                     # inputs (as in the condensed QP)
+        self.nz, self.nc = N * nv, N * nrl    # QP variables and rows
+        # local pattern of one stage: rows [stage rows (ncs), dynamics rows (nd)],
+        # columns [u_i (nus), d_{i+1} (nd), d_i (nd)] (d_i: the previous stage's state columns)
+        M = np.zeros((nrl, nus + 2 * nd), bool)
+        M[:ncs, :nus] = self._mask_s[np.ix_(rows, ic)]
+        V = np.zeros((N, nrl, nus + 2 * nd))                   # values, same layout
+        V[:, :ncs, :nus] = self._C0[np.ix_(rows, ic)]          # constant stage-row entries
+        m, dt = p.mass, p.dt
+        ir_, ic_, i_s, i_c = [], [], [], []
+        for k, s in enumerate(d):
+            r = ncs + k
+            M[r, nus + k] = M[r, nv + k] = True
+            V[:, r, nus + k], V[:, r, nv + k] = f, -f
+            if s in _VEL_OF:
+                M[r, :nus] = Bp[_VEL_OF[s]]
+            for rs, cs in _INTEGRATORS:
+                if rs.start <= s < rs.stop:
+                    for c in range(cs.start, cs.stop):
+                        if c in kpos:      # a dropped velocity state is 0: so is its entry
+                            M[r, nv + kpos[c]] = True
+                            ir_ += [r]
+                            ic_ += [nv + kpos[c]]
+                            i_s += [s]
+                            i_c += [c]
+        # constant input entries of the dynamics rows: v_c <- forces (1/m), v_o <- hands (D/m_o)
+        for a in range(3):
+            if a + 9 in kpos:
+                for k in range(4):
+                    if 3 * k + a in cpos:
+                        V[:, ncs + kpos[a + 9], cpos[3 * k + a]] = -f * dt * (-1.0 if k < 2 else 1.0) / m
+            if use_box and a < 2 and a + 21 in kpos:
+                for n in range(2):
+                    V[:, ncs + kpos[a + 21], cpos[3 * n + a]] = -f * dt / self.m_o
+        self._int = (np.array(ir_, int), np.array(ic_, int), np.array(i_s, int), np.array(i_c, int))
+        self._wc = ncs + np.array([kpos[s] for s in range(6, 9)])          # omega_c rows
+        self._wo = ncs + np.array([kpos[s] for s in range(18, 21) if s in kpos], int)
+        self._wo_s = np.array([s - 18 for s in range(18, 21) if s in kpos], int)
+        # varying stage-row entries: leg torque rows (forces: -J^T, moments: -(J_w^T L_f)),
+        # hand box-frame rows (Rz(yaw_o)^T), arm torque rows (J^T)
+        self._leg = [(rpos[R_TAU + 5 * k], cpos[U_F[k]], cpos[U_M[k]]) for k in range(2)]
+        if use_box:
+            self._hand = [(rpos[R_HAND + 4 * n], cpos[U_H[n]], rpos[R_TAU + 10 + 3 * n]) for n in range(2)]
+        # global CSC pattern; each nonzero is read from V[stage, local row, local column]
+        lr, lc = np.nonzero(M)
+        st = np.repeat(np.arange(N), len(lr))
+        lr, lc = np.tile(lr, N), np.tile(lc, N)
+        keep = ~((st == 0) & (lc >= nv))                       # stage 0: x_0 is data, not a variable
+        st, lr, lc = st[keep], lr[keep], lc[keep]
+        grow = st * nrl + lr
+        gcol = np.where(lc < nv, st * nv + lc, (st - 1) * nv + nus + (lc - nv))
+        o = np.lexsort((grow, gcol))
+        self._A_flat = np.ravel_multi_index((st[o], lr[o], lc[o]), V.shape)
+        self._A_rows = grow[o]
+        self._A_cols = gcol[o]
+        self._A_indptr = np.concatenate([[0], np.cumsum(np.bincount(gcol[o], minlength=self.nz))])
+        self._V = V
+        # bounds: per foot, the rows [F_z bound, 8 foot rows] in stance and in swing (a swing foot's
+        # inputs fixed at 0 through F_z = 0 and one row each of pyramid x, y, CoP, torsion; the
+        # other four left free, so no redundant active rows); per hand [4 box-frame rows] on / off
+        # (f_x = f_y = 0 and f_z - mu f_x = 0: the hand force is 0)
+        self._foot_rows = [np.array([rpos[U_F[k] + 2]] + [rpos[R_FOOT + 8 * k + j] for j in range(8)])
+                           for k in range(2)]
+        if use_box:
+            self._hand_rows = [np.array([rpos[R_HAND + 4 * n + j] for j in range(4)]) for n in range(2)]
+        self._tau_rows = np.array([rpos[r] for r in rows if r >= R_TAU])
+        self._tau_idx = rows[rows >= R_TAU] - R_TAU
+        self._lo = np.zeros((N, nrl))
+        self._hi = np.zeros((N, nrl))
+        self._q = np.zeros((N, nv))
+        # P = diag(R per input, Q per kept state), constant: never updated
+        self._Pdiag = np.tile(np.concatenate([np.maximum(self.Rd[ic], 1e-8), self.Qd[d]]), N)
+        self._S6 = np.tile(self.p.S, 2)
+        self._scale = None
+        self._cond = None
+        self.prev_U = None
+        self.prev_y = None
+
+    def _vel_input_pattern(self):
+        """(12, NU) bool: structural nonzeros of the velocity rows of B (see _vel_input_matrix)."""
+        B = np.zeros((12, NU), bool)
+        B[0:3] = True                                          # omega_c: every input
+        for k in range(4):
+            B[3:6, 3 * k:3 * k + 3] |= np.eye(3, dtype=bool)   # v_c: the four forces
+        if self.use_box:
+            B[6:9, 0:6] = True                                 # omega_o: hand forces
+            for n in range(2):
+                B[9:11, 3 * n:3 * n + 2] |= np.eye(2, dtype=bool)   # v_o: D = diag(1, 1, 0)
+        return B
+
+    # ------------------------------------------------------------------ build
+    def build(self, x0, sd: StageData, *, I_c_world, tau_offset=None):
+        """Banded QP data, unscaled: (Ax in the fixed CSC pattern, q, l, u); P is the constant diagonal."""
+        p, N, dt, f, ncs = self.p, self.N, self.p.dt, self.dyn_scale, self.ncs
+        V = self._V
+        I_inv = np.linalg.inv(I_c_world)
+        A = np.asarray(sd.A, float)                            # (N, 27, 27)
+        # dynamics rows: omega_c <- all inputs, omega_o <- hands (the constant ones are preset)
+        fd = -f * dt
+        IKh = I_inv @ skew_batch(sd.r_h)                       # (N, 2, 3, 3)
+        IKf = I_inv @ skew_batch(sd.r_f)
+        yf = np.asarray(sd.foot_yaw, float)
+        sy, cy = np.sin(yf), np.cos(yf)
+        wc = V[:, self._wc]                                    # (N, 3, cols) copy
+        for k in range(2):
+            _, cf, cm = self._leg[k]
+            wc[:, :, cf:cf + 3] = IKf[:, k] * fd
+            # I^-1 L_f, L_f = [[-sin, 0], [cos, 0], [0, 1]]
+            wc[:, :, cm] = (I_inv[:, 1][None] * cy[:, k, None] - I_inv[:, 0][None] * sy[:, k, None]) * fd
+            wc[:, :, cm + 1] = I_inv[:, 2][None] * fd
+        if self.use_box:
+            IKo = self.I_o_inv @ skew_batch(sd.r_ho)
+            for n in range(2):
+                _, ch, _ = self._hand[n]
+                wc[:, :, ch:ch + 3] = IKh[:, n] * -fd
+                V[:, self._wo, ch:ch + 3] = IKo[:, n][:, self._wo_s] * fd
+        V[:, self._wc] = wc
+        ir_, ic_, i_s, i_c = self._int
+        V[:, ir_, ic_] = A[:, i_s, i_c] * fd                   # integrator blocks (S^-1, identity)
+        # stage rows: leg torque rows -(J^T [F; L_f M]), hand box-frame rows, arm torque rows
+        J_leg, J_arm = np.asarray(sd.J_leg, float), np.asarray(sd.J_arm, float)
+        for k in range(2):
+            r, cf, cm = self._leg[k]
+            Jw = J_leg[k, 3:]
+            V[:, r:r + 5, cf:cf + 3] = -J_leg[k, :3].T
+            V[:, r:r + 5, cm] = sy[:, k, None] * Jw[0] - cy[:, k, None] * Jw[1]
+            V[:, r:r + 5, cm + 1] = -Jw[2]
+        if self.use_box:
+            c, s = np.cos(sd.box_yaw), np.sin(sd.box_yaw)
+            mh = self._mu_h
+            H4 = np.zeros((N, 4, 3))
+            H4[:, 0, 0], H4[:, 0, 1] = c, s
+            H4[:, 1, 0], H4[:, 1, 1] = -s, c
+            H4[:, 2, 0], H4[:, 2, 1], H4[:, 2, 2] = -mh * c, -mh * s, 1.0
+            H4[:, 3, 0], H4[:, 3, 1], H4[:, 3, 2] = mh * c, mh * s, 1.0
+            for n in range(2):
+                rh, ch, rt = self._hand[n]
+                V[:, rh:rh + 4, ch:ch + 3] = H4
+                V[:, rt:rt + 3, ch:ch + 3] = J_arm[n].T
+        Ax = V.ravel()[self._A_flat]
+        # bounds (dynamics rows 0)
+        L, Hh = self._lo, self._hi
+        inf = np.inf
+        st = np.asarray(sd.stance, bool)
+        f_st_lo = np.array([p.f_foot_min, -inf, 0, -inf, 0, 0, -inf, 0, -inf])
+        f_st_hi = np.array([p.f_foot_max, 0, inf, 0, inf, inf, 0, inf, 0])
+        f_sw_lo = np.array([0.0, 0, -inf, 0, -inf, 0, -inf, 0, -inf])
+        f_sw_hi = np.array([0.0, 0, inf, 0, inf, 0, inf, 0, inf])
+        for k in range(2):
+            s_ = st[:, k, None]
+            L[:, self._foot_rows[k]] = np.where(s_, f_st_lo, f_sw_lo)
+            Hh[:, self._foot_rows[k]] = np.where(s_, f_st_hi, f_sw_hi)
+        if self.use_box:
+            on = np.asarray(sd.hand_on, bool)
+            h_on_lo, h_on_hi = np.array([p.f_hand_min, 0, -inf, 0]), np.array([p.f_hand_max, 0, 0, inf])
+            h_off_lo, h_off_hi = np.array([0.0, 0, 0, -inf]), np.array([0.0, 0, 0, inf])
+            for n in range(2):
+                o_ = on[:, n, None]
+                L[:, self._hand_rows[n]] = np.where(o_, h_on_lo, h_off_lo)
+                Hh[:, self._hand_rows[n]] = np.where(o_, h_on_hi, h_off_hi)
+        tmax = (self.tau_max * p.tau_margin)[self._tau_idx]
+        tau_off = 0.0 if tau_offset is None else np.asarray(tau_offset, float)[self._tau_idx]
+        L[:, self._tau_rows] = -tmax - tau_off
+        Hh[:, self._tau_rows] = tmax - tau_off
+        # free response x_1..x_N from x0 (stage 0 with the whole A_0, then the model's blocks)
+        Am = A * _A_MASK
+        xf = np.empty((N, NX))
+        x = x0 + dt * (A[0] @ x0)
+        xf[0] = x
+        for i in range(1, N):
+            x = x + dt * (Am[i] @ x)
+            xf[i] = x
+        d, q = self._d, self._q
+        q[:, self.nus:] = self.Qd[d] * (xf[:, d] - sd.x_ref[:, d])
+        if self.use_box:
+            q[:, :6] = -self._S6 * np.asarray(sd.F_h_ref)
+        self._xf, self._Ad, self._I_inv = xf, A, I_inv
+        return Ax, q.ravel(), L.ravel(), Hh.ravel()
+
+    def _equilibrate(self, Ax):
+        """Fixed scaling (D variables, E rows, c cost) from the first QP: modified Ruiz on the KKT
+        matrix [P A^T; A 0] as OSQP's own, but the cost scale from P alone (see OSQP_SETTINGS)."""
+        P = self._Pdiag.copy()
+        A = sparse.csc_matrix((np.abs(Ax), self._A_rows, self._A_indptr), shape=(self.nc, self.nz))
+        D, E, c = np.ones(self.nz), np.ones(self.nc), 1.0
+
+        def lim(v):
+            v = np.where(v < 1e-4, 1.0, v)
+            return np.clip(v, 1e-4, 1e4)
+        for _ in range(self.ruiz_iter):
+            Dt = 1.0 / np.sqrt(lim(np.maximum(P, A.max(axis=0).toarray().ravel())))
+            Et = 1.0 / np.sqrt(lim(A.max(axis=1).toarray().ravel()))
+            P *= Dt * Dt
+            A = sparse.diags(Et) @ A @ sparse.diags(Dt)
+            D *= Dt
+            E *= Et
+            ct = 1.0 / float(lim(np.array([P.mean()]))[0])
+            P *= ct
+            c *= ct
+        self._scale = (D, E, c, E[self._A_rows] * D[self._A_cols])
+
+    def _expand(self, z):
+        U = np.zeros((self.N, NU))
+        U[:, self._ic] = z.reshape(self.N, self.nus)
+        return U
+
+    def predict(self, U):
+        """Predicted states x_1..x_N (N, 27) of the last build for inputs U (N, 16) (the model's
+        recursion on the deviations from the free response, all 24 u-dependent rows)."""
+        U = np.asarray(U, float)
+        Bv = self._vel_input_matrix(self._last_args[1], self._I_inv)
+        X = self._xf.copy()
+        dx = np.zeros(24)
+        for i in range(self.N):
+            if i > 0:
+                inc = [self.p.dt * self._Ad[i][rs, cs] @ dx[cs] for rs, cs in _INTEGRATORS]
+                for (rs, _), v in zip(_INTEGRATORS, inc):
+                    dx[rs] += v
+            dx[_VEL_ROWS] += Bv[i] @ U[i]
+            X[i, :24] += dx
+        return X
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, x0, sd: StageData, *, I_c_world: np.ndarray, tau_offset=None):
+        """Build from the current state and solve; returns (U (N, 16) or None, status 0 ok / 1 failed)."""
+        t0 = time.perf_counter()
+        Ax, q, lo, hi = self.build(x0, sd, I_c_world=I_c_world, tau_offset=tau_offset)
+        self._last_args = (x0, sd, I_c_world, tau_offset)
+        if self._scale is None:
+            self._equilibrate(Ax)
+        D, E, c, fA = self._scale
+        Ax, q, lo, hi = Ax * fA, (c * D) * q, E * lo, E * hi
+        t1 = time.perf_counter()
+        try:
+            if self.solver is None:
+                P = sparse.diags(c * D * D * self._Pdiag, format="csc")
+                A = sparse.csc_matrix((Ax, self._A_rows, self._A_indptr), shape=(self.nc, self.nz))
+                solver = osqp.OSQP()
+                solver.setup(P=P, q=q, A=A, l=lo, u=hi, **self.settings)
+                self.solver = solver
+            else:
+                self.solver.update(q=q, l=lo, u=hi, Ax=Ax)
+                if self.prev_ok:
+                    # shift the previous solution by one stage (primal and dual), scaled
+                    x = self.prev_x.reshape(self.N, self.nv)
+                    y = self.prev_y.reshape(self.N, self.nrl)
+                    self.solver.warm_start(x=np.concatenate([x[1:].ravel(), x[-1]]) / D,
+                                           y=np.concatenate([y[1:].ravel(), y[-1]]) * (c / E))
+            res = self.solver.solve(raise_error=False)
+            n_iter = res.info.iter
+            self.last_polished = res.info.status_polish == 1
+            if self.retry_eps_rel and self.settings["polishing"] and not self.last_polished \
+                    and res.info.status_val == osqp.SolverStatus.OSQP_SOLVED:
+                # polishing failed (active set not found yet): go on from the current iterate
+                # (OSQP warm-starts from it) at the tighter tolerance, and polish again
+                self.solver.update_settings(eps_rel=self.retry_eps_rel)
+                res = self.solver.solve(raise_error=False)
+                self.solver.update_settings(eps_rel=self.settings["eps_rel"])
+                n_iter += res.info.iter
+                self.last_polished = res.info.status_polish == 1
+            st = res.info.status_val
+            ok = st in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE) \
+                and res.x is not None and np.all(np.isfinite(res.x))
+            self.last_status = res.info.status
+            self.last_iter = n_iter
+        except osqp.OSQPException as exc:    # invalid data (e.g. l > u): a failed solve
+            ok = False
+            self.last_status, self.last_iter = f"data error {exc}", 0
+        if ok:
+            self.prev_x, self.prev_y = res.x * D, res.y * (E / c)
+            U = self._expand(self.prev_x.reshape(self.N, self.nv)[:, :self.nus].ravel())
+            self.prev_U = U
+            self.prev_ok = True
+            status = 0
+        else:
+            self.n_fail += 1
+            self.prev_ok = False
+            U = None
+            status = 1
+        t2 = time.perf_counter()
+        self.build_s, self.solve_s = t1 - t0, t2 - t0
+        return U, status
+
+    # ------------------------------------------------------------------ the same QP, condensed
+    def condensed(self):
+        """The last QP in condensed form (a :class:`CondensedLocoManipMPC` built from the same
+        inputs, not solved): for the qpOASES comparison (bench) and the tests."""
+        if self._cond is None:
+            p, kw = self._init_args
+            self._cond = CondensedLocoManipMPC(p, **kw)
+        x0, sd, I_c, tau = self._last_args
+        c = self._cond
+        H, q, C, lo, hi = c.build(x0, sd, I_c_world=I_c, tau_offset=tau)
+        c._last = (H, q, C, lo[:, c._ir].ravel(), hi[:, c._ir].ravel())
+        return c
+
+    def qp_matrices(self):
+        """Last QP, condensed (dense H, q, dense constraint matrix (N*56, nu), l, u) over the inputs."""
+        return self.condensed().qp_matrices()
+
+    def objective(self, U):
+        """QP objective (up to a constant) of inputs U (N, 16) for the last build."""
+        return self.condensed().objective(U)
 
 
 class SparseLocoManipMPC(_MpcBase):
