@@ -1,13 +1,18 @@
 """MPC benchmark: MPC update time (QP build + OSQP solve) and controller step time over a run,
-and the same condensed QPs solved by qpOASES (CasADi ``conic``, dense) for comparison.
+and the same QPs solved by qpOASES (CasADi ``conic``, dense) for comparison.
+
+The controller's OSQP QP is the banded one (``LocoManipMPC``: states as variables); qpOASES gets
+the same QP in condensed form (``LocoManipMPC.qp_matrices()``, built outside the timed update), so
+the u_0 agreement also checks the banded formulation against an independent one.
 
 ``main_bench_mpc(argv) -> int``; the CLI hooks it to ``kinopush bench mpc``.
 Usage: ``python -m kinopush.controller.bench [scenario.toml] [--duration S] [--tol-n N] [--tol-rel R]``.
 
 Printed: median and p99 of the MPC update (``LocoManipMPC.solve``: build from the current state +
 OSQP update/solve) and of the whole controller step (``ControllerCore.step``, without the
-benchmark's qpOASES solve), the qpOASES solve time of the same QPs and the ratio, and the
-agreement of u_0 between the two solvers. Exit code 1 if some u_0 differ by more than
+benchmark's qpOASES solve and condensed build), the qpOASES solve time of the same QPs and the
+ratio, how many OSQP solutions were polished (exact on the active set), and the agreement of u_0
+between the two solvers. Exit code 1 if some u_0 differ by more than
 max(tol_n, tol_rel * max|u_0|) or a solver failed where the other did not; else 0.
 """
 from __future__ import annotations
@@ -33,8 +38,8 @@ def main_bench_mpc(argv=None) -> int:
     ap.add_argument("--tol-rel", type=float, default=0.02, help="u_0 agreement, relative to max|u_0|")
     a = ap.parse_args(argv)
     sc = load_scenario(a.scenario).with_overrides(run={"duration": a.duration})
-    upd_t, build_t, step_t, qpoases_t, iters, du, bad = [], [], [], [], [], [], []
-    state = {"solver": None, "qp_s": 0.0, "osqp_fail": 0, "qpoases_fail": 0}
+    upd_t, build_t, step_t, qpoases_t, iters, du, bad, polished = [], [], [], [], [], [], [], []
+    state = {"solver": None, "qp_s": 0.0, "osqp_fail": 0, "qpoases_fail": 0, "nc_cond": 0}
     orig_solve = M.LocoManipMPC.solve
     orig_step = C.ControllerCore.step
 
@@ -43,7 +48,10 @@ def main_bench_mpc(argv=None) -> int:
         upd_t.append(self.solve_s)
         build_t.append(self.build_s)
         iters.append(self.last_iter)
-        H, q, A, lo, hi = self.qp_matrices()
+        polished.append(bool(getattr(self, "last_polished", False)))
+        t00 = time.perf_counter()
+        H, q, A, lo, hi = self.qp_matrices()             # condensed build: not the controller's cost
+        state["nc_cond"] = A.shape[0]
         t0 = time.perf_counter()
         if state["solver"] is None:
             state["solver"] = ca.conic("s", "qpoases", {"h": ca.Sparsity.dense(*H.shape),
@@ -54,7 +62,7 @@ def main_bench_mpc(argv=None) -> int:
                             uba=np.clip(hi, -big, big))
         dt = time.perf_counter() - t0
         qpoases_t.append(dt)
-        state["qp_s"] += dt
+        state["qp_s"] += time.perf_counter() - t00
         ok_q = bool(state["solver"].stats()["success"])
         if status != 0:
             state["osqp_fail"] += 1
@@ -88,9 +96,11 @@ def main_bench_mpc(argv=None) -> int:
     ms = lambda x: np.asarray(x) * 1e3
     o, b, s, qa = ms(upd_t), ms(build_t), ms(step_t), ms(qpoases_t)
     mpc = cores[1].mpc
-    print(f"scenario {sc.run.name}: {len(o)} MPC updates, condensed QP {mpc.nu} variables x "
-          f"{mpc.nc} constraints (OSQP eps {mpc.settings['eps_abs']:g}, polishing "
-          f"{'on' if mpc.settings['polishing'] else 'off'})")
+    st = mpc.settings
+    print(f"scenario {sc.run.name}: {len(o)} MPC updates, banded QP {mpc.nz} variables x "
+          f"{mpc.nc} rows (OSQP eps_abs {st['eps_abs']:g}, eps_rel {st['eps_rel']:g}, polishing "
+          f"{'on' if st['polishing'] else 'off'}: {sum(polished)} of {len(o)} polished); "
+          f"qpOASES: the same QP condensed, {mpc.nu} x {state['nc_cond']}")
     print(f"MPC update (build+OSQP solve) median {np.median(o):.3f} ms  p99 {np.percentile(o, 99):.3f} ms"
           f"  max {o.max():.3f} ms   (build median {np.median(b):.3f} ms; OSQP iterations median "
           f"{np.median(iters):.0f}, max {max(iters)})")
