@@ -43,19 +43,23 @@ forces) are left out, and a fixed-zero input is expressed by the remaining rows 
 foot by F_z = 0 and one row each of pyramid x, y, CoP and torsion at 0..0 (the other four rows
 -inf..inf, so no redundant active rows), a hand off contact by its box-frame rows f_x = f_y = 0,
 f_z - mu f_x = 0. Same feasible set; 42 stage rows + 20 dynamics rows per stage: 360 variables x
-620 rows with the box, 220 x 400 without. Scaling: OSQP's own is off (scaling=0); the class
-equilibrates the QP once, on the first QP, with OSQP's modified Ruiz iteration except that the
-cost scale comes from P alone. OSQP's takes max(mean |P col|, |q|_inf), and |q| is Q times the
-tracking error (1e2..1e3 here), so its cost scale shrinks and its dual tolerance loosens exactly
-along the nearly flat directions of the cost (see CONDENSED_OSQP_SETTINGS): that, not ADMM, is
-why the condensed QP needed eps 1e-5 + polishing. With the P-only cost scale ADMM at eps_rel
-1e-4 is already within ~0.04 N of the tight solve and has found the active set, so polishing (an
-exact solve on it) succeeds on 97-99% of the push QPs and u_0 is the QP's optimum; when it fails
-ADMM goes on to eps_rel 1e-5 and polishes again (why exact: OSQP_SETTINGS). A fixed scaling also
+620 rows with the box, 220 x 400 without.
+
+Scaling of the banded QP: OSQP's own is off (scaling=0); the class equilibrates the QP once, on
+the first QP, with OSQP's modified Ruiz iteration, except that the cost scale comes from P alone.
+OSQP's takes max(mean |P col|, |q|_inf), and q is Q times the tracking error (|q|_inf ~350 here,
+varying with the state), so its cost scale shrinks and its dual tolerance loosens, which matters
+along the nearly flat directions of the cost (see CONDENSED_OSQP_SETTINGS). Measured on the
+banded QP at eps 1e-5 (push_10kg QPs, no polishing): the P-only cost scale cuts the largest u_0
+error from 0.54 to 0.001 of the tolerance max(1 N, 2%) and the median iterations from 100 to 50;
+most likely the same effect made the condensed QP need eps 1e-5 + polishing. At eps_rel 1e-4,
+ADMM is within ~0.04 N of the tight solve and has found the active set, so polishing (an exact
+solve on it) succeeds on 97-99% of the push QPs and u_0 is the QP's optimum; when it fails, ADMM
+goes on to eps_rel 1e-5 and polishes again (why exact: OSQP_SETTINGS). A fixed scaling also
 spares the Ruiz passes OSQP re-runs on every matrix update. Cost per update pushing (medians):
-build 0.2 ms, update + refactorisation 0.1 ms, ~30 iterations 0.4 ms, polishing 0.37 ms. The build writes the varying
-entries into a preallocated (stage, row, column) array and gathers Ax with one precomputed
-index; the only per-stage loop is the 10-step free response.
+build 0.2 ms, update + refactorisation 0.1 ms, ~30 iterations 0.4 ms, polishing 0.37 ms. The
+build writes the varying entries into a preallocated (stage, row, column) array and gathers Ax
+with one precomputed index; the only per-stage loop is the 10-step free response.
 
 Condensed QP (:class:`CondensedLocoManipMPC`, the previous controller's): the decision vector
 is U = [u_0 .. u_{N-1}] only (160). The predicted states are X = X_free + Su U; the model's structure gives Su
@@ -725,7 +729,7 @@ class LocoManipMPC(_MpcBase):
     # ------------------------------------------------------------------ build
     def build(self, x0, sd: StageData, *, I_c_world, tau_offset=None):
         """Banded QP data, unscaled: (Ax in the fixed CSC pattern, q, l, u); P is the constant diagonal."""
-        p, N, dt, f, ncs = self.p, self.N, self.p.dt, self.dyn_scale, self.ncs
+        p, N, dt, f = self.p, self.N, self.p.dt, self.dyn_scale
         V = self._V
         I_inv = np.linalg.inv(I_c_world)
         A = np.asarray(sd.A, float)                            # (N, 27, 27)
@@ -815,7 +819,9 @@ class LocoManipMPC(_MpcBase):
         """Fixed scaling (D variables, E rows, c cost) from the first QP: modified Ruiz on the KKT
         matrix [P A^T; A 0] as OSQP's own, but the cost scale from P alone (see OSQP_SETTINGS)."""
         P = self._Pdiag.copy()
-        A = sparse.csc_matrix((np.abs(Ax), self._A_rows, self._A_indptr), shape=(self.nc, self.nz))
+        # (a non-finite entry counts as 0 here: the scaling stays finite, the solve itself fails)
+        A = sparse.csc_matrix((np.nan_to_num(np.abs(Ax), nan=0.0, posinf=0.0), self._A_rows,
+                               self._A_indptr), shape=(self.nc, self.nz))
         D, E, c = np.ones(self.nz), np.ones(self.nc), 1.0
 
         def lim(v):
