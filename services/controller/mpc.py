@@ -62,11 +62,11 @@ build writes the varying entries into a preallocated (stage, row, column) array 
 with one precomputed index; the only per-stage loop is the 10-step free response.
 
 Condensed QP (:class:`CondensedLocoManipMPC`, the previous controller's): the decision vector
-is U = [u_0 .. u_{N-1}] only (160). The predicted states are X = X_free + Su U; the model's structure gives Su
-in closed form (no per-stage recursion over matrices): the velocity-type rows (omega, v of robot
-and box) are pure sums, Su[i, vel, j] = B_j (j <= i), and the integrator rows (Theta, p) are
-Su[i, pos, j] = (C_i - C_j) B_j,vel (j < i) with C_k = dt sum_{m<=k} K_m the running sum of the
-stage blocks K (S^-1(Theta_i), identity). X_free is the 10-step free response from x0 (g enters
+is U = [u_0 .. u_{N-1}] only (160). The predicted states are X = X_free + Su U; the model's
+structure gives Su in closed form (no per-stage recursion over matrices): the velocity-type rows
+(omega, v of robot and box) are pure sums, Su[i, vel, j] = B_j (j <= i), and the integrator rows
+(Theta, p) are Su[i, pos, j] = (C_i - C_j) B_j,vel (j < i) with C_k = dt sum_{m<=k} K_m the running
+sum of the stage blocks K (S^-1(Theta_i), identity). X_free is the 10-step free response from x0 (g enters
 there). With the weighted rows only (Q > 0): H = Su_w^T Q Su_w + diag(S, S, R) (dense,
 positive definite), q = Su_w^T Q (X_free - X_ref) - S F_h_ref.
 
@@ -126,49 +126,37 @@ ROWS_PER_STAGE = 16 + 2 * 8 + 2 * 4 + 16
 # row offsets inside a stage block
 R_BOUND, R_FOOT, R_HAND, R_TAU = 0, 16, 32, 40
 
-#: OSQP settings of the condensed QP (:class:`CondensedLocoManipMPC`). The paper's cost is nearly flat along "move force from
-#: stage 0 to stage 1" (curvature ~R = 1e-4 against ~300 for the stiff directions, cond(H) ~3e6),
-#: so ADMM alone leaves u_0 off by tens of N at eps 1e-3..1e-4 (the old sparse QP at eps 1e-3
-#: was off by up to 65 N walking). Polishing (an exact solve on the active set ADMM finds) fixes
-#: that once the active set is right: at eps 1e-5 the stage-0 forces match a tight reference
-#: (eps 1e-9) to < 0.4 N walking (recorded runs; tests/test_control.py checks it). (Much of the
-#: error at eps 1e-3..1e-4 comes from OSQP's cost scaling, not from ADMM: see the module docstring.)
-#: Cost per update pushing: build 0.55 ms, Px/Ax update (re-equilibration + refactorisation of the
-#: dense KKT block) 1.3 ms, ~70 iterations 0.9 ms, polishing 0.76 ms: median 4.4 ms.
-CONDENSED_OSQP_SETTINGS = dict(verbose=False, warm_starting=True, polishing=True, eps_abs=1e-5, eps_rel=1e-5,
-                     max_iter=4000, scaling=10, adaptive_rho=True, check_termination=10,
-                     check_dualgap=False)
+#: OSQP settings of the condensed QP (:class:`CondensedLocoManipMPC`). The paper's cost is nearly
+#: flat along "move force from stage 0 to stage 1" (curvature ~R = 1e-4 against ~300 for the stiff
+#: directions, cond(H) ~3e6), so ADMM alone leaves u_0 off by tens of N at eps 1e-3..1e-4 (the old
+#: sparse QP at eps 1e-3 was off by up to 65 N walking). Polishing (an exact solve on the active set
+#: ADMM finds) fixes that once the active set is right: at eps 1e-5 the stage-0 forces match a
+#: tight reference (eps 1e-9) to < 0.4 N walking (recorded runs; tests/test_control.py checks it).
+#: (Much of the error at eps 1e-3..1e-4 likely comes from OSQP's cost scaling rather than from
+#: ADMM itself: see the module docstring.) Cost per update pushing: build 0.55 ms, Px/Ax update
+#: (re-equilibration + refactorisation of the dense KKT block) 1.3 ms, ~70 iterations 0.9 ms,
+#: polishing 0.76 ms: median 4.4 ms.
+CONDENSED_OSQP_SETTINGS = dict(verbose=False, warm_starting=True, polishing=True, eps_abs=1e-5,
+                               eps_rel=1e-5, max_iter=4000, scaling=10, adaptive_rho=True,
+                               check_termination=10, check_dualgap=False)
 
 #: OSQP settings of the banded QP (:class:`LocoManipMPC`, the controller's); scaling=0 because the
 #: class scales the QP itself (module docstring). ADMM to eps_rel 1e-4, then polishing: u_0 is the
 #: QP's optimum (the benchmark's qpOASES solve of the condensed form agrees to ~1e-9 N). When
 #: polishing fails (active set not found yet: 2-3% of the push QPs; most push_turn QPs, where it
-#: fails at any eps) ADMM goes on from its iterate to eps_rel RETRY_EPS_REL and polishes again;
-#: polished or not, u_0 is then within ~0.02 N. Why exact rather than close: the closed loop is
-#: chaotic. 1 mN of noise on an exact u_0 (4 seeds) spreads push_disturbance's final box yaw over
-#: 1.8..4.0 deg (its test allows 3), and before the elliptic-cone plant it made the 20 kg push fall
-#: in 3 of 4 runs; so every inexact solver gives a trajectory of its own, the exact one the
-#: tight-solve closed loop. Alternatives measured on recorded closed-loop QPs (push_10kg,
-#: walk_forward, push_turn, push_disturbance; error = max |u_0 - tight| / max(1 N, 2% max|u_0|)):
-#: ADMM alone at eps 1e-4: errors <= 0.14, 0.11 on the random problems of tests/test_control.py,
-#: median 0.95 ms pushing (30 iterations) but an arbitrary trajectory; ADMM alone at eps 1e-3: 0.98
-#: on the random problems (no margin); eps 1e-5 + polishing: every push QP polished, 50-80 iterations
-#: (1.5-1.9 ms); alpha 1.8, sigma 1e-4, rho 1e-2 / 1e-3, adaptive_rho_interval 10 / 20 / 25,
-#: check_termination 5 / 25, polish_refine_iter 10: no better.
-OSQP_SETTINGS = dict(verbose=False, warm_starting=True, polishing=True, eps_abs=1e-5, eps_rel=1e-5,
-                     max_iter=4000, scaling=10, adaptive_rho=True, check_termination=10,
-                     check_dualgap=False)
-
-#: OSQP settings of the banded QP (:class:`LocoManipMPC`, the controller's); scaling=0 because the
-#: class scales the QP itself (module docstring). Measured on recorded closed-loop QP sequences
-#: (push_10kg, walk_forward, push_turn, push_disturbance) against a tight solve of the condensed QP
-#: (eps 1e-9), as max |u_0 error| / max(1 N, 2% max|u_0|): eps 1e-4 (these settings) 0.013 / 0.14 /
-#: 0.06 / 0.05, pushing in 30 iterations median (max 90), and 0.11 on the unrelated random problems
-#: of tests/test_control.py (80 median); eps 1e-3: the same 30 median pushing but 0.98 on the
-#: random problems (no margin); eps 1e-5: 50 iterations pushing, errors 10x smaller. Polishing
-#: brings nothing here: +0.4 ms (its reduced KKT is factorised from scratch) and OSQP's active-set
-#: guess failed on ~40% of the push QPs at eps 1e-4. alpha 1.8, rho 1e-2 / 1e-3,
-#: adaptive_rho_interval 25, check_termination 25: no better (within the timing noise).
+#: fails at any eps) ADMM goes on from its iterate to eps_rel RETRY_EPS_REL and polishes again
+#: (not if the previous update ended unpolished); polished or not, u_0 is then within ~0.02 N.
+#: Why exact rather than close: the closed loop is chaotic. 1 mN of noise on an exact u_0 (4
+#: seeds) spreads push_disturbance's final box yaw over 1.8..4.0 deg (its test allows 3), and
+#: before the elliptic-cone plant it made the 20 kg push fall in 3 of 4 runs; so every inexact
+#: solver gives a trajectory of its own, the exact one the tight-solve closed loop. Alternatives
+#: measured on recorded closed-loop QPs (push_10kg, walk_forward, push_turn, push_disturbance;
+#: error = max |u_0 - tight| / max(1 N, 2% max|u_0|)): ADMM alone at eps 1e-4: errors <= 0.14,
+#: 0.11 on the random problems of tests/test_control.py, median 0.95 ms pushing (30 iterations)
+#: but an arbitrary trajectory; ADMM alone at eps 1e-3: 0.98 on the random problems (no margin);
+#: eps 1e-5 + polishing: every push QP polished, but 50-80 iterations (1.5-1.9 ms); alpha 1.8,
+#: sigma 1e-4, rho 1e-2 / 1e-3, adaptive_rho_interval 10 / 20 / 25, check_termination 5 / 25,
+#: polish_refine_iter 10: no better.
 OSQP_SETTINGS = dict(verbose=False, warm_starting=True, polishing=True, eps_abs=1e-5, eps_rel=1e-4,
                      max_iter=4000, scaling=0, adaptive_rho=True, check_termination=10,
                      check_dualgap=False)
@@ -612,7 +600,7 @@ class LocoManipMPC(_MpcBase):
         self.settings = dict(OSQP_SETTINGS, **(osqp_settings or {}))
         self.dyn_scale, self.ruiz_iter = float(dyn_scale), int(ruiz_iter)
         self.retry_eps_rel = retry_eps_rel
-        self.last_polished = False
+        self.last_polished = True             # (so that the first update may retry)
         f = self.dyn_scale
         self._ic = ic = np.arange(NU) if use_box else np.arange(6, NU)
         self._rows = rows = _BANDED_ROWS_BOX if use_box else _BANDED_ROWS_NOBOX
@@ -888,11 +876,13 @@ class LocoManipMPC(_MpcBase):
                                            y=np.concatenate([y[1:].ravel(), y[-1]]) * (c / E))
             res = self.solver.solve(raise_error=False)
             n_iter = res.info.iter
-            self.last_polished = res.info.status_polish == 1
+            prev_polished, self.last_polished = self.last_polished, res.info.status_polish == 1
             if self.retry_eps_rel and self.settings["polishing"] and not self.last_polished \
-                    and res.info.status_val == osqp.SolverStatus.OSQP_SOLVED:
+                    and prev_polished and res.info.status_val == osqp.SolverStatus.OSQP_SOLVED:
                 # polishing failed (active set not found yet): go on from the current iterate
-                # (OSQP warm-starts from it) at the tighter tolerance, and polish again
+                # (OSQP warm-starts from it) at the tighter tolerance, and polish again; not
+                # after an update that ended unpolished (push_turn: polishing fails at any eps,
+                # the second pass would cost ~1 ms for nothing)
                 self.solver.update_settings(eps_rel=self.retry_eps_rel)
                 res = self.solver.solve(raise_error=False)
                 self.solver.update_settings(eps_rel=self.settings["eps_rel"])
