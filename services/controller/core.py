@@ -57,8 +57,8 @@ K_POS_FOOT = 4.0    # 1/s, CoM position feedback in the foothold velocity
 V_POS_MAX = 0.4     # m/s, its bound
 BOX_LEAD = 0.05     # m, max lead of the box reference over the measured box
 T_LOST = 0.12       # s, both hands off the face this long while pushing -> re-approach
-V_REAPPROACH = 0.3  # m/s, CoM reference speed when walking back behind a displaced box
-T_RECOVER = 0.8     # s, after letting go: regain balance in place before walking back
+V_REAPPROACH = 0.4  # m/s, CoM reference speed when walking back behind a displaced box
+T_RECOVER = 0.5     # s, after letting go: regain balance in place before walking back
 V_SLIP = 0.3        # m/s, box faster than commanded by more (along the push) -> it got away: let go
 V_SLIP_LAT = 0.25   # m/s, box sliding across the push direction faster -> it got away: let go
 #: pushing: the trunk heading reference is the measured box heading, led toward the commanded
