@@ -209,7 +209,7 @@ def _pushes_2m_upright(sc, a, deg):
 
 def test_paper_box_setups_are_pushed_2m_at_0p3(paper_box):
     """10 kg / 0.5 m / mu_g 0.4 and 15 kg / 0.7 m / mu_g 0.5 at 0.3 m/s (11 s): box >= 2 m
-    (measured 2.74 / 2.62 m), |box yaw| < 1 deg (0.3 / 0.2), roll/pitch < 10 deg (6.9 / 6.8),
+    (measured 2.69 / 2.62 m), |box yaw| < 1 deg (0.4 / 0.2), roll/pitch < 10 deg (6.3 / 6.8),
     torque ratio <= 1 (0.64 / 0.78)."""
     sc, r, a = paper_box
     assert (sc.box.mass, sc.box.mu_ground) in ((10.0, 0.4), (15.0, 0.5)) and sc.command.velocity[0] == 0.3
@@ -280,8 +280,8 @@ def push_turn():
 def test_push_turn_box_follows_the_90deg_yaw_command_upright(push_turn):
     """Paper (3-D loco-manipulation): 10 kg / 0.5 m cube, mu_g 0.4, pushed at 0.2 m/s through a
     90-degree turn (yaw waypoints: 0 at 4 s -> 90 deg at 19 s, held to 24 s). Measured: box yaw
-    within 3.9 deg of the command during the ramp and 89.2..89.9 deg after it (89.6 at the
-    end); roll/pitch <= 7.0 / 11.9 deg, trunk height within 0.071 m; torque ratio 0.87."""
+    within 3.9 deg of the command during the ramp and 89.4..89.9 deg after it (89.6 at the
+    end); roll/pitch <= 6.3 / 11.4 deg, trunk height within 0.057 m; torque ratio 0.87."""
     sc, r, a = push_turn
     assert sc.box.mass == 10.0 and sc.box.mu_ground == 0.4 and sc.command.approach == "loco_manip+pose"
     assert r.plan.ok and a["t"][-1] >= sc.run.duration - 1e-6
@@ -295,11 +295,11 @@ def test_push_turn_box_follows_the_90deg_yaw_command_upright(push_turn):
     # ... and ends within 10 deg of 90 deg, after turning at least 80 deg
     assert abs(np.degrees(a["yaw_WO"][-1]) - 90.0) < 10.0
     assert np.degrees(np.min(a["yaw_WO"][t >= t1 + 1.0])) > 80.0
-    # the box was pushed along the arc (not just spun in place): ~2.6 m in x, 2.8 m in y
+    # the box was pushed along the arc (not just spun in place): ~2.5 m in x, 2.7 m in y
     d = a["p_WO"][-1, :2] - a["p_WO"][0, :2]
     assert d[0] > 2.0 and d[1] > 2.0
     # robot upright throughout (no fall): roll/pitch < 15 deg, trunk height within 0.08 m
-    # (measured 11.9 deg: the pitch peaks in the turn's last steps; margin for the chaotic loop)
+    # (measured 11.4 deg: the pitch peaks in the turn's last steps; margin for the chaotic loop)
     _upright(a, a["p_WB"][0, 2], tol=0.08, deg=15.0)
     assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
     assert np.max(a["tau_cmd_ratio"]) <= 1.0 + 1e-9

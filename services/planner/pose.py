@@ -168,6 +168,9 @@ class PlannerOptions:
     foot_cop: bool = True
     #: hand margin from the box edges, m (default: hand radius)
     hand_margin: float = HAND_RADIUS
+    #: hand centre below the box's top edge, m: a hand sphere at the edge (0.025) rides up and
+    #: over the top as soon as the MPC's hand force has an upward component
+    hand_top_margin: float = 0.06
     #: box normal force: True = acts at a centre of pressure anywhere in the inner
     #: (1 - box_cop_margin) of the footprint (the box must not tip; our default), False = under
     #: the box CoM as the paper's single-point model (forces the hands down, caps hand height)
@@ -286,7 +289,7 @@ def _build_problem(kin: HectorKinematics, opts: PlannerOptions, p_value=None):
         G.geq(f"{s} hand within the box width", ca.vertcat(ph[n][1] - (p_oy - w / 2 + mh),
                                                            (p_oy + w / 2 - mh) - ph[n][1]))
         G.geq(f"{s} hand within the box height", ca.vertcat(ph[n][2] - (p_oz - h / 2 + mh),
-                                                            (p_oz + h / 2 - mh) - ph[n][2]))
+                                                            (p_oz + h / 2 - opts.hand_top_margin) - ph[n][2]))
         G.geq(f"{s} shoulder behind the hand", ph[n][0] - ps[n][0])
         # friction cones, squared smooth form (F_x >= 0 as a variable bound)
         mu_hc = mu_h * opts.hand_cone_scale
@@ -440,7 +443,7 @@ class PosePlanner:
             raise PlanInfeasible(
                 "hand friction cone: the box tips for every hand height (needs mu_hand*l/2 >= "
                 "hand height)", {"max_hand_height_m": z_hi_tip, "min_hand_height_m": z_lo})
-        if w - 2 * mh < 0 or h - 2 * mh < 0:
+        if w - 2 * mh < 0 or h - mh - self.opts.hand_top_margin < 0:
             raise PlanInfeasible("box face too small for the hands", {"size_m": task.size_m})
         # foot friction: sum |F_f,x| = push <= mu_f * (m_r g + sum F_h,z), sum F_h,z = -2 push z_h/l
         fz_feet_max = m_r * g - 2 * push * z_lo / l
