@@ -264,3 +264,36 @@ def test_infeasible_qp_reports_failure():
     mpc.p.f_foot_min = fmin
     U, st = mpc.solve(_x0(), _stage(10), I_c_world=I)
     assert st == 0 and U is not None
+
+
+@pytest.mark.parametrize("cls", [LocoManipMPC, CondensedLocoManipMPC, SparseLocoManipMPC])
+def test_hand_forces_do_not_tip_the_box(cls):
+    """With the box length given (MpcParams.box_tip_l) the hand forces keep the box's normal force
+    inside the footprint: sum_n z_n f_x,n + (l/2 + a) F_z,n <= a m_o g at every stage. A hand force
+    reference of 2 x 80 N at 0.42 m (the limit is ~53 N) is cut to the limit; without the length
+    the same QP tips the box. All three formulations give the same solution."""
+    from kinopush.controller.mpc import tip_row
+
+    sd, x0, I = _varied_stage(10, 21, hand_on=(1, 1)), _x0_moving(21), np.diag([0.36, 0.33, 0.1])
+    sd.F_h_ref[:] = [80.0, 0, 0, 80.0, 0, 0]
+    sd.r_ho[:, :, 2] = 0.42 - 0.25                   # hand contacts 0.42 m above the ground
+
+    def solve(tip_l, klass):
+        p = MpcParams(tau_max=np.full(16, 60.0), box_tip_l=tip_l)
+        m = klass(p, box_mass=10.0, box_h=0.5, mu_ground=0.5, box_inertia=np.eye(3) * 0.4,
+                  osqp_settings=TIGHT)
+        U, st = m.solve(x0, sd, I_c_world=I)
+        assert st == 0
+        return U, p
+
+    def tip_lhs(U, p):
+        coef, _ = tip_row(sd, MpcParams(box_tip_l=0.5, box_tip_margin=p.box_tip_margin), box_h=0.5)
+        return np.einsum("inj,inj->i", coef, U[:, :6].reshape(-1, 2, 3))
+
+    bound = (1 - 0.1) * 0.25 * 10.0 * 9.81
+    U_free, p = solve(None, cls)
+    assert np.max(tip_lhs(U_free, p)) > bound + 5.0          # would tip: the test can fail
+    U, p = solve(0.5, cls)
+    assert np.all(tip_lhs(U, p) <= bound + 1e-3)
+    U_ref, _ = solve(0.5, CondensedLocoManipMPC)
+    assert np.max(np.abs(U[0] - U_ref[0])) < 0.2

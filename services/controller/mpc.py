@@ -42,8 +42,8 @@ the input bounds that are -inf..inf unless the input is fixed at zero (foot F_x,
 forces) are left out, and a fixed-zero input is expressed by the remaining rows instead: a swing
 foot by F_z = 0 and one row each of pyramid x, y, CoP and torsion at 0..0 (the other four rows
 -inf..inf, so no redundant active rows), a hand off contact by its box-frame rows f_x = f_y = 0,
-f_z - mu f_x = 0. Same feasible set; 42 stage rows + 20 dynamics rows per stage: 360 variables x
-620 rows with the box, 220 x 400 without.
+f_z - mu f_x = 0. Same feasible set; 43 stage rows + 20 dynamics rows per stage: 360 variables x
+630 rows with the box, 220 x 400 without.
 
 Scaling of the banded QP: OSQP's own is off (scaling=0); the class equilibrates the QP once, on
 the first QP, with OSQP's modified Ruiz iteration, except that the cost scale comes from P alone.
@@ -77,7 +77,8 @@ changes): 16 input bounds; per foot: 4 inscribed-pyramid rows, 2 CoP rows (line 
 by its zero inputs, and redundant active rows would make the active set degenerate and the
 polishing fail); per hand (box frame, f = R_oz^T F): F_min <= f_x <= F_max, f_y = 0,
 |f_z| <= mu_h' f_x; 16 joint torque rows tau = J^T u (Jacobians at the current configuration,
-gravity torques moved to the bounds). Without the box in the MPC (``use_box=False``) the hand
+gravity torques moved to the bounds); 1 box tipping row (:func:`tip_row`: the hand forces keep
+the box's normal force inside its footprint; free unless ``MpcParams.box_tip_l`` is set). Without the box in the MPC (``use_box=False``) the hand
 inputs are always zero and are left out with their rows (100 variables, 36 rows per stage).
 
 Both classes set OSQP up ONCE (fixed sparsity: for the condensed QP the dense upper triangle of
@@ -122,9 +123,9 @@ Q_PAPER = np.array([1000, 1000, 500, 500, 500, 500, 10, 10, 5, 1, 1, 1,
 R_PAPER = np.array([1, 1, 1, 1, 1, 1, 5, 5, 5, 5], float) * 1e-4
 S_PAPER = np.array([1, 1, 1], float) * 1e-3
 
-ROWS_PER_STAGE = 16 + 2 * 8 + 2 * 4 + 16
+ROWS_PER_STAGE = 16 + 2 * 8 + 2 * 4 + 16 + 1
 # row offsets inside a stage block
-R_BOUND, R_FOOT, R_HAND, R_TAU = 0, 16, 32, 40
+R_BOUND, R_FOOT, R_HAND, R_TAU, R_TIP = 0, 16, 32, 40, 56
 
 #: OSQP settings of the condensed QP (:class:`CondensedLocoManipMPC`). The paper's cost is nearly
 #: flat along "move force from stage 0 to stage 1" (curvature ~R = 1e-4 against ~300 for the stiff
@@ -169,10 +170,12 @@ RUIZ_ITER = 10
 #: eps_rel of the banded QP's second ADMM pass when polishing fails on the first (None: no retry)
 RETRY_EPS_REL = 1e-5
 
-# stage rows of the banded QP, as indices into the 56-row stage block of _stage_constraints: the
+# stage rows of the banded QP, as indices into the 57-row stage block of _stage_constraints: the
 # F_z bounds, the foot rows, the hand rows, the torque rows (module docstring)
 _BANDED_ROWS_BOX = np.r_[8, 11, R_FOOT:ROWS_PER_STAGE]
 _BANDED_ROWS_NOBOX = np.r_[8, 11, R_FOOT:R_FOOT + 16, R_TAU:R_TAU + 10]
+#: gravity (m/s^2) in the box tipping row
+GRAVITY = 9.81
 
 # the blocks of A the model reads for stages 1..N-1 (see the module docstring)
 _A_MASK = np.zeros((NX, NX), bool)
@@ -228,6 +231,11 @@ class MpcParams:
     torsion: float = 0.02          # |M_z| <= torsion * mu' * F_z  (m)
     tau_max: np.ndarray | None = None
     tau_margin: float = 0.85       # fraction of the motor limit left to the MPC inputs
+    #: box length along the push (m) for the tipping row (None: the row is free); the hand forces
+    #: must not tip the box over its front bottom edge: the normal force's centre of pressure stays
+    #: in the inner (1 - box_tip_margin) of the footprint (the planner's condition, looser margin)
+    box_tip_l: float | None = None
+    box_tip_margin: float = 0.1
     Q: np.ndarray = field(default_factory=lambda: Q_PAPER.copy())
     R: np.ndarray = field(default_factory=lambda: R_PAPER.copy())
     S: np.ndarray = field(default_factory=lambda: S_PAPER.copy())
@@ -264,7 +272,32 @@ def _stage_pattern():
     for n in range(2):
         m[R_HAND + 4 * n:R_HAND + 4 * n + 4, U_H[n]:U_H[n] + 3] = True
         m[R_TAU + 10 + 3 * n:R_TAU + 13 + 3 * n, U_H[n]:U_H[n] + 3] = True
+        m[R_TIP, U_H[n]:U_H[n] + 3] = True
     return m
+
+
+def tip_row(sd: StageData, p: MpcParams, *, box_h: float):
+    """Box tipping row per stage: (coefficients (N, 2, 3) on the two hand forces (W), upper bound (N,)).
+
+    Moments about the ground point under the box CoM (friction and gravity have no lever there):
+    a hand force F (by the hand on the box, box-frame x component f_x = Rz(yaw_o)^T F . e_x) at
+    height z_n above the ground, on the face l/2 behind the centre, gives M_y = z_n f_x + (l/2) F_z;
+    the normal force N = m_o g - sum F_z must balance it from inside the footprint:
+    sum_n [z_n f_x,n + (l/2 + a) F_z,n] <= a m_o g, a = (1 - box_tip_margin) l/2 (forward tipping).
+    The bound is +inf when ``p.box_tip_l`` is None or no hand is on the box at that stage."""
+    N = len(sd.box_yaw)
+    coef = np.zeros((N, 2, 3))
+    hi = np.full(N, np.inf)
+    if p.box_tip_l is None:
+        return coef, hi
+    l = float(p.box_tip_l)
+    a = (1.0 - p.box_tip_margin) * l / 2
+    z = np.asarray(sd.r_ho, float)[:, :, 2] + box_h / 2      # hand contact height above ground
+    c, s = np.cos(sd.box_yaw), np.sin(sd.box_yaw)
+    coef[:, :, 0] = z * c[:, None]
+    coef[:, :, 1] = z * s[:, None]
+    coef[:, :, 2] = l / 2 + a
+    return coef, hi
 
 
 class _MpcBase:
@@ -307,6 +340,16 @@ class _MpcBase:
             hi0[r + 4:r + 8] = [np.inf, 0, np.inf, 0]
         self._C0, self._lo0, self._hi0 = C0, lo0, hi0
         self._mask_s = _stage_pattern()
+        self._tip_mg = 0.0 if p.box_tip_l is None else \
+            (1.0 - p.box_tip_margin) * float(p.box_tip_l) / 2 * box_mass * GRAVITY
+
+    def _tip(self, sd: StageData):
+        """(coefficients (N, 2, 3), upper bound (N,)) of the tipping row (see :func:`tip_row`)."""
+        coef, hi = tip_row(sd, self.p, box_h=self.h_o)
+        if self.p.box_tip_l is not None and self.use_box:
+            on = np.asarray(sd.hand_on, bool).any(axis=1)
+            hi = np.where(on, self._tip_mg, np.inf)
+        return coef, hi
 
     # ------------------------------------------------------------------ vectorised model pieces
     def _vel_input_matrix(self, sd: StageData, I_inv):
@@ -334,7 +377,7 @@ class _MpcBase:
         return B
 
     def _stage_constraints(self, sd: StageData, tau_offset):
-        """(C (N, 56, 16), lo (N, 56), hi (N, 56)) of the per-stage input constraints."""
+        """(C (N, 57, 16), lo (N, 57), hi (N, 57)) of the per-stage input constraints."""
         p, N = self.p, self.N
         T = self._C0.copy()
         J_leg, J_arm = np.asarray(sd.J_leg), np.asarray(sd.J_arm)
@@ -390,6 +433,11 @@ class _MpcBase:
         tau_off = np.zeros(16) if tau_offset is None else np.asarray(tau_offset, float)
         lo[:, R_TAU:R_TAU + 16] = -tmax - tau_off
         hi[:, R_TAU:R_TAU + 16] = tmax - tau_off
+        coef, tip_hi = self._tip(sd)
+        for n in range(2):
+            C[:, R_TIP, U_H[n]:U_H[n] + 3] = coef[:, n]
+        lo[:, R_TIP] = -np.inf
+        hi[:, R_TIP] = tip_hi
         return C, lo, hi
 
 
@@ -414,7 +462,7 @@ class CondensedLocoManipMPC(_MpcBase):
             self._ir = np.arange(ROWS_PER_STAGE)
         else:
             self._ic = np.arange(6, NU)
-            hand_rows = np.r_[R_BOUND:R_BOUND + 6, R_HAND:R_HAND + 8, R_TAU + 10:R_TAU + 16]
+            hand_rows = np.r_[R_BOUND:R_BOUND + 6, R_HAND:R_HAND + 8, R_TAU + 10:R_TAU + 16, R_TIP]
             self._ir = np.setdiff1d(np.arange(ROWS_PER_STAGE), hand_rows)
         self.nus, self.ncs = len(self._ic), len(self._ir)
         self.nu = nu = N * self.nus
@@ -437,7 +485,7 @@ class CondensedLocoManipMPC(_MpcBase):
         # A: block diagonal, stage pattern; CSC order: stage, column, row
         mask = self._mask_s[np.ix_(self._ir, self._ic)]
         kk, rr = np.nonzero(mask.T)
-        self._As_r, self._As_c = self._ir[rr], self._ic[kk]     # into the full (56, 16) block
+        self._As_r, self._As_c = self._ir[rr], self._ic[kk]     # into the full (57, 16) block
         self._A_rows = (np.arange(N)[:, None] * self.ncs + rr[None]).ravel()
         counts = np.tile(mask.sum(axis=0), N)
         self._A_indptr = np.concatenate([[0], np.cumsum(counts)])
@@ -446,7 +494,7 @@ class CondensedLocoManipMPC(_MpcBase):
 
     # ------------------------------------------------------------------ build
     def build(self, x0, sd: StageData, *, I_c_world, tau_offset=None):
-        """Condensed QP data: (H (nu, nu) upper triangle, q (nu), C (N, 56, 16) stage blocks, lo, hi (N, 56))."""
+        """Condensed QP data: (H (nu, nu) upper triangle, q (nu), C (N, 57, 16) stage blocks, lo, hi (N, 57))."""
         N, dt, ic = self.N, self.p.dt, self._ic
         I_inv = np.linalg.inv(I_c_world)
         A = np.asarray(sd.A, float)                            # (N, 27, 27)
@@ -605,7 +653,7 @@ class LocoManipMPC(_MpcBase):
         self._ic = ic = np.arange(NU) if use_box else np.arange(6, NU)
         self._rows = rows = _BANDED_ROWS_BOX if use_box else _BANDED_ROWS_NOBOX
         nus, ncs = len(ic), len(rows)
-        rpos = {r: k for k, r in enumerate(rows)}              # 56-row index -> banded stage row
+        rpos = {r: k for k, r in enumerate(rows)}              # 57-row index -> banded stage row
         cpos = {c: k for k, c in enumerate(ic)}                # input index -> QP column
         # state deviations kept as variables: those the cost sees (Q > 0) or that feed one through
         # an integrator block, among those the inputs can move (v_o,z has no input: it stays 0)
@@ -689,8 +737,10 @@ class LocoManipMPC(_MpcBase):
                            for k in range(2)]
         if use_box:
             self._hand_rows = [np.array([rpos[R_HAND + 4 * n + j] for j in range(4)]) for n in range(2)]
-        self._tau_rows = np.array([rpos[r] for r in rows if r >= R_TAU])
-        self._tau_idx = rows[rows >= R_TAU] - R_TAU
+        is_tau = (rows >= R_TAU) & (rows < R_TAU + 16)
+        self._tau_rows = np.array([rpos[r] for r in rows[is_tau]])
+        self._tau_idx = rows[is_tau] - R_TAU
+        self._tip_row = rpos[R_TIP] if use_box else None
         self._lo = np.zeros((N, nrl))
         self._hi = np.zeros((N, nrl))
         self._q = np.zeros((N, nv))
@@ -759,10 +809,12 @@ class LocoManipMPC(_MpcBase):
             H4[:, 1, 0], H4[:, 1, 1] = -s, c
             H4[:, 2, 0], H4[:, 2, 1], H4[:, 2, 2] = -mh * c, -mh * s, 1.0
             H4[:, 3, 0], H4[:, 3, 1], H4[:, 3, 2] = mh * c, mh * s, 1.0
+            coef, tip_hi = self._tip(sd)
             for n in range(2):
                 rh, ch, rt = self._hand[n]
                 V[:, rh:rh + 4, ch:ch + 3] = H4
                 V[:, rt:rt + 3, ch:ch + 3] = J_arm[n].T
+                V[:, self._tip_row, ch:ch + 3] = coef[:, n]
         Ax = V.ravel()[self._A_flat]
         # bounds (dynamics rows 0)
         L, Hh = self._lo, self._hi
@@ -788,6 +840,9 @@ class LocoManipMPC(_MpcBase):
         tau_off = 0.0 if tau_offset is None else np.asarray(tau_offset, float)[self._tau_idx]
         L[:, self._tau_rows] = -tmax - tau_off
         Hh[:, self._tau_rows] = tmax - tau_off
+        if self.use_box:
+            L[:, self._tip_row] = -inf
+            Hh[:, self._tip_row] = tip_hi
         # free response x_1..x_N from x0 (stage 0 with the whole A_0, then the model's blocks)
         Am = A * _A_MASK
         xf = np.empty((N, NX))
@@ -925,7 +980,7 @@ class LocoManipMPC(_MpcBase):
         return c
 
     def qp_matrices(self):
-        """Last QP, condensed (dense H, q, dense constraint matrix (N*56, nu), l, u) over the inputs."""
+        """Last QP, condensed (dense H, q, dense constraint matrix (N*57, nu), l, u) over the inputs."""
         return self.condensed().qp_matrices()
 
     def objective(self, U):
@@ -1092,6 +1147,16 @@ class SparseLocoManipMPC(_MpcBase):
                 W[r + 10 + 3 * n:r + 13 + 3 * n, cu + U_H[n]:cu + U_H[n] + 3] = sd.J_arm[n].T
             l[r:r + 16] = -tmax - self.tau_offset
             u[r:r + 16] = tmax - self.tau_offset
+            r += 16
+            # box tipping: sum_n z_n f_x,n + (l/2 + a) F_z,n <= a m_o g (written out per hand)
+            l[r], u[r] = -np.inf, np.inf
+            if p.box_tip_l is not None and self.use_box and any(sd.hand_on[i]):
+                bl = float(p.box_tip_l)
+                a = (1.0 - p.box_tip_margin) * bl / 2
+                for n in range(2):
+                    zn = sd.r_ho[i, n, 2] + self.h_o / 2
+                    W[r, cu + U_H[n]:cu + U_H[n] + 3] = [zn * Rt[0, 0], zn * Rt[0, 1], bl / 2 + a]
+                u[r] = a * self.m_o * 9.81
         q = np.zeros(self.nz)
         for i in range(N):
             q[self.xi(i)] = -self.Qd * sd.x_ref[i]
