@@ -3,7 +3,6 @@
 These start real OS processes talking Zenoh on loopback.
 """
 import os
-import shlex
 import signal
 import subprocess
 import sys
@@ -77,7 +76,7 @@ def test_inprocess_equals_multiprocess_to_the_bit(stand_runs):
 def test_pushing_through_the_cosimulation_equals_the_inprocess_run(tmp_path):
     """The 10 kg push (planner plan, hand contact, box friction) through the four processes:
     the box is pushed, and the trajectory equals the in-process runner's bit for bit. 6 s:
-    approach, contact at ~2.8 s, ~3 s of pushing (the full 12.5 s run: kinopush run)."""
+    approach, contact at ~2.8 s, ~3 s of pushing (the full 13 s run: kinopush run)."""
     sc = load_scenario(ROOT / "scenarios" / "push_10kg.toml").with_overrides(run={"duration": 6.0})
     summary = run_multiprocess(sc, run_dir=tmp_path / "mp")
     assert summary["error"] is None and summary["ticks"] == sc.n_ticks

@@ -13,7 +13,7 @@ import pytest
 
 from kinopush.fmu import build as fbuild
 from kinopush.fmu.friction import (
-    GL_W, GL_X, INPUT_NAMES, OUTPUT_NAMES, PARAM_NAMES, FmuFriction, FmuInterfaceError,
+    GL_W, GL_X, INPUT_NAMES, OUTPUT_NAMES, FmuFriction, FmuInterfaceError,
     FrictionConfigError, FrictionParams, bench_friction, read_reference, reference_friction,
 )
 

@@ -168,15 +168,15 @@ def comparison(push_10kg):
 def test_proposed_approach_beats_the_three_baselines(comparison):
     """Issue 4: loco-manip MPC + pose pushes farthest and keeps the box straightest.
 
-    Measured (12.5 s each): proposed dx 2.07 m, yaw 0.4 deg; loco_manip only falls at the contact
-    transient (nominal pose: feet under the CoM, the push moment needs the CoM ~0.12 m ahead of
-    them); locomotion + pose pushes 0.9 m, the box yaws ~44 deg and the hands slip off; locomotion
-    only stalls against the box (0.02 m, yaw 0.3 deg because the box hardly moves).
+    Measured (13 s each): proposed dx 2.09 m, yaw 0.3 deg; loco_manip only (nominal pose: feet
+    under the CoM, the push moment needs the CoM ~0.12 m ahead of them) pushes 0.40 m with the
+    trunk pitching 17 deg; locomotion + pose falls (0.27 m); locomotion only stalls against the
+    box (0.001 m).
     """
     p = comparison["loco_manip+pose"]
-    assert not p["fell"] and p["T"] >= 12.5 - 1e-6
+    assert not p["fell"] and p["T"] >= 13.0 - 1e-6
     for a, row in comparison.items():
-        assert row["T"] >= 12.5 - 1e-6  # every run ends cleanly at its duration, fallen or not
+        assert row["T"] >= 13.0 - 1e-6  # every run ends cleanly at its duration, fallen or not
         if a == "loco_manip+pose":
             continue
         assert p["box_dx"] > row["box_dx"] + 0.5, a
@@ -209,17 +209,30 @@ def _pushes_2m_upright(sc, a, deg):
 
 def test_paper_box_setups_are_pushed_2m_at_0p3(paper_box):
     """10 kg / 0.5 m / mu_g 0.4 and 15 kg / 0.7 m / mu_g 0.5 at 0.3 m/s (11 s): box >= 2 m
-    (measured 2.69 / 2.62 m), |box yaw| < 1 deg (0.4 / 0.2), roll/pitch < 10 deg (6.3 / 6.8),
-    torque ratio <= 1 (0.64 / 0.78)."""
+    (measured 2.56 / 2.50 m), |box yaw| < 1 deg (0.3 / 0.4), roll/pitch < 10 deg (6.4 / 6.5),
+    torque ratio <= 1 (0.64 / 0.65)."""
     sc, r, a = paper_box
     assert (sc.box.mass, sc.box.mu_ground) in ((10.0, 0.4), (15.0, 0.5)) and sc.command.velocity[0] == 0.3
     _pushes_2m_upright(sc, a, deg=10.0)
     assert np.degrees(np.max(np.abs(a["yaw_WO"]))) < 2.0
 
 
+def test_22kg_1m_box_is_pushed_2m():
+    """The largest box (issue 4's question): 22.5 kg (135 % of the robot's mass), 1 m cube, mu_g
+    0.5, 0.3 m/s. Measured (11 s): box 2.06 m, roll/pitch <= 8.7 / 6.1 deg, trunk height within
+    0.065 m, box yaw <= 1.3 deg, torque ratio 0.92. 25 kg pitches 10.0 deg (push_20kg_1m.toml)."""
+    sc, r, a = _run("push_22kg_1m.toml")
+    assert sc.box.mass == 22.5 and tuple(sc.box.size) == (1.0, 1.0, 1.0) and sc.command.velocity[0] == 0.3
+    assert a["p_WO"][-1, 0] - a["p_WO"][0, 0] >= 2.0
+    _upright(a, a["p_WB"][0, 2], tol=0.08, deg=10.0)
+    assert np.degrees(np.max(np.abs(a["yaw_WO"]))) < 3.0
+    assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
+    assert np.max(a["tau_cmd_ratio"]) <= 1.0 + 1e-9
+
+
 def test_20kg_1m_box_is_pushed_2m_within_torque_limits(push_20kg_1m):
-    """Paper: 20 kg (118 % of the robot), 1 m cube, mu_g 0.5, 0.3 m/s. Measured (11 s): box 2.44 m,
-    trunk height within 0.028 m, roll/pitch <= 8.5 / 7.4 deg, box yaw <= 0.6 deg, max torque
+    """Paper: 20 kg (118 % of the robot), 1 m cube, mu_g 0.5, 0.3 m/s. Measured (11 s): box 2.31 m,
+    trunk height within 0.027 m, roll/pitch <= 6.4 / 8.2 deg, box yaw <= 0.4 deg, max torque
     ratio 0.89 (commanded = applied). (With MuJoCo's pyramidal cones, before the elliptic ones:
     2.25 m, 14.3 deg, box yaw 8 deg: the hands crept down the face.)"""
     sc, r, a = push_20kg_1m
@@ -237,10 +250,10 @@ def push_disturbance():
 def test_disturbance_box_let_go_re_approached_and_pushed_on(push_disturbance):
     """Paper: 120 N for 0.3 s on the 10 kg box while pushing (here lateral, at the box CoM, 6 s).
     The box slides ~0.85 m sideways out from under the hands; the robot lets go, stays upright,
-    walks back behind it and keeps pushing. Measured (14 s): box slides 0.86 m sideways and comes
-    to rest at 3.0 deg yaw; both hands on it again at 8.9 s (2.6 s after the disturbance), box
-    yaw <= 0.8 deg from 9.3 s on, box pushed 0.60 m in the last 3 s; roll <= 8.5 deg, pitch <=
-    5.3 deg, trunk height within 0.076 m; torque ratio 0.80. (Walking back after 0.8 s at
+    walks back behind it and keeps pushing. Measured (14 s): box slides 0.84 m sideways; both
+    hands on it again at 8.8 s (2.5 s after the disturbance), box yaw <= 0.7 deg from 9.3 s on,
+    box pushed 0.60 m in the last 3 s; roll <= 8.8 deg, pitch <= 5.8 deg, trunk height within
+    0.083 m; torque ratio 0.80. (Walking back after 0.8 s at
     0.3 m/s, the contact came at 9.7 s and the test passed only because the box happened to
     stop at 2.975 deg.)"""
     sc, r, a = push_disturbance
@@ -280,8 +293,8 @@ def push_turn():
 def test_push_turn_box_follows_the_90deg_yaw_command_upright(push_turn):
     """Paper (3-D loco-manipulation): 10 kg / 0.5 m cube, mu_g 0.4, pushed at 0.2 m/s through a
     90-degree turn (yaw waypoints: 0 at 4 s -> 90 deg at 19 s, held to 24 s). Measured: box yaw
-    within 3.9 deg of the command during the ramp and 89.4..89.9 deg after it (89.6 at the
-    end); roll/pitch <= 6.3 / 11.4 deg, trunk height within 0.057 m; torque ratio 0.87."""
+    within 4.2 deg of the command during the ramp and 89.0..89.8 deg after it (89.6 at the
+    end); roll/pitch <= 6.3 / 12.3 deg, trunk height within 0.071 m; torque ratio 0.87."""
     sc, r, a = push_turn
     assert sc.box.mass == 10.0 and sc.box.mu_ground == 0.4 and sc.command.approach == "loco_manip+pose"
     assert r.plan.ok and a["t"][-1] >= sc.run.duration - 1e-6
@@ -295,11 +308,11 @@ def test_push_turn_box_follows_the_90deg_yaw_command_upright(push_turn):
     # ... and ends within 10 deg of 90 deg, after turning at least 80 deg
     assert abs(np.degrees(a["yaw_WO"][-1]) - 90.0) < 10.0
     assert np.degrees(np.min(a["yaw_WO"][t >= t1 + 1.0])) > 80.0
-    # the box was pushed along the arc (not just spun in place): ~2.5 m in x, 2.7 m in y
+    # the box was pushed along the arc (not just spun in place): ~2.4 m in x, 2.7 m in y
     d = a["p_WO"][-1, :2] - a["p_WO"][0, :2]
     assert d[0] > 2.0 and d[1] > 2.0
     # robot upright throughout (no fall): roll/pitch < 15 deg, trunk height within 0.08 m
-    # (measured 11.4 deg: the pitch peaks in the turn's last steps; margin for the chaotic loop)
+    # (measured 12.3 deg: the pitch peaks in the turn's last steps; margin for the chaotic loop)
     _upright(a, a["p_WB"][0, 2], tol=0.08, deg=15.0)
     assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
     assert np.max(a["tau_cmd_ratio"]) <= 1.0 + 1e-9

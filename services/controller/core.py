@@ -51,6 +51,8 @@ MODE_STAND, MODE_WIP, MODE_WALK, MODE_PUSH = 0, 1, 2, 3
 V_APPROACH = 0.15   # m/s, CoM reference speed while walking up to the pose location
 PRE_GAP = 0.04      # m, hands this far behind the face during the approach
 T_CONTACT = 0.4     # s, hands move onto the face
+T_LEAN = 0.4        # s, then (both hands on) the feet blend to the pose's offsets (the lean)
+T_LEAN_WAIT = 1.0   # s, max wait for both hands on the face after T_CONTACT before leaning anyway
 T_WS = 0.4          # s, gait initiation: lateral CoM sway before the first step (_weight_shift)
 PRELOAD = 0.01      # m, hand PD target inside the face while in contact
 K_POS_FOOT = 4.0    # 1/s, CoM position feedback in the foothold velocity
@@ -183,6 +185,7 @@ class ControllerCore:
         self.prev_stance = None
         self.fails = 0
         self.push_state, self.t_contact = "approach", None
+        self.t_lean = None          # contact state: when the feet began to blend to the pose
         self.t_lost = None          # first tick both hands were off the face while pushing
         self.reapproach = False     # approach after a contact loss (faster, see V_REAPPROACH)
         self.t_release = None
@@ -214,6 +217,12 @@ class ControllerCore:
         self.turning = bool(self.waypoints) or abs(float(self.v_cmd_B[2])) > 0
         if self.loco_manip and self.turning:
             p.torsion = TORSION_PUSH
+        elif self.loco_manip:
+            # the hand forces must not tip the box (mpc.tip_row). Not while turning: the MPC plans
+            # no foot torsion there, so the trunk's yaw comes from unequal hand forces, and with
+            # the tipping row it lost the trunk yaw at 8 s (fall); the hands do not deliver such
+            # forces anyway (measured: 33 N of 80 N commanded)
+            p.box_tip_l = float(l)
         self.mpc = LocoManipMPC(p, box_mass=mo, box_h=h, mu_ground=float(task.mu_ground),
                                 box_inertia=I_o, use_box=self.loco_manip)
         self.t_gait0 = gait_start_time(float(task.t_start), self.ctrl_dt)
@@ -284,7 +293,8 @@ class ControllerCore:
         approach: the CoM reference moves toward the pose location relative to the measured box
           (box + R com_rel_box) at <= V_APPROACH; hands held PRE_GAP behind their face points.
         contact: hands move onto the face (the pose's hand points, PRELOAD into the face) over
-          T_CONTACT while the CoM holds the pose location.
+          T_CONTACT while the CoM holds the pose location; once both hands are on (or after
+          T_LEAN_WAIT) the feet blend from the nominal offsets to the pose's (the lean) over T_LEAN.
         push: the box reference integrates the commanded velocity (kept within BOX_LEAD of the
           measured box); the CoM reference = box reference + the pose's CoM-box offset (kept
           within 5 cm of the measured CoM). Loco-manipulation approaches give the MPC the hand
@@ -348,10 +358,15 @@ class ControllerCore:
             s = min(1.0, (t - self.t_contact) / T_CONTACT)
             self.p_c_des[:2] = target[:2]
             hands = hand_face - (1 - s) * PRE_GAP * n_o + s * PRELOAD * n_o
-            self.foot_off_cur = (1 - s) * nominal_off + s * self.pose.foot_off
+            # the pose's lean (feet set back from the CoM) only balances with the hands pushing:
+            # the feet step back once both hands are on the face, over T_LEAN
+            if self.t_lean is None and s >= 1.0 and (hand_on.all() or t - self.t_contact > T_CONTACT + T_LEAN_WAIT):
+                self.t_lean = t
+            sl = 0.0 if self.t_lean is None else min(1.0, (t - self.t_lean) / T_LEAN)
+            self.foot_off_cur = (1 - sl) * nominal_off + sl * self.pose.foot_off
             self.p_o_des = p_o.copy()
-            if s >= 1.0:
-                self.push_state = "push"
+            if sl >= 1.0:
+                self.push_state, self.t_lean = "push", None
         else:
             hands = hand_face + PRELOAD * n_o
             self.foot_off_cur = self.pose.foot_off

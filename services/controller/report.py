@@ -5,7 +5,7 @@ The CLI hooks it to ``kinopush report``. Usage:
 
 Rows: the locomotion scenarios (stand, walk in place, walk 0.3 m/s), the pushing task with the
 four approaches (the paper's comparison, one scenario file each, see COMPARISON) and the further
-pushing scenarios (paper box setups, 20 kg / 1 m box, disturbance, 90-degree turn). Columns, all from the recorded trajectory:
+pushing scenarios (paper box setups, 20 kg and 22.5 kg / 1 m box, disturbance, 90-degree turn). Columns, all from the recorded trajectory:
 fell (trunk below 0.3 m or roll/pitch > 45 deg), trunk height deviation, roll/pitch max, forward
 speed tracking RMS (after the command starts + 1 s), box displacement, box |yaw| max, hand slip
 (range of the hand contact point along the face, box frame y and z, while in contact), max
@@ -28,7 +28,7 @@ COMPARISON = {"loco_manip+pose": "push_10kg.toml", "loco_manip": "push_10kg_loco
               "locomotion+pose": "push_10kg_locomotion_pose.toml",
               "locomotion": "push_10kg_locomotion.toml"}
 #: further pushing scenarios (proposed approach)
-PUSH_SCENARIOS = ("push_5kg", "push_10kg_mu04", "push_15kg", "push_20kg_1m", "push_disturbance",
+PUSH_SCENARIOS = ("push_5kg", "push_10kg_mu04", "push_15kg", "push_20kg_1m", "push_22kg_1m", "push_disturbance",
                   "push_turn")
 
 
