@@ -137,6 +137,25 @@ def test_hands_do_not_creep_down_the_box_face(push_10kg):
     assert np.max(np.abs(np.subtract(z[sc.run.duration], z[3.0]))) < 0.02
 
 
+@pytest.mark.parametrize("over", [{"box": {"position": [0.58, 0.0]}}, {"box": {"position": [0.62, 0.0]}},
+                                  {"box": {"mass": 9.0}}, {"box": {"mass": 11.0}},
+                                  {"box": {"position": [0.6, 0.02]}}],
+                         ids=["box_2cm_nearer", "box_2cm_farther", "9kg", "11kg", "box_2cm_left"])
+def test_push_does_not_pass_by_luck(over):
+    """The closed loop is sensitive to tiny changes (1 mN on the MPC's forces moves the
+    disturbance run's box yaw by degrees): the 10 kg push must succeed for nearby tasks too, not
+    only for the one in the file (the run seed is not used by the lockstep physics, so nearby
+    tasks are the perturbation). Measured: 2.11 / 2.08 m (box 2 cm nearer / farther), 2.09 /
+    2.09 m (9 / 11 kg), 2.09 m (box 2 cm to the left), pitch <= 4.4 deg, trunk height within
+    0.028 m."""
+    sc = load_scenario(ROOT / "scenarios" / "push_10kg.toml").with_overrides(**over)
+    r = run_inprocess(sc)
+    a = trajectory_arrays(r.states, r.diags)
+    assert a["p_WO"][-1, 0] - a["p_WO"][0, 0] >= 2.0
+    _upright(a, a["p_WB"][0, 2])
+    assert np.degrees(np.max(np.abs(a["yaw_WO"]))) < 5.0
+
+
 def test_long_push_stays_upright():
     """30 s of the 10 kg push (27 s of pushing at 0.2 m/s): no slow degradation. Before the
     elliptic friction cones the hands crept down the face and the trunk pitched ~9 deg by 11 s
