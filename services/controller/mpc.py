@@ -190,6 +190,19 @@ _INT_ROWS = np.r_[0:6, 12:18]
 _VEL_OF = {int(s): k for k, s in enumerate(_VEL_ROWS)}      # state -> row of B's velocity rows
 
 
+def free_response(x0, A, dt: float) -> np.ndarray:
+    """Predicted states x_1..x_N (N, 27) with zero inputs: stage 0 with the whole A_0 (it multiplies
+    the measured x0), the later stages with the model's blocks only (_A_MASK)."""
+    Am = A * _A_MASK
+    xf = np.empty((len(A), NX))
+    x = x0 + dt * (A[0] @ x0)
+    xf[0] = x
+    for i in range(1, len(A)):
+        x = x + dt * (Am[i] @ x)
+        xf[i] = x
+    return xf
+
+
 def skew(r):
     return np.array([[0, -r[2], r[1]], [r[2], 0, -r[0]], [-r[1], r[0], 0]])
 
@@ -343,6 +356,28 @@ class _MpcBase:
         self._tip_mg = 0.0 if p.box_tip_l is None else \
             (1.0 - p.box_tip_margin) * float(p.box_tip_l) / 2 * box_mass * GRAVITY
 
+    def _finish(self, U, t0: float, t1: float):
+        """Book-keeping after a solve: (U, 0) if U is a solution, else (None, 1) (counted);
+        ``build_s`` = t1 - t0 and ``solve_s`` = now - t0 (perf_counter seconds)."""
+        self.prev_ok = U is not None
+        if self.prev_ok:
+            self.prev_U = U
+        else:
+            self.n_fail += 1
+        self.build_s, self.solve_s = t1 - t0, time.perf_counter() - t0
+        return U, 0 if self.prev_ok else 1
+
+    def _hand_rows_box_frame(self, sd: StageData):
+        """(N, 4, 3) hand rows in the box frame, R = Rz(box_yaw): R^T e_x, R^T e_y, R^T (e_z -/+ mu' e_x)."""
+        c, s = np.cos(sd.box_yaw), np.sin(sd.box_yaw)
+        mh = self._mu_h
+        H4 = np.zeros((len(c), 4, 3))
+        H4[:, 0, 0], H4[:, 0, 1] = c, s
+        H4[:, 1, 0], H4[:, 1, 1] = -s, c
+        H4[:, 2, 0], H4[:, 2, 1], H4[:, 2, 2] = -mh * c, -mh * s, 1.0
+        H4[:, 3, 0], H4[:, 3, 1], H4[:, 3, 2] = mh * c, mh * s, 1.0
+        return H4
+
     def _tip(self, sd: StageData):
         """(coefficients (N, 2, 3), upper bound (N,)) of the tipping row (see :func:`tip_row`)."""
         coef, hi = tip_row(sd, self.p, box_h=self.h_o)
@@ -386,14 +421,7 @@ class _MpcBase:
         for n in range(2):
             T[R_TAU + 10 + 3 * n:R_TAU + 13 + 3 * n, U_H[n]:U_H[n] + 3] = J_arm[n].T
         C = np.repeat(T[None], N, axis=0)
-        # hands in the box frame: rows R^T e_x, R^T e_y, R^T (e_z -/+ mu e_x) with R = Rz(box_yaw)
-        c, s = np.cos(sd.box_yaw), np.sin(sd.box_yaw)
-        mh = self._mu_h
-        H4 = np.zeros((N, 4, 3))
-        H4[:, 0, 0], H4[:, 0, 1] = c, s
-        H4[:, 1, 0], H4[:, 1, 1] = -s, c
-        H4[:, 2, 0], H4[:, 2, 1], H4[:, 2, 2] = -mh * c, -mh * s, 1.0
-        H4[:, 3, 0], H4[:, 3, 1], H4[:, 3, 2] = mh * c, mh * s, 1.0
+        H4 = self._hand_rows_box_frame(sd)
         for n in range(2):
             C[:, R_HAND + 4 * n:R_HAND + 4 * n + 4, U_H[n]:U_H[n] + 3] = H4
         # leg torque rows, moment columns: -(J_w^T L_f), L_f = Rz(yaw_f)[:, 1:3]
@@ -512,14 +540,7 @@ class CondensedLocoManipMPC(_MpcBase):
         Qj = np.matmul(Ck, Bv)                                             # (N, 12, nus)
         Su[:, _INT_ROWS] = (Pi.reshape(N, 12, N, self.nus) - Qj.transpose(1, 0, 2)[None]) \
             * self._lt[:, None, :, None]
-        # free response (stage 0 with the whole A_0, then the model's blocks)
-        Am = A * _A_MASK
-        xf = np.empty((N, NX))
-        x = x0 + dt * (A[0] @ x0)
-        xf[0] = x
-        for i in range(1, N):
-            x = x + dt * (Am[i] @ x)
-            xf[i] = x
+        xf = free_response(x0, A, dt)
         w, sq = self._w, self._sqQ
         nw, nus = len(w), self.nus
         M = (Su[:, w] * sq[None, :, None, None]).reshape(N * nw, self.nu)
@@ -594,20 +615,11 @@ class CondensedLocoManipMPC(_MpcBase):
         except osqp.OSQPException as exc:    # invalid data (e.g. l > u): a failed solve
             ok = False
             self.last_status, self.last_iter = f"data error {exc}", 0
+        U = None
         if ok:
             self.prev_x, self.prev_y = res.x.copy(), res.y.copy()
             U = self._expand(res.x)
-            self.prev_U = U
-            self.prev_ok = True
-            status = 0
-        else:
-            self.n_fail += 1
-            self.prev_ok = False
-            U = None
-            status = 1
-        t2 = time.perf_counter()
-        self.build_s, self.solve_s = t1 - t0, t2 - t0
-        return U, status
+        return self._finish(U, t0, t1)
 
     def qp_matrices(self):
         """Last QP (dense H, q, dense constraint matrix (nc, nu), l, u) over the QP's variables."""
@@ -767,7 +779,7 @@ class LocoManipMPC(_MpcBase):
     # ------------------------------------------------------------------ build
     def build(self, x0, sd: StageData, *, I_c_world, tau_offset=None):
         """Banded QP data, unscaled: (Ax in the fixed CSC pattern, q, l, u); P is the constant diagonal."""
-        p, N, dt, f = self.p, self.N, self.p.dt, self.dyn_scale
+        p, dt, f = self.p, self.p.dt, self.dyn_scale
         V = self._V
         I_inv = np.linalg.inv(I_c_world)
         A = np.asarray(sd.A, float)                            # (N, 27, 27)
@@ -802,13 +814,7 @@ class LocoManipMPC(_MpcBase):
             V[:, r:r + 5, cm] = sy[:, k, None] * Jw[0] - cy[:, k, None] * Jw[1]
             V[:, r:r + 5, cm + 1] = -Jw[2]
         if self.use_box:
-            c, s = np.cos(sd.box_yaw), np.sin(sd.box_yaw)
-            mh = self._mu_h
-            H4 = np.zeros((N, 4, 3))
-            H4[:, 0, 0], H4[:, 0, 1] = c, s
-            H4[:, 1, 0], H4[:, 1, 1] = -s, c
-            H4[:, 2, 0], H4[:, 2, 1], H4[:, 2, 2] = -mh * c, -mh * s, 1.0
-            H4[:, 3, 0], H4[:, 3, 1], H4[:, 3, 2] = mh * c, mh * s, 1.0
+            H4 = self._hand_rows_box_frame(sd)
             coef, tip_hi = self._tip(sd)
             for n in range(2):
                 rh, ch, rt = self._hand[n]
@@ -843,14 +849,7 @@ class LocoManipMPC(_MpcBase):
         if self.use_box:
             L[:, self._tip_row] = -inf
             Hh[:, self._tip_row] = tip_hi
-        # free response x_1..x_N from x0 (stage 0 with the whole A_0, then the model's blocks)
-        Am = A * _A_MASK
-        xf = np.empty((N, NX))
-        x = x0 + dt * (A[0] @ x0)
-        xf[0] = x
-        for i in range(1, N):
-            x = x + dt * (Am[i] @ x)
-            xf[i] = x
+        xf = free_response(x0, A, dt)
         d, q = self._d, self._q
         q[:, self.nus:] = self.Qd[d] * (xf[:, d] - sd.x_ref[:, d])
         if self.use_box:
@@ -951,20 +950,11 @@ class LocoManipMPC(_MpcBase):
         except osqp.OSQPException as exc:    # invalid data (e.g. l > u): a failed solve
             ok = False
             self.last_status, self.last_iter = f"data error {exc}", 0
+        U = None
         if ok:
             self.prev_x, self.prev_y = res.x * D, res.y * (E / c)
             U = self._expand(self.prev_x.reshape(self.N, self.nv)[:, :self.nus].ravel())
-            self.prev_U = U
-            self.prev_ok = True
-            status = 0
-        else:
-            self.n_fail += 1
-            self.prev_ok = False
-            U = None
-            status = 1
-        t2 = time.perf_counter()
-        self.build_s, self.solve_s = t1 - t0, t2 - t0
-        return U, status
+        return self._finish(U, t0, t1)
 
     # ------------------------------------------------------------------ the same QP, condensed
     def condensed(self):
