@@ -56,7 +56,7 @@ def test_walking_has_no_lateral_lean(fixture, request):
     """Gait initiation (ControllerCore._weight_shift): without the sway before the first step
     the first single support let the CoM fall toward the swing side and the robot walked with a
     persistent lean (walk in place: roll mean -3.7 deg, max 6.4 deg; walk forward max 6.6 deg).
-    Measured with it: max 1.9 / 2.7 deg, mean after 2 s -0.25 / -1.10 deg."""
+    Measured with it: max 2.0 / 2.6 deg, mean after 2 s -0.44 / -1.08 deg."""
     sc, r, a = request.getfixturevalue(fixture)
     roll = np.degrees(a["rpy_WB"][:, 0])
     assert np.max(np.abs(roll)) < 4.0
