@@ -236,6 +236,18 @@ def test_paper_box_setups_are_pushed_2m_at_0p3(paper_box):
     assert np.degrees(np.max(np.abs(a["yaw_WO"]))) < 2.0
 
 
+@pytest.mark.parametrize("x", [0.84, 0.86])
+def test_20kg_push_does_not_pass_by_luck(x):
+    """The 20 kg push with the box 1 cm nearer / farther. Measured: 2.37 / 2.33 m, roll/pitch
+    <= 7.8 / 8.4 deg (before the lean waited for the hands and the tipping row: 0.86 m pitched
+    14.5 deg and rose 0.145 m)."""
+    sc = load_scenario(ROOT / "scenarios" / "push_20kg_1m.toml").with_overrides(box={"position": [x, 0.0]})
+    r = run_inprocess(sc)
+    a = trajectory_arrays(r.states, r.diags)
+    _pushes_2m_upright(sc, a, deg=10.0)
+    assert np.degrees(np.max(np.abs(a["yaw_WO"]))) < 3.0
+
+
 def test_22kg_1m_box_is_pushed_2m():
     """The largest box (issue 4's question): 22.5 kg (135 % of the robot's mass), 1 m cube, mu_g
     0.5, 0.3 m/s. Measured (11 s): box 2.06 m, roll/pitch <= 8.7 / 6.1 deg, trunk height within
