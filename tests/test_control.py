@@ -287,7 +287,8 @@ def test_hand_forces_do_not_tip_the_box(cls):
         return U, p
 
     def tip_lhs(U, p):
-        coef, _ = tip_row(sd, MpcParams(box_tip_l=0.5, box_tip_margin=p.box_tip_margin), box_h=0.5)
+        coef, _ = tip_row(sd, MpcParams(box_tip_l=0.5, box_tip_margin=p.box_tip_margin), box_h=0.5,
+                          box_mass=10.0)
         return np.einsum("inj,inj->i", coef, U[:, :6].reshape(-1, 2, 3))
 
     bound = (1 - 0.1) * 0.25 * 10.0 * 9.81

@@ -15,8 +15,8 @@ the task's yaw waypoints, linear interpolation). The desired velocity is v_cmd_B
 yaw_des. Without a box the CoM reference (anchor) integrates v_des; the MPC sees it kept within
 5 cm of the measured CoM. Pushing: state machine approach -> contact -> push
 (``_push_references``): walk up to the pose location relative to the measured box with nominal
-foot offsets, put the hands on the face while blending the foot offsets to the pose's, then the
-box reference integrates v_des (kept within 5 cm of the measured box) and the CoM reference is
+foot offsets, put the hands on the face, then (both hands on) blend the foot offsets to the
+pose's (the lean), then the box reference integrates v_des (kept within 5 cm of the measured box) and the CoM reference is
 the box reference plus the pose's CoM-box offset. Footholds: Raibert with the pose's offset and
 a CoM position feedback term (K_POS_FOOT) on the foothold velocity.
 
@@ -272,8 +272,7 @@ class ControllerCore:
         inside = t0 - 1e-9 <= t < self.t_gait0 - 1e-9
         if not inside and not extend:
             return None
-        z = self.pose.com_z if self.has_box else self.com_home[2]
-        w = math.sqrt(GRAVITY / z)
+        w = math.sqrt(GRAVITY / self.com_home[2])             # walking: no box, home height
         a = abs(float(self.foot_off_cur[0, 1] - self.foot_off_cur[1, 1])) / 2
         v0 = a * w * math.tanh(w * GAIT_PERIOD / 4)
         d = v0 * T_WS / math.pi

@@ -289,20 +289,19 @@ def _stage_pattern():
     return m
 
 
-def tip_row(sd: StageData, p: MpcParams, *, box_h: float):
-    """Box tipping row per stage: (coefficients (N, 2, 3) on the two hand forces (W), upper bound (N,)).
+def tip_row(sd: StageData, p: MpcParams, *, box_h: float, box_mass: float):
+    """Box tipping row per stage: (coefficients (N, 2, 3) on the two hand forces (W), bound a m_o g).
 
     Moments about the ground point under the box CoM (friction and gravity have no lever there):
     a hand force F (by the hand on the box, box-frame x component f_x = Rz(yaw_o)^T F . e_x) at
     height z_n above the ground, on the face l/2 behind the centre, gives M_y = z_n f_x + (l/2) F_z;
     the normal force N = m_o g - sum F_z must balance it from inside the footprint:
     sum_n [z_n f_x,n + (l/2 + a) F_z,n] <= a m_o g, a = (1 - box_tip_margin) l/2 (forward tipping).
-    The bound is +inf when ``p.box_tip_l`` is None or no hand is on the box at that stage."""
+    With ``p.box_tip_l`` None: zero coefficients and an infinite bound."""
     N = len(sd.box_yaw)
     coef = np.zeros((N, 2, 3))
-    hi = np.full(N, np.inf)
     if p.box_tip_l is None:
-        return coef, hi
+        return coef, np.inf
     l = float(p.box_tip_l)
     a = (1.0 - p.box_tip_margin) * l / 2
     z = np.asarray(sd.r_ho, float)[:, :, 2] + box_h / 2      # hand contact height above ground
@@ -310,7 +309,7 @@ def tip_row(sd: StageData, p: MpcParams, *, box_h: float):
     coef[:, :, 0] = z * c[:, None]
     coef[:, :, 1] = z * s[:, None]
     coef[:, :, 2] = l / 2 + a
-    return coef, hi
+    return coef, a * box_mass * GRAVITY
 
 
 class _MpcBase:
@@ -353,8 +352,6 @@ class _MpcBase:
             hi0[r + 4:r + 8] = [np.inf, 0, np.inf, 0]
         self._C0, self._lo0, self._hi0 = C0, lo0, hi0
         self._mask_s = _stage_pattern()
-        self._tip_mg = 0.0 if p.box_tip_l is None else \
-            (1.0 - p.box_tip_margin) * float(p.box_tip_l) / 2 * box_mass * GRAVITY
 
     def _finish(self, U, t0: float, t1: float):
         """Book-keeping after a solve: (U, 0) if U is a solution, else (None, 1) (counted);
@@ -379,12 +376,11 @@ class _MpcBase:
         return H4
 
     def _tip(self, sd: StageData):
-        """(coefficients (N, 2, 3), upper bound (N,)) of the tipping row (see :func:`tip_row`)."""
-        coef, hi = tip_row(sd, self.p, box_h=self.h_o)
-        if self.p.box_tip_l is not None and self.use_box:
-            on = np.asarray(sd.hand_on, bool).any(axis=1)
-            hi = np.where(on, self._tip_mg, np.inf)
-        return coef, hi
+        """(coefficients (N, 2, 3), upper bound (N,)) of the tipping row (see :func:`tip_row`): the
+        bound applies at the stages with a hand on the box (and the box in the model)."""
+        coef, bound = tip_row(sd, self.p, box_h=self.h_o, box_mass=self.m_o)
+        on = np.asarray(sd.hand_on, bool).any(axis=1) & self.use_box
+        return coef, np.where(on, bound, np.inf)
 
     # ------------------------------------------------------------------ vectorised model pieces
     def _vel_input_matrix(self, sd: StageData, I_inv):
