@@ -212,11 +212,26 @@ def from_dict(data: dict, *, source: str = "") -> Scenario:
     return sc
 
 
+#: m, the box footprint's least distance from the origin (the trunk at the start): the robot's
+#: feet and hands stand within about 0.2 m of it
+ROBOT_CLEARANCE = 0.2
+
+
+def _box_clearance(box) -> float:
+    """Distance (m) from the origin to the box's footprint (rectangle l x w at ``position``,
+    rotated by ``yaw``); 0 if the origin is inside it."""
+    l, w = box.size[0], box.size[1]
+    c, s = math.cos(box.yaw), math.sin(box.yaw)
+    x, y = -box.position[0], -box.position[1]
+    # the origin in the box frame
+    xb, yb = c * x + s * y, -s * x + c * y
+    return math.hypot(max(abs(xb) - l / 2, 0.0), max(abs(yb) - w / 2, 0.0))
+
+
 def _cross_checks(sc: Scenario) -> None:
-    l, w, h = sc.box.size
-    if sc.box.enabled and math.hypot(*sc.box.position) < 0.2 + max(l, w) / 2:
+    if sc.box.enabled and _box_clearance(sc.box) < ROBOT_CLEARANCE:
         raise ScenarioError("box.position", list(sc.box.position),
-                            "a box that does not overlap the robot (centre >= 0.2 m + half side from the origin)")
+                            f"a box footprint at least {ROBOT_CLEARANCE} m from the robot's start (the origin)")
     if sc.plant.friction == "fmu" and sc.plant.mu_static and sc.plant.mu_static < sc.box.mu_ground:
         raise ScenarioError("plant.mu_static", sc.plant.mu_static,
                             f">= box.mu_ground ({sc.box.mu_ground}) or 0 for the default")

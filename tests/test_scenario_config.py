@@ -35,12 +35,22 @@ def test_every_shipped_scenario_loads_and_round_trips():
     ({"box": {"enabled": 1}}, "box.enabled", "true or false"),
     ({"disturbance": [{"force": [0, 1, 0], "start": 99.0}]}, "disturbance[0].start", "run.duration"),
     ({"plant": {"dt": 0.005}, "controller": {"rate_hz": 400.0}}, "controller.rate_hz", "1/plant.dt"),
+    ({"box": {"size": [0.5, 0.5, 0.5], "position": [0.44, 0.0]}}, "box.position", "0.2 m from the robot"),
+    ({"box": {"size": [0.5, 0.5, 0.5], "position": [0.3, 0.3], "yaw": 0.785}}, "box.position", "0.2 m"),
 ])
 def test_bad_values_name_the_field_and_range(data, field, allowed):
     with pytest.raises(ScenarioError) as ei:
         from_dict(data)
     assert ei.value.field == field
     assert allowed in str(ei.value)
+
+
+def test_box_clearance_is_the_footprints_distance():
+    # a short, wide box with its face 0.35 m ahead is allowed (its centre is only 0.53 m away,
+    # less than 0.2 m + half its width); the same box turned 90 deg is not (face 0.08 m away)
+    from_dict({"box": {"size": [0.36, 0.9, 0.5], "position": [0.53, 0.0]}})
+    with pytest.raises(ScenarioError):
+        from_dict({"box": {"size": [0.36, 0.9, 0.5], "position": [0.53, 0.0], "yaw": 1.5708}})
 
 
 @pytest.mark.parametrize("text,needle", [
