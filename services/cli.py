@@ -234,6 +234,8 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="benchmarks: run | plan | mpc | fmu", add_help=False)
     b.add_argument("what", choices=("run", "plan", "mpc", "fmu"))
     sub.add_parser("report", help="run the scenarios and print the outcome table", add_help=False)
+    sub.add_parser("sweep", help="seeded sweep of pushing setups over the paper's object ranges, "
+                   "success table (see kinopush sweep --help)", add_help=False)
     f = sub.add_parser("fmu", help="friction FMU tools", add_help=False)
     f.add_argument("fmu_args", nargs=argparse.REMAINDER)
     return p
@@ -249,6 +251,9 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] == "report":
         from kinopush.controller.report import main_report
         return main_report(argv[1:])
+    if argv and argv[0] == "sweep":
+        from kinopush.sweep import main_sweep
+        return main_sweep(argv[1:])
     if argv and argv[0] == "fmu":
         from kinopush.fmu.build import main as fmu_main
         return fmu_main(argv[1:])

@@ -1,0 +1,203 @@
+"""Seeded sweep of pushing setups over the paper's object ranges: ``kinopush sweep``.
+
+The setups are the pose benchmark's (:func:`kinopush.planner.cli.bench_tasks`: sides 0.3-1 m
+drawn independently, mass 1-20 kg, mu_ground 0.2-0.7; the same seed gives the same boxes as
+``kinopush bench plan``). Each one is the proposed approach (loco_manip+pose) pushing along +x at
+``speed`` from the standard start (box face 0.35 m ahead of the trunk), run in process to
+``duration``. Success, read from the recorded trajectory (the issue's criteria):
+
+- box moved >= 2 m along x,
+- box |yaw| < 5 deg throughout,
+- robot upright: trunk roll/pitch < 10 deg throughout and never fell,
+- applied torques within the motor limits (the plant clips; the commanded ratio is printed).
+
+Runs are independent and deterministic, so ``--jobs`` only changes the wall time.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+TEMPLATE = ROOT / "scenarios" / "push_10kg.toml"
+FACE_X = 0.35          # m, box face ahead of the trunk at the start (as the scenario files)
+DX_MIN = 2.0           # m
+YAW_MAX_DEG = 5.0
+RP_MAX_DEG = 10.0
+
+
+@dataclass(frozen=True)
+class SweepRow:
+    index: int
+    size_m: tuple
+    mass_kg: float
+    mu_ground: float
+    plan_ok: bool
+    plan_status: str
+    box_dx_m: float
+    box_yaw_max_deg: float
+    rp_max_deg: float
+    fell: bool
+    tau_cmd_max_ratio: float
+    tau_applied_max_ratio: float
+
+    @property
+    def failed_checks(self) -> list[str]:
+        out = []
+        if not self.plan_ok:
+            out.append("plan")
+        if self.fell:
+            out.append("fell")
+        elif self.rp_max_deg >= RP_MAX_DEG:
+            out.append("tilt")
+        if self.box_dx_m < DX_MIN:
+            out.append("dx")
+        if self.box_yaw_max_deg >= YAW_MAX_DEG:
+            out.append("yaw")
+        if self.tau_applied_max_ratio > 1.0 + 1e-9:
+            out.append("torque")
+        return out
+
+    @property
+    def success(self) -> bool:
+        return not self.failed_checks
+
+
+def sweep_scenarios(*, n: int, seed: int, speed: float, duration: float):
+    """The ``n`` seeded setups as validated :class:`~kinopush.scenario.Scenario` objects."""
+    from kinopush.planner.cli import bench_tasks
+    from kinopush.scenario import load_scenario
+
+    base = load_scenario(TEMPLATE)
+    out = []
+    for i, t in enumerate(bench_tasks(n, seed)):
+        l, w, h = (float(v) for v in t.size_m)
+        out.append(base.with_overrides(
+            run={"name": f"sweep_{seed}_{i:02d}", "duration": duration},
+            box={"size": [l, w, h], "mass": float(t.mass_kg), "mu_ground": float(t.mu_ground),
+                 "position": [FACE_X + l / 2, 0.0]},
+            command={"velocity": [speed, 0.0, 0.0]}))
+    return out
+
+
+def run_setup(index: int, sc) -> SweepRow:
+    """Run one setup in process and score it from the recorded trajectory."""
+    import numpy as np
+
+    from kinopush.controller.report import outcome
+    from kinopush.runner import run_inprocess
+
+    r = run_inprocess(sc)
+    o = outcome(sc.run.name, r)
+    plan = r.plan
+    return SweepRow(index=index, size_m=tuple(round(float(v), 4) for v in sc.box.size),
+                    mass_kg=float(sc.box.mass), mu_ground=float(sc.box.mu_ground),
+                    plan_ok=bool(plan is not None and plan.ok),
+                    plan_status=str(getattr(plan, "status", "none")),
+                    box_dx_m=o["box_dx"], box_yaw_max_deg=o["box_yaw"], rp_max_deg=o["rp"],
+                    fell=o["fell"], tau_cmd_max_ratio=o["tau"],
+                    tau_applied_max_ratio=float(np.round(o["tau_app"], 12)))
+
+
+def _run_one(args):
+    return run_setup(*args)
+
+
+def format_rows(rows) -> str:
+    head = (f"{'#':>3s} {'l x w x h m':>17s} {'kg':>5s} {'mu':>5s} {'plan':>4s} {'box dx':>7s} "
+            f"{'yaw deg':>7s} {'r/p deg':>7s} {'tau cmd/app':>11s}  result")
+    lines = [head, "-" * len(head)]
+    for r in rows:
+        size = "x".join(f"{v:.2f}" for v in r.size_m)
+        res = "ok" if r.success else "FAIL " + ",".join(r.failed_checks)
+        lines.append(f"{r.index:3d} {size:>17s} {r.mass_kg:5.1f} {r.mu_ground:5.2f} "
+                     f"{'ok' if r.plan_ok else 'no':>4s} {r.box_dx_m:7.3f} {r.box_yaw_max_deg:7.1f} "
+                     f"{r.rp_max_deg:7.1f} {r.tau_cmd_max_ratio:5.2f}/{r.tau_applied_max_ratio:<5.2f}  {res}")
+    return "\n".join(lines)
+
+
+def summary_lines(rows) -> list[str]:
+    """Success counts overall and by box height, mass and friction bins."""
+    def rate(sel):
+        sel = list(sel)
+        return f"{sum(r.success for r in sel)}/{len(sel)}" if sel else "-"
+    out = [f"success {rate(rows)}  (box dx >= {DX_MIN} m, |yaw| < {YAW_MAX_DEG} deg, roll/pitch < "
+           f"{RP_MAX_DEG} deg, no fall, torques within limits)"]
+    bins = [("box height m", lambda r: r.size_m[2], (0.3, 0.5, 0.75, 1.0)),
+            ("mass kg", lambda r: r.mass_kg, (1.0, 7.0, 14.0, 20.0)),
+            ("mu_ground", lambda r: r.mu_ground, (0.2, 0.35, 0.5, 0.7))]
+    for name, key, edges in bins:
+        parts = []
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            parts.append(f"{lo:g}-{hi:g}: {rate(r for r in rows if lo <= key(r) < hi or (hi == edges[-1] and key(r) == hi))}")
+        out.append(f"  by {name:13s} " + "   ".join(parts))
+    fails: dict[str, int] = {}
+    for r in rows:
+        for c in r.failed_checks:
+            fails[c] = fails.get(c, 0) + 1
+    if fails:
+        out.append("  failed checks: " + ", ".join(f"{k} {v}" for k, v in sorted(fails.items())))
+    return out
+
+
+def _int_in(lo, hi):
+    def f(s):
+        try:
+            v = int(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{s!r} is not an integer") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{v}: allowed in [{lo}, {hi}]")
+        return v
+    return f
+
+
+def _float_in(lo, hi):
+    def f(s):
+        try:
+            v = float(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{s!r} is not a number") from None
+        if not (math.isfinite(v) and lo < v <= hi):
+            raise argparse.ArgumentTypeError(f"{v}: allowed in ({lo}, {hi}]")
+        return v
+    return f
+
+
+def main_sweep(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="kinopush sweep", description=__doc__.splitlines()[0])
+    ap.add_argument("--n", type=_int_in(1, 500), default=50, help="number of setups (1-500; default: the pose benchmark's 50)")
+    ap.add_argument("--seed", type=int, default=2024)
+    ap.add_argument("--speed", type=_float_in(0.0, 0.5), default=0.3, help="push speed, m/s, (0, 0.5]")
+    ap.add_argument("--duration", type=_float_in(0.0, 60.0), default=13.0, help="sim time per setup, s, (0, 60]")
+    ap.add_argument("--jobs", type=_int_in(1, 64), default=2, help="parallel runs (1-64)")
+    ap.add_argument("--json", type=Path, default=None, help="also write the rows to this file")
+    a = ap.parse_args(argv)
+    scs = sweep_scenarios(n=a.n, seed=a.seed, speed=a.speed, duration=a.duration)
+    print(f"push sweep: {a.n} setups (seed {a.seed}; sides 0.3-1 m, mass 1-20 kg, mu_g 0.2-0.7), "
+          f"loco_manip+pose, {a.speed} m/s, {a.duration} s each", flush=True)
+    jobs = list(enumerate(scs))
+    if a.jobs == 1:
+        rows = [_run_one(j) for j in jobs]
+    else:
+        import multiprocessing as mp
+
+        # spawn: a clean interpreter per worker (MuJoCo/Pinocchio state is not shared by fork)
+        with ProcessPoolExecutor(max_workers=a.jobs, mp_context=mp.get_context("spawn")) as ex:
+            rows = list(ex.map(_run_one, jobs))
+    print(format_rows(rows))
+    for line in summary_lines(rows):
+        print(line)
+    if a.json is not None:
+        a.json.write_text(json.dumps([{**asdict(r), "success": r.success, "failed": r.failed_checks}
+                                      for r in rows], indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main_sweep())
