@@ -39,6 +39,8 @@ class SweepRow:
     mu_ground: float
     plan_ok: bool
     plan_status: str
+    plan_com_z_m: float      # the pose's whole-body CoM height
+    plan_hand_z_m: float     # the pose's hand contact height (mean of both)
     box_dx_m: float
     box_yaw_max_deg: float
     rp_max_deg: float
@@ -98,7 +100,9 @@ def run_setup(index: int, sc) -> SweepRow:
     return SweepRow(index=index, size_m=tuple(round(float(v), 4) for v in sc.box.size),
                     mass_kg=float(sc.box.mass), mu_ground=float(sc.box.mu_ground),
                     plan_ok=bool(plan is not None and plan.ok),
-                    plan_status=str(getattr(plan, "status", "none")),
+                    plan_status=str(getattr(plan, "message", "none")),
+                    plan_com_z_m=float(plan.p_com_W[2]) if plan is not None else float("nan"),
+                    plan_hand_z_m=float(np.mean(np.asarray(plan.p_hand_W)[[2, 5]])) if plan is not None else float("nan"),
                     box_dx_m=o["box_dx"], box_yaw_max_deg=o["box_yaw"], rp_max_deg=o["rp"],
                     fell=o["fell"], tau_cmd_max_ratio=o["tau"],
                     tau_applied_max_ratio=float(np.round(o["tau_app"], 12)))
@@ -109,14 +113,14 @@ def _run_one(args):
 
 
 def format_rows(rows) -> str:
-    head = (f"{'#':>3s} {'l x w x h m':>17s} {'kg':>5s} {'mu':>5s} {'plan':>4s} {'box dx':>7s} "
+    head = (f"{'#':>3s} {'l x w x h m':>17s} {'kg':>5s} {'mu':>5s} {'plan':>4s} {'CoM/hand z':>10s} {'box dx':>7s} "
             f"{'yaw deg':>7s} {'r/p deg':>7s} {'tau cmd/app':>11s}  result")
     lines = [head, "-" * len(head)]
     for r in rows:
         size = "x".join(f"{v:.2f}" for v in r.size_m)
         res = "ok" if r.success else "FAIL " + ",".join(r.failed_checks)
         lines.append(f"{r.index:3d} {size:>17s} {r.mass_kg:5.1f} {r.mu_ground:5.2f} "
-                     f"{'ok' if r.plan_ok else 'no':>4s} {r.box_dx_m:7.3f} {r.box_yaw_max_deg:7.1f} "
+                     f"{'ok' if r.plan_ok else 'no':>4s} {r.plan_com_z_m:5.2f}/{r.plan_hand_z_m:<4.2f} {r.box_dx_m:7.3f} {r.box_yaw_max_deg:7.1f} "
                      f"{r.rp_max_deg:7.1f} {r.tau_cmd_max_ratio:5.2f}/{r.tau_applied_max_ratio:<5.2f}  {res}")
     return "\n".join(lines)
 
@@ -129,6 +133,7 @@ def summary_lines(rows) -> list[str]:
     out = [f"success {rate(rows)}  (box dx >= {DX_MIN} m, |yaw| < {YAW_MAX_DEG} deg, roll/pitch < "
            f"{RP_MAX_DEG} deg, no fall, torques within limits)"]
     bins = [("box height m", lambda r: r.size_m[2], (0.3, 0.5, 0.75, 1.0)),
+            ("plan hand z m", lambda r: r.plan_hand_z_m, (0.0, 0.3, 0.4, 1.0)),
             ("mass kg", lambda r: r.mass_kg, (1.0, 7.0, 14.0, 20.0)),
             ("mu_ground", lambda r: r.mu_ground, (0.2, 0.35, 0.5, 0.7))]
     for name, key, edges in bins:
