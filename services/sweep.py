@@ -150,37 +150,26 @@ def summary_lines(rows) -> list[str]:
     return out
 
 
-def _int_in(lo, hi):
-    def f(s):
+def _ranged(kind, lo, hi, *, lo_open: bool = False):
+    """argparse type: a ``kind`` (int or float) in [lo, hi] (or (lo, hi] with ``lo_open``)."""
+    def f(text):
         try:
-            v = int(s)
+            v = kind(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{s!r} is not an integer") from None
-        if not lo <= v <= hi:
-            raise argparse.ArgumentTypeError(f"{v}: allowed in [{lo}, {hi}]")
-        return v
-    return f
-
-
-def _float_in(lo, hi):
-    def f(s):
-        try:
-            v = float(s)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{s!r} is not a number") from None
-        if not (math.isfinite(v) and lo < v <= hi):
-            raise argparse.ArgumentTypeError(f"{v}: allowed in ({lo}, {hi}]")
+            raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if kind is int else 'a number'}") from None
+        if not (math.isfinite(v) and (lo < v if lo_open else lo <= v) and v <= hi):
+            raise argparse.ArgumentTypeError(f"{v}: allowed in {'(' if lo_open else '['}{lo}, {hi}]")
         return v
     return f
 
 
 def main_sweep(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="kinopush sweep", description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=_int_in(1, 500), default=50, help="number of setups (1-500; default: the pose benchmark's 50)")
+    ap.add_argument("--n", type=_ranged(int, 1, 500), default=50, help="number of setups (1-500; default: the pose benchmark's 50)")
     ap.add_argument("--seed", type=int, default=2024)
-    ap.add_argument("--speed", type=_float_in(0.0, 0.5), default=0.3, help="push speed, m/s, (0, 0.5]")
-    ap.add_argument("--duration", type=_float_in(0.0, 60.0), default=13.0, help="sim time per setup, s, (0, 60]")
-    ap.add_argument("--jobs", type=_int_in(1, 64), default=2, help="parallel runs (1-64)")
+    ap.add_argument("--speed", type=_ranged(float, 0.0, 0.5, lo_open=True), default=0.3, help="push speed, m/s, (0, 0.5]")
+    ap.add_argument("--duration", type=_ranged(float, 0.0, 60.0, lo_open=True), default=13.0, help="sim time per setup, s, (0, 60]")
+    ap.add_argument("--jobs", type=_ranged(int, 1, 64), default=2, help="parallel runs (1-64)")
     ap.add_argument("--json", type=Path, default=None, help="also write the rows to this file")
     a = ap.parse_args(argv)
     scs = sweep_scenarios(n=a.n, seed=a.seed, speed=a.speed, duration=a.duration)
