@@ -232,6 +232,12 @@ class NodeContext:
         self._status_thread = threading.Thread(target=beat, daemon=True)
         self._status_thread.start()
 
+    def announce_ready(self, message: str = "") -> None:
+        """Start-up, once the inboxes exist: liveliness token, READY status, 1 Hz heartbeat."""
+        self.declare_alive()
+        self.status(READY, message)
+        self.start_heartbeat()
+
     def set_tick(self, tick: int) -> None:
         self._tick = tick
 

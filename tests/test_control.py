@@ -154,18 +154,23 @@ def _new(cls, use_box=True, **kw):
                box_inertia=np.eye(3) * 0.4, use_box=use_box, **kw)
 
 
+def _solve_pair(cls_a, cls_b, seed, use_box, hand_on):
+    """Two MPC forms (tight OSQP settings) solve the same varied seeded QP: (a, U_a, b, U_b)."""
+    sd, x0, I = _varied_stage(10, seed, hand_on=hand_on), _x0_moving(seed), np.diag([0.36, 0.33, 0.1])
+    tau = np.linspace(-3, 3, 16)
+    a, b = _new(cls_a, use_box, osqp_settings=TIGHT), _new(cls_b, use_box, osqp_settings=TIGHT)
+    Ua, sta = a.solve(x0, sd, I_c_world=I, tau_offset=tau)
+    Ub, stb = b.solve(x0, sd, I_c_world=I, tau_offset=tau)
+    assert sta == 0 and stb == 0
+    return a, Ua, b, Ub
+
+
 @pytest.mark.parametrize("cls", [LocoManipMPC, CondensedLocoManipMPC])
 @pytest.mark.parametrize("seed,use_box,hand_on", [(0, False, (0, 0)), (1, False, (0, 0)),
                                                   (2, True, (0, 0)), (3, True, (1, 1))])
 def test_matches_sparse_reference(cls, seed, use_box, hand_on):
     """Banded and condensed QPs (tight solves) have the sparse reference QP's solution and states."""
-    sd, x0, I = _varied_stage(10, seed, hand_on=hand_on), _x0_moving(seed), np.diag([0.36, 0.33, 0.1])
-    tau = np.linspace(-3, 3, 16)
-    c = _new(cls, use_box, osqp_settings=TIGHT)
-    s = _new(SparseLocoManipMPC, use_box, osqp_settings=TIGHT)
-    Uc, stc = c.solve(x0, sd, I_c_world=I, tau_offset=tau)
-    Us, sts = s.solve(x0, sd, I_c_world=I, tau_offset=tau)
-    assert stc == 0 and sts == 0
+    c, Uc, s, Us = _solve_pair(cls, SparseLocoManipMPC, seed, use_box, hand_on)
     assert np.max(np.abs(Uc[0] - Us[0])) < 0.2
     X_sparse = s.prev_z[:s.n_dyn].reshape(10, NX)
     assert np.allclose(c.predict(Us), X_sparse, atol=1e-5)
@@ -176,13 +181,7 @@ def test_banded_is_the_condensed_qp(seed, use_box, hand_on):
     """The banded QP (states as variables, fewer stage rows, its own scaling) has the condensed
     QP's optimum: same inputs over the whole horizon, same objective, and its state variables
     are the model's prediction."""
-    sd, x0, I = _varied_stage(10, seed, hand_on=hand_on), _x0_moving(seed), np.diag([0.36, 0.33, 0.1])
-    tau = np.linspace(-3, 3, 16)
-    b = _new(LocoManipMPC, use_box, osqp_settings=TIGHT)
-    c = _new(CondensedLocoManipMPC, use_box, osqp_settings=TIGHT)
-    Ub, stb = b.solve(x0, sd, I_c_world=I, tau_offset=tau)
-    Uc, stc = c.solve(x0, sd, I_c_world=I, tau_offset=tau)
-    assert stb == 0 and stc == 0
+    b, Ub, c, Uc = _solve_pair(LocoManipMPC, CondensedLocoManipMPC, seed, use_box, hand_on)
     assert np.max(np.abs(Ub - Uc)) < 0.01
     assert b.objective(Ub) == pytest.approx(c.objective(Uc), abs=1e-6)
     dev = b.prev_x.reshape(10, b.nv)[:, b.nus:]               # the QP's state variables

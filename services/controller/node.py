@@ -7,7 +7,7 @@ from __future__ import annotations
 import time
 
 from kinopush.controller.core import ControllerCore
-from kinopush.node import DONE, READY, RUNNING, NodeContext, stats_json
+from kinopush.node import DONE, RUNNING, NodeContext, stats_json
 from kinopush.scenario import Scenario
 
 
@@ -21,9 +21,7 @@ def run_controller(*, scenario: Scenario, transport, core: ControllerCore | None
     plan_in = ctx.inbox("planner", "plan")
     task_in = ctx.inbox("supervisor", "task")
     core = core or ControllerCore(scenario=sc)
-    ctx.declare_alive()
-    ctx.status(READY)
-    ctx.start_heartbeat()
+    ctx.announce_ready()
     task = ctx.fetch_latched("supervisor", "task", task_in, timeout=sc.run.startup_timeout)
     plan = ctx.fetch_latched("planner", "plan", plan_in, timeout=sc.run.startup_timeout)
     ctx.status(RUNNING)

@@ -8,7 +8,7 @@ from __future__ import annotations
 import time
 
 from kinopush.mapper.core import MapperCore
-from kinopush.node import DONE, READY, RUNNING, NodeContext, ServiceError, stats_json
+from kinopush.node import DONE, RUNNING, NodeContext, ServiceError, stats_json
 from kinopush.scenario import Scenario
 
 
@@ -19,9 +19,7 @@ def run_mapper(*, scenario: Scenario, transport, core: MapperCore | None = None)
     wrench_in = ctx.inbox("controller", "wrench")
     plan_in = ctx.inbox("planner", "plan")
     core = core or MapperCore(scenario=sc)
-    ctx.declare_alive()
-    ctx.status(READY)
-    ctx.start_heartbeat()
+    ctx.announce_ready()
     lockstep = sc.run.timing == "lockstep"
     dec = sc.decimation
     last_tick, last_payload = -1, None

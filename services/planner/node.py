@@ -1,7 +1,7 @@
 """Planner service wiring: supervisor/task -> planner/plan (latched: served to late joiners)."""
 from __future__ import annotations
 
-from kinopush.node import DONE, ERROR, READY, RUNNING, NodeContext
+from kinopush.node import DONE, ERROR, RUNNING, NodeContext
 from kinopush.scenario import Scenario
 
 
@@ -13,9 +13,7 @@ def run_planner(*, scenario: Scenario, transport, core=None) -> None:
     core = core or PlannerCore()
     latest = {"payload": None}
     ctx.t.serve_latched(ctx.key("planner", "plan"), lambda: latest["payload"])
-    ctx.declare_alive()
-    ctx.status(READY)
-    ctx.start_heartbeat()
+    ctx.announce_ready()
     task = ctx.fetch_latched("supervisor", "task", task_in, timeout=scenario.run.startup_timeout)
     if task is None:
         return
