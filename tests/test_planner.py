@@ -227,3 +227,25 @@ def test_render(tmp_path, planner, paper_solutions):
         pytest.skip(f"offscreen rendering unavailable: {exc}")
     data = path.read_bytes()
     assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 1000
+
+
+@pytest.mark.parametrize("name", list(PAPER_SETUPS))
+def test_toes_keep_their_clearance_from_the_box_face(paper_solutions, name):
+    """MuJoCo FK of the pose: the toe sites stay toe_clearance (0.05 m) behind the face, the
+    feet and knees body_clearance; the 5 kg pose is the one where the toe bound is active."""
+    import mujoco
+
+    from kinopush.models import HECTOR_XML, JOINT_NAMES
+
+    sol, task, opts = paper_solutions[name], PAPER_SETUPS[name], PlannerOptions()
+    m = mujoco.MjModel.from_xml_path(str(HECTOR_XML))
+    d = mujoco.MjData(m)
+    d.qpos[:3], d.qpos[3:7] = sol.p_base_W, sol.quat_WB_wxyz
+    for n, qi in zip(JOINT_NAMES, sol.q):
+        d.qpos[m.jnt_qposadr[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, n)]] = qi
+    mujoco.mj_kinematics(m, d)
+    face = task.p_box_W[0] - task.size_m[0] / 2
+    gap = [face - d.site(f"{s}_toe").xpos[0] for s in ("left", "right")]
+    assert min(gap) >= opts.toe_clearance - 1e-6
+    if name.startswith("5kg"):
+        assert min(gap) == pytest.approx(opts.toe_clearance, abs=1e-5)   # active

@@ -183,8 +183,14 @@ class PlannerOptions:
     #: relies on it loses that support within seconds (push_10kg: pitch 12 deg, trunk yaw 30
     #: deg by 12 s with sqrt(2)/2; pitch < 4 deg, box yaw < 0.5 deg with 0.05).
     hand_cone_scale: float = 0.05
-    #: clearance of hips, knees, ankles, toes and elbows from the box face, m
+    #: clearance of hips, knees, ankles and elbows from the box face, m
     body_clearance: float = 0.02
+    #: clearance of the toe sites from the box face, m (the toe capsule's tip is 0.01 m ahead of
+    #: the site). Larger than body_clearance: walking, the footholds land a few cm off the planned
+    #: ones, and a toe that touches a light box knocks it (push_5kg, measured: with 0.02 the left
+    #: toe hit the box at 9.5 s and the robot fell; 0.04 and 0.06 push it 2.33 m). Only the
+    #: low-hand poses have their toes this close (the others: feet >= 0.33 m behind the face)
+    toe_clearance: float = 0.05
     tol: float = 1e-8
     max_iter: int = 300
     jit: bool = False
@@ -312,8 +318,9 @@ def _build_problem(kin: HectorKinematics, opts: PlannerOptions, p_value=None):
     for n, s in enumerate(SIDES):
         pts = [phip[n], k.body_p[kin.body_id(f"{s}_calf")], k.body_p[kin.body_id(f"{s}_foot")],
                k.site_p[f"{s}_toe"], k.body_p[kin.body_id(f"{s}_forearm")]]
+        gaps = [opts.body_clearance] * 3 + [opts.toe_clearance, opts.body_clearance]
         G.geq(f"{s} leg and elbow behind the box face",
-              ca.vertcat(*[face - opts.body_clearance - v[0] for v in pts]))
+              ca.vertcat(*[face - c - v[0] for v, c in zip(pts, gaps)]))
 
     # --- cost
     z_ref = kin_home_com(kin)[2]
