@@ -54,6 +54,16 @@ T_CONTACT = 0.4     # s, hands move onto the face
 T_LEAN = 0.4        # s, then (both hands on) the feet blend to the pose's offsets (the lean)
 T_LEAN_WAIT = 1.0   # s, max wait for both hands on the face after T_CONTACT before leaning anyway
 T_WS = 0.4          # s, gait initiation: lateral CoM sway before the first step (_weight_shift)
+#: low-hand pushing pose: the plan's hands below this height (m). A short box with high friction
+#: must be pushed low or it tips (push_5kg: 0.3 m box, mu_g 0.7, hands at 0.18 m, CoM crouched
+#: to 0.36 m); the pushes from standing height have their hands at 0.31-0.61 m (seeded sweep).
+LOW_HANDS = 0.3
+#: with a low-hand pose, the MPC may use this fraction of the hand friction pyramid along the
+#: face: its box model has fixed ground friction, but pressing down adds friction (measured on
+#: push_5kg: 2 x 25 N down at the full pyramid, +35 N on a 34 N box: the box stalled and the
+#: robot ran into it; 0.1-0.3 push it 2.3 m). Not for the others: the 22.5 kg push needs the
+#: full pyramid (0.77 m instead of 2.06 m with 0.2)
+HAND_CONE_LOW = 0.2
 PRELOAD = 0.01      # m, hand PD target inside the face while in contact
 K_POS_FOOT = 4.0    # 1/s, CoM position feedback in the foothold velocity
 V_POS_MAX = 0.4     # m/s, its bound
@@ -132,8 +142,11 @@ class NominalPose:
             self.com_rel_box = c - np.array(task.p_box0_W)
             self.hand_rel_com = np.array(plan.p_hand_W).reshape(2, 3) - c
             self.F_hand_ref = np.array(plan.F_hand_W).reshape(2, 3)
+            #: the hands' height in W, m (mean of both)
+            self.hand_z = float(np.mean(np.array(plan.p_hand_W).reshape(2, 3)[:, 2]))
         else:
             self.com_z = float(com_home[2])
+            self.hand_z = math.inf
             self.foot_off = feet_home - com_home
             self.foot_off[:, 2] = 0.0
             self.pitch = 0.0
@@ -215,9 +228,14 @@ class ControllerCore:
         self.v_cmd_B = np.array(task.v_cmd_B, float)
         #: pushing through a heading change (yaw waypoints or a yaw rate)
         self.turning = bool(self.waypoints) or abs(float(self.v_cmd_B[2])) > 0
+        #: a plan that pushes with low hands (LOW_HANDS; crouched): narrower MPC hand cone and
+        #: the gait-initiation sway (_weight_shift) for the crouched approach walk
+        self.low_hands = self.mode == MODE_PUSH and self.pose.hand_z < LOW_HANDS
         if self.loco_manip and self.turning:
             p.torsion = TORSION_PUSH
         elif self.loco_manip:
+            if self.low_hands:
+                p.hand_cone_scale = HAND_CONE_LOW
             # the hand forces must not tip the box (mpc.tip_row). Not while turning: the MPC plans
             # no foot torsion there, so the trunk's yaw comes from unequal hand forces, and with
             # the tipping row it lost the trunk yaw at 8 s (fall); the hands do not deliver such
@@ -262,9 +280,11 @@ class ControllerCore:
         the midpoint with that velocity. None outside the window or without a gait;
         ``extend``: the MPC's preview, zero before the window and continuing at -v0 after it.
         """
-        if self.mode not in (MODE_WIP, MODE_WALK):
-            # pushing scenarios: not used (measured with it: roll max 6.1 -> 2.3 deg on the 10 kg
-            # push, but the 15 kg push pitched 11.4 deg (5.9 without) and the 20 kg one fell)
+        if self.mode not in (MODE_WIP, MODE_WALK) and not self.low_hands:
+            # pushes from standing height: not used (measured with it: roll max 6.1 -> 2.3 deg on
+            # the 10 kg push, but the 15 kg push pitched 11.4 deg (5.9 without) and the 20 kg one
+            # fell). The crouched approach to a low-hand push needs it (push_5kg, CoM 0.36 m:
+            # roll -10 deg at 2 s and a fall at 3 s without it; < 2 deg with it)
             return None
         t0 = self.t_gait0 - T_WS
         if t0 < 0:
@@ -272,7 +292,7 @@ class ControllerCore:
         inside = t0 - 1e-9 <= t < self.t_gait0 - 1e-9
         if not inside and not extend:
             return None
-        w = math.sqrt(GRAVITY / self.com_home[2])             # walking: no box, home height
+        w = math.sqrt(GRAVITY / (self.pose.com_z if self.low_hands else self.com_home[2]))
         a = abs(float(self.foot_off_cur[0, 1] - self.foot_off_cur[1, 1])) / 2
         v0 = a * w * math.tanh(w * GAIT_PERIOD / 4)
         d = v0 * T_WS / math.pi

@@ -242,6 +242,9 @@ class MpcParams:
     toe: float = 0.08
     heel: float = 0.04
     torsion: float = 0.02          # |M_z| <= torsion * mu' * F_z  (m)
+    #: fraction of the inscribed hand pyramid mu_hand sqrt(2)/2 the hand forces may use along the
+    #: face (|F_z|, box frame): 1 = the paper's cone (the controller narrows it while pushing)
+    hand_cone_scale: float = 1.0
     tau_max: np.ndarray | None = None
     tau_margin: float = 0.85       # fraction of the motor limit left to the MPC inputs
     #: box length along the push (m) for the tipping row (None: the row is free); the hand forces
@@ -334,7 +337,7 @@ class _MpcBase:
         self.build_s = self.solve_s = 0.0
         # constant parts of a stage's constraint block and bounds
         mu_f = p.mu_foot * math.sqrt(2) / 2
-        self._mu_h = p.mu_hand * math.sqrt(2) / 2
+        self._mu_h = p.mu_hand * math.sqrt(2) / 2 * p.hand_cone_scale
         kt = p.torsion * mu_f
         C0 = np.zeros((ROWS_PER_STAGE, NU))
         lo0 = np.full(ROWS_PER_STAGE, -np.inf)
@@ -1052,7 +1055,7 @@ class SparseLocoManipMPC(_MpcBase):
         l, u = self.l, self.u
         m = p.mass
         mu_f = p.mu_foot * math.sqrt(2) / 2
-        mu_h = p.mu_hand * math.sqrt(2) / 2
+        mu_h = p.mu_hand * math.sqrt(2) / 2 * p.hand_cone_scale
         I_inv = self.I_c_inv
         for i in range(N):
             r = i * NX
