@@ -20,6 +20,10 @@ pose's (the lean), then the box reference integrates v_des (kept within 5 cm of 
 the box reference plus the pose's CoM-box offset. Footholds: Raibert with the pose's offset and
 a CoM position feedback term (K_POS_FOOT) on the foothold velocity.
 
+Low-hand plans (hands below LOW_HANDS: short, grippy boxes that tip unless pushed low, the robot
+crouched): the MPC uses HAND_CONE_LOW of the hand pyramid and the gait starts with the lateral
+sway of walking (``_weight_shift``).
+
 SRBD inertia: see :func:`srbd_inertia` (why the paper's 25 Hz loop is stable with it).
 
 Failure handling (qp_status = 1): if OSQP does not return a solution, the previous solution
