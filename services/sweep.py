@@ -38,7 +38,7 @@ class SweepRow:
     mass_kg: float
     mu_ground: float
     plan_ok: bool
-    plan_status: str
+    plan_message: str      # the planner's status or why it failed
     plan_com_z_m: float      # the pose's whole-body CoM height
     plan_hand_z_m: float     # the pose's hand contact height (mean of both)
     box_dx_m: float
@@ -100,12 +100,12 @@ def run_setup(index: int, sc) -> SweepRow:
     return SweepRow(index=index, size_m=tuple(round(float(v), 4) for v in sc.box.size),
                     mass_kg=float(sc.box.mass), mu_ground=float(sc.box.mu_ground),
                     plan_ok=bool(plan is not None and plan.ok),
-                    plan_status=str(getattr(plan, "message", "none")),
+                    plan_message=str(getattr(plan, "message", "no plan")),
                     plan_com_z_m=float(plan.p_com_W[2]) if plan is not None else float("nan"),
                     plan_hand_z_m=float(np.mean(np.asarray(plan.p_hand_W)[[2, 5]])) if plan is not None else float("nan"),
                     box_dx_m=o["box_dx"], box_yaw_max_deg=o["box_yaw"], rp_max_deg=o["rp"],
                     fell=o["fell"], tau_cmd_max_ratio=o["tau"],
-                    tau_applied_max_ratio=float(np.round(o["tau_app"], 12)))
+                    tau_applied_max_ratio=float(o["tau_app"]))
 
 
 def _run_one(args):

@@ -25,7 +25,7 @@ def test_setups_are_the_pose_benchmarks_boxes_in_the_papers_ranges():
 
 def _row(**kw):
     base = dict(index=0, size_m=(0.5, 0.5, 0.5), mass_kg=10.0, mu_ground=0.5, plan_ok=True,
-                plan_status="ok", plan_com_z_m=0.5, plan_hand_z_m=0.4, box_dx_m=2.1, box_yaw_max_deg=1.0, rp_max_deg=5.0, fell=False,
+                plan_message="Solve_Succeeded", plan_com_z_m=0.5, plan_hand_z_m=0.4, box_dx_m=2.1, box_yaw_max_deg=1.0, rp_max_deg=5.0, fell=False,
                 tau_cmd_max_ratio=0.6, tau_applied_max_ratio=0.6)
     base.update(kw)
     return SweepRow(**base)

@@ -243,7 +243,7 @@ class MpcParams:
     heel: float = 0.04
     torsion: float = 0.02          # |M_z| <= torsion * mu' * F_z  (m)
     #: fraction of the inscribed hand pyramid mu_hand sqrt(2)/2 the hand forces may use along the
-    #: face (|F_z|, box frame): 1 = the paper's cone (the controller narrows it while pushing)
+    #: face (|F_z|, box frame): 1 = the paper's cone (the controller narrows it for low-hand pushes)
     hand_cone_scale: float = 1.0
     tau_max: np.ndarray | None = None
     tau_margin: float = 0.85       # fraction of the motor limit left to the MPC inputs
@@ -1055,7 +1055,7 @@ class SparseLocoManipMPC(_MpcBase):
         l, u = self.l, self.u
         m = p.mass
         mu_f = p.mu_foot * math.sqrt(2) / 2
-        mu_h = p.mu_hand * math.sqrt(2) / 2 * p.hand_cone_scale
+        mu_h = self._mu_h
         I_inv = self.I_c_inv
         for i in range(N):
             r = i * NX
