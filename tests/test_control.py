@@ -297,3 +297,38 @@ def test_hand_forces_do_not_tip_the_box(cls):
     assert np.all(tip_lhs(U, p) <= bound + 1e-3)
     U_ref, _ = solve(0.5, CondensedLocoManipMPC)
     assert np.max(np.abs(U[0] - U_ref[0])) < 0.2
+
+
+@pytest.mark.parametrize("cls", [LocoManipMPC, CondensedLocoManipMPC, SparseLocoManipMPC])
+def test_box_friction_grows_with_the_hands_downward_force(cls):
+    """MpcParams.box_normal_friction: the box model's ground friction is mu_g (m_o g - sum F_z),
+    so the predicted box velocity obeys v_x,i+1 = v_x,i + dt (mu_g g_z cos(yaw) + (sum F_x +
+    mu_g cos(yaw) sum F_z) / m_o) (forward Euler, F by the hands on the box, g_z = -9.81). Pressing
+    down then costs box speed, so the MPC presses down less than without the term (F_h reference
+    20 N forward, 10 N down per hand). All three formulations give the same solution."""
+    sd, x0, I = _varied_stage(10, 31, hand_on=(1, 1)), _x0_moving(31), np.diag([0.36, 0.33, 0.1])
+    sd.x_ref[:, 21] = 0.3                            # box velocity reference along x
+
+    def solve(bnf, klass):
+        p = MpcParams(tau_max=np.full(16, 60.0), box_normal_friction=bnf)
+        m = klass(p, box_mass=10.0, box_h=0.5, mu_ground=0.5, box_inertia=np.eye(3) * 0.4,
+                  osqp_settings=TIGHT)
+        U, st = m.solve(x0, sd, I_c_world=I)
+        assert st == 0
+        return m, U
+
+    m, U = solve(True, cls)
+    if cls is SparseLocoManipMPC:
+        X = m.prev_z[:m.n_dyn].reshape(10, NX)
+    else:
+        X = m.predict(U)
+    v = np.concatenate([[x0[21]], X[:, 21]])
+    F = U[:, :6].reshape(-1, 2, 3).sum(axis=1)       # (N, 3) sum over the hands
+    c = np.cos(sd.box_yaw)
+    dv = 0.04 * (0.5 * c * -9.81 + (F[:, 0] + 0.5 * c * F[:, 2]) / 10.0)
+    assert np.allclose(np.diff(v), dv, atol=1e-6)
+    _, U_free = solve(False, cls)
+    # the test can fail: without the term the same QP presses down harder
+    assert np.sum(U[:, [2, 5]]) > np.sum(U_free[:, [2, 5]]) + 1.0
+    _, U_ref = solve(True, CondensedLocoManipMPC)
+    assert np.max(np.abs(U[0] - U_ref[0])) < 0.2

@@ -18,11 +18,13 @@ yaw_des. Without a box the CoM reference (anchor) integrates v_des; the MPC sees
 foot offsets, put the hands on the face, then (both hands on) blend the foot offsets to the
 pose's (the lean), then the box reference integrates v_des (kept within 5 cm of the measured box) and the CoM reference is
 the box reference plus the pose's CoM-box offset. Footholds: Raibert with the pose's offset and
-a CoM position feedback term (K_POS_FOOT) on the foothold velocity.
+a CoM position feedback term (K_POS_FOOT along the heading, K_POS_FOOT_LAT across it) on the
+foothold velocity.
 
 Low-hand plans (hands below LOW_HANDS: short, grippy boxes that tip unless pushed low, the robot
-crouched): the MPC uses HAND_CONE_LOW of the hand pyramid and the gait starts with the lateral
-sway of walking (``_weight_shift``).
+crouched): the gait starts with the lateral sway of walking (``_weight_shift``). Straight
+loco-manipulation pushes give the MPC's box model ground friction that grows with the hands'
+downward force (``MpcParams.box_normal_friction``).
 
 SRBD inertia: see :func:`srbd_inertia` (why the paper's 25 Hz loop is stable with it).
 
@@ -62,14 +64,14 @@ T_WS = 0.4          # s, gait initiation: lateral CoM sway before the first step
 #: must be pushed low or it tips (push_5kg: 0.3 m box, mu_g 0.7, hands at 0.18 m, CoM crouched
 #: to 0.36 m); the pushes from standing height have their hands at 0.31-0.61 m (seeded sweep).
 LOW_HANDS = 0.3
-#: with a low-hand pose, the MPC may use this fraction of the hand friction pyramid along the
-#: face: its box model has fixed ground friction, but pressing down adds friction (measured on
-#: push_5kg: 2 x 25 N down at the full pyramid, +35 N on a 34 N box: the box stalled and the
-#: robot ran into it; 0.1-0.3 push it 2.3 m). Not for the others: the 22.5 kg push needs the
-#: full pyramid (0.77 m instead of 2.06 m with 0.2)
-HAND_CONE_LOW = 0.2
 PRELOAD = 0.01      # m, hand PD target inside the face while in contact
 K_POS_FOOT = 4.0    # 1/s, CoM position feedback in the foothold velocity
+#: 1/s, the same across the heading (not in turning pushes: push_turn fell at 14 s with 8).
+#: With 4 the crouched push (push_5kg, CoM 0.36 m) drifted sideways: the MPC corrects a trunk
+#: roll error with lateral foot force, which moves the CoM; the footholds followed it 1 cm per
+#: step, the roll reached -5.5 deg and the robot fell at ~15 s. 6, 8, 12 keep it within 2.4 deg
+#: over 16 s
+K_POS_FOOT_LAT = 12.0
 V_POS_MAX = 0.4     # m/s, its bound
 BOX_LEAD = 0.05     # m, max lead of the box reference over the measured box
 T_LOST = 0.12       # s, both hands off the face this long while pushing -> re-approach
@@ -232,14 +234,17 @@ class ControllerCore:
         self.v_cmd_B = np.array(task.v_cmd_B, float)
         #: pushing through a heading change (yaw waypoints or a yaw rate)
         self.turning = bool(self.waypoints) or abs(float(self.v_cmd_B[2])) > 0
-        #: a plan that pushes with low hands (LOW_HANDS; crouched): narrower MPC hand cone and
-        #: the gait-initiation sway (_weight_shift) for the crouched approach walk
+        #: a plan that pushes with low hands (LOW_HANDS; crouched): the gait-initiation sway
+        #: (_weight_shift) for the crouched approach walk
         self.low_hands = self.mode == MODE_PUSH and self.pose.hand_z < LOW_HANDS
         if self.loco_manip and self.turning:
             p.torsion = TORSION_PUSH
         elif self.loco_manip:
-            if self.low_hands:
-                p.hand_cone_scale = HAND_CONE_LOW
+            # the box model's ground friction grows with the hands' downward force
+            # (MpcParams.box_normal_friction; without it pressing down looks free to the MPC:
+            # push_5kg, 2 x 25 N down stalled the 34 N box, the robot ran into it). Not while
+            # turning (push_turn fell at 9.3 s with it)
+            p.box_normal_friction = True
             # the hand forces must not tip the box (mpc.tip_row). Not while turning: the MPC plans
             # no foot torsion there, so the trunk's yaw comes from unequal hand forces, and with
             # the tipping row it lost the trunk yaw at 8 s (fall); the hands do not deliver such
@@ -495,7 +500,10 @@ class ControllerCore:
         # position error (without it the CoM drifts sideways in single-support walking)
         v_fh = v_des.copy()
         if walking:
-            v_fh[:2] += np.clip(K_POS_FOOT * (self.p_anchor[:2] - com[:2]), -V_POS_MAX, V_POS_MAX)
+            # along the heading K_POS_FOOT, across it K_POS_FOOT_LAT (heading frame Ry)
+            e_B = Ry[:2, :2].T @ (self.p_anchor[:2] - com[:2])
+            k_lat = K_POS_FOOT if self.turning else K_POS_FOOT_LAT
+            v_fh[:2] += np.clip(Ry[:2, :2] @ (np.array([K_POS_FOOT, k_lat]) * e_B), -V_POS_MAX, V_POS_MAX)
 
         x0 = np.zeros(NX)
         yaw_meas = yaw_des + wrap(rpy[2] - yaw_des)

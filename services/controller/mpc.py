@@ -242,9 +242,11 @@ class MpcParams:
     toe: float = 0.08
     heel: float = 0.04
     torsion: float = 0.02          # |M_z| <= torsion * mu' * F_z  (m)
-    #: fraction of the inscribed hand pyramid mu_hand sqrt(2)/2 the hand forces may use along the
-    #: face (|F_z|, box frame): 1 = the paper's cone (the controller narrows it for low-hand pushes)
-    hand_cone_scale: float = 1.0
+    #: the hands' vertical force loads the box's ground contact: the box model's kinetic friction
+    #: is mu_g (m_o g - sum F_h,z) along the push instead of mu_g m_o g (d v_o / d F_h,z =
+    #: mu_g R_oz e_x / m_o, F_h,z the force by the hand on the box, N, world z up). Without it a
+    #: downward hand force looks free to the MPC
+    box_normal_friction: bool = False
     tau_max: np.ndarray | None = None
     tau_margin: float = 0.85       # fraction of the motor limit left to the MPC inputs
     #: box length along the push (m) for the tipping row (None: the row is free); the hand forces
@@ -337,7 +339,7 @@ class _MpcBase:
         self.build_s = self.solve_s = 0.0
         # constant parts of a stage's constraint block and bounds
         mu_f = p.mu_foot * math.sqrt(2) / 2
-        self._mu_h = p.mu_hand * math.sqrt(2) / 2 * p.hand_cone_scale
+        self._mu_h = p.mu_hand * math.sqrt(2) / 2
         kt = p.torsion * mu_f
         C0 = np.zeros((ROWS_PER_STAGE, NU))
         lo0 = np.full(ROWS_PER_STAGE, -np.inf)
@@ -407,8 +409,15 @@ class _MpcBase:
             for n in range(2):
                 B[:, 6:9, U_H[n]:U_H[n] + 3] = IKo[:, n]
                 B[:, 9:12, U_H[n]:U_H[n] + 3] = np.diag([1.0, 1.0, 0.0]) / self.m_o
+                if self.p.box_normal_friction:
+                    B[:, 9:11, U_H[n] + 2] = self._friction_fz(sd)
         B *= dt
         return B
+
+    def _friction_fz(self, sd: StageData) -> np.ndarray:
+        """(N, 2): d v_o,xy / d F_h,z = mu_g R_oz e_x / m_o (MpcParams.box_normal_friction), 1/kg."""
+        yo = np.asarray(sd.box_yaw, float)
+        return self.mu_g / self.m_o * np.stack([np.cos(yo), np.sin(yo)], axis=1)
 
     def _stage_constraints(self, sd: StageData, tau_offset):
         """(C (N, 57, 16), lo (N, 57), hi (N, 57)) of the per-stage input constraints."""
@@ -721,6 +730,7 @@ class LocoManipMPC(_MpcBase):
         self._wc = ncs + np.array([kpos[s] for s in range(6, 9)])          # omega_c rows
         self._wo = ncs + np.array([kpos[s] for s in range(18, 21) if s in kpos], int)
         self._wo_s = np.array([s - 18 for s in range(18, 21) if s in kpos], int)
+        self._vo_rows = [ncs + kpos[s] if s in kpos else None for s in (21, 22)]   # v_o,x, v_o,y
         # varying stage-row entries: leg torque rows (forces: -J^T, moments: -(J_w^T L_f)),
         # hand box-frame rows (Rz(yaw_o)^T), arm torque rows (J^T)
         self._leg = [(rpos[R_TAU + 5 * k], cpos[U_F[k]], cpos[U_M[k]]) for k in range(2)]
@@ -773,6 +783,8 @@ class LocoManipMPC(_MpcBase):
             B[6:9, 0:6] = True                                 # omega_o: hand forces
             for n in range(2):
                 B[9:11, 3 * n:3 * n + 2] |= np.eye(2, dtype=bool)   # v_o: D = diag(1, 1, 0)
+                if self.p.box_normal_friction:
+                    B[9:11, 3 * n + 2] = True                        # v_o <- F_z (friction)
         return B
 
     # ------------------------------------------------------------------ build
@@ -801,6 +813,12 @@ class LocoManipMPC(_MpcBase):
                 _, ch, _ = self._hand[n]
                 wc[:, :, ch:ch + 3] = IKh[:, n] * -fd
                 V[:, self._wo, ch:ch + 3] = IKo[:, n][:, self._wo_s] * fd
+            if p.box_normal_friction:
+                ff = self._friction_fz(sd) * fd                # (N, 2)
+                for n in range(2):
+                    for a, r in enumerate(self._vo_rows):
+                        if r is not None:
+                            V[:, r, self._hand[n][1] + 2] = ff[:, a]
         V[:, self._wc] = wc
         ir_, ic_, i_s, i_c = self._int
         V[:, ir_, ic_] = A[:, i_s, i_c] * fd                   # integrator blocks (S^-1, identity)
@@ -1087,6 +1105,8 @@ class SparseLocoManipMPC(_MpcBase):
                 for n in range(2):
                     W[r + 18:r + 21, cu + 3 * n:cu + 3 * n + 3] = -self.I_o_inv @ skew(sd.r_ho[i, n]) * dt
                     W[r + 21:r + 24, cu + 3 * n:cu + 3 * n + 3] = -np.diag([1.0, 1.0, 0.0]) * dt / self.m_o
+                    if p.box_normal_friction:
+                        W[r + 21:r + 23, cu + 3 * n + 2] = -self._friction_fz(sd)[i] * dt
             r = self.n_dyn + i * ROWS_PER_STAGE
             lo = np.full(NU, -np.inf)
             hi = np.full(NU, np.inf)
