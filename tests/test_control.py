@@ -265,6 +265,15 @@ def test_infeasible_qp_reports_failure():
     assert st == 0 and U is not None
 
 
+def _tight_box_solve(klass, sd, x0, I, **params):
+    """One tight solve of the 10 kg / 0.5 m box QP with MpcParams(**params): (mpc, U)."""
+    m = klass(MpcParams(tau_max=np.full(16, 60.0), **params), box_mass=10.0, box_h=0.5,
+              mu_ground=0.5, box_inertia=np.eye(3) * 0.4, osqp_settings=TIGHT)
+    U, st = m.solve(x0, sd, I_c_world=I)
+    assert st == 0
+    return m, U
+
+
 @pytest.mark.parametrize("cls", [LocoManipMPC, CondensedLocoManipMPC, SparseLocoManipMPC])
 def test_hand_forces_do_not_tip_the_box(cls):
     """With the box length given (MpcParams.box_tip_l) the hand forces keep the box's normal force
@@ -278,12 +287,8 @@ def test_hand_forces_do_not_tip_the_box(cls):
     sd.r_ho[:, :, 2] = 0.42 - 0.25                   # hand contacts 0.42 m above the ground
 
     def solve(tip_l, klass):
-        p = MpcParams(tau_max=np.full(16, 60.0), box_tip_l=tip_l)
-        m = klass(p, box_mass=10.0, box_h=0.5, mu_ground=0.5, box_inertia=np.eye(3) * 0.4,
-                  osqp_settings=TIGHT)
-        U, st = m.solve(x0, sd, I_c_world=I)
-        assert st == 0
-        return U, p
+        m, U = _tight_box_solve(klass, sd, x0, I, box_tip_l=tip_l)
+        return U, m.p
 
     def tip_lhs(U, p):
         coef, _ = tip_row(sd, MpcParams(box_tip_l=0.5, box_tip_margin=p.box_tip_margin), box_h=0.5,
@@ -310,12 +315,7 @@ def test_box_friction_grows_with_the_hands_downward_force(cls):
     sd.x_ref[:, 21] = 0.3                            # box velocity reference along x
 
     def solve(bnf, klass):
-        p = MpcParams(tau_max=np.full(16, 60.0), box_normal_friction=bnf)
-        m = klass(p, box_mass=10.0, box_h=0.5, mu_ground=0.5, box_inertia=np.eye(3) * 0.4,
-                  osqp_settings=TIGHT)
-        U, st = m.solve(x0, sd, I_c_world=I)
-        assert st == 0
-        return m, U
+        return _tight_box_solve(klass, sd, x0, I, box_normal_friction=bnf)
 
     m, U = solve(True, cls)
     if cls is SparseLocoManipMPC:
