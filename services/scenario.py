@@ -67,6 +67,8 @@ class CommandConfig:
                          doc="forward m/s, lateral m/s, yaw rate rad/s (trunk frame)")
     start_time: float = _f(0.5, lo=0.0, hi=3600.0)
     yaw_waypoints: tuple = _f((), doc="list of [t_s, yaw_rad]")
+    path_waypoints: tuple = _f((), doc="list of [t_s, x_m, y_m] in W: the CoM (walk) or box centre "
+                                       "(push) reference, linear in time")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -151,6 +153,11 @@ def _range_text(md: dict) -> str:
     return f" in {left}{lo}, {hi}]"
 
 
+#: waypoint fields: (numbers per waypoint, what the error message asks for)
+_WAYPOINTS = {"yaw_waypoints": (2, "[t_s, yaw_rad] pairs"),
+              "path_waypoints": (3, "[t_s, x_m, y_m] triples")}
+
+
 def _build(cls, data: Any, path: str):
     if not isinstance(data, dict):
         raise ScenarioError(path, data, "a table")
@@ -173,14 +180,20 @@ def _build(cls, data: Any, path: str):
         elif isinstance(default, str):
             if not isinstance(v, str):
                 raise ScenarioError(p, v, "a string")
-        elif name == "yaw_waypoints":
+        elif name in _WAYPOINTS:
+            n, what = _WAYPOINTS[name]
             if not isinstance(v, list) or not all(
-                    isinstance(w, list) and len(w) == 2 and all(
-                        isinstance(x, (int, float)) and not isinstance(x, bool) for x in w) for w in v):
-                raise ScenarioError(p, v, "a list of [t_s, yaw_rad] pairs")
-            v = tuple((float(a), float(b)) for a, b in v)
+                    isinstance(w, list) and len(w) == n and all(
+                        isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+                        for x in w) for w in v):
+                raise ScenarioError(p, v, f"a list of {what}")
+            v = tuple(tuple(float(x) for x in w) for w in v)
             ts = [w[0] for w in v]
-            if ts != sorted(ts) or any(t < 0 for t in ts):
+            if name == "path_waypoints":
+                # strictly: a zero-length segment would be a jump of the position reference
+                if any(t < 0 for t in ts) or any(b <= a for a, b in zip(ts, ts[1:])):
+                    raise ScenarioError(p, v, "waypoint times >= 0 and strictly increasing")
+            elif ts != sorted(ts) or any(t < 0 for t in ts):
                 raise ScenarioError(p, v, "waypoint times >= 0 and increasing")
         elif isinstance(default, tuple):
             n = md.get("length")
@@ -235,6 +248,14 @@ def _cross_checks(sc: Scenario) -> None:
     if sc.plant.friction == "fmu" and sc.plant.mu_static and sc.plant.mu_static < sc.box.mu_ground:
         raise ScenarioError("plant.mu_static", sc.plant.mu_static,
                             f">= box.mu_ground ({sc.box.mu_ground}) or 0 for the default")
+    cmd = sc.command
+    if cmd.path_waypoints:
+        if cmd.mode not in ("walk", "push"):
+            raise ScenarioError("command.path_waypoints", [list(w) for w in cmd.path_waypoints],
+                                f"empty unless command.mode is walk or push (it is {cmd.mode})")
+        if cmd.velocity[0] != 0 or cmd.velocity[1] != 0:
+            raise ScenarioError("command.velocity", list(cmd.velocity),
+                                "[0, 0, yaw_rate] with command.path_waypoints (the path sets the velocity)")
     for i, d in enumerate(sc.disturbance):
         if d.start >= sc.run.duration:
             raise ScenarioError(f"disturbance[{i}].start", d.start, f"< run.duration ({sc.run.duration})")
@@ -262,7 +283,7 @@ def to_dict(sc: Scenario) -> dict:
     d = {}
     for sec in _SECTIONS:
         obj = getattr(sc, sec)
-        d[sec] = {f.name: (list(map(list, v)) if f.name == "yaw_waypoints" else list(v) if isinstance(v, tuple) else v)
+        d[sec] = {f.name: (list(map(list, v)) if f.name in _WAYPOINTS else list(v) if isinstance(v, tuple) else v)
                   for f in dataclasses.fields(obj) for v in [getattr(obj, f.name)]}
     d["disturbance"] = [{f.name: (list(getattr(x, f.name)) if isinstance(getattr(x, f.name), tuple)
                                   else getattr(x, f.name)) for f in dataclasses.fields(x)}

@@ -17,7 +17,8 @@ def task_from_scenario(sc: Scenario):
                   p_box0_W=[sc.box.position[0], sc.box.position[1], h / 2], yaw_box0=sc.box.yaw,
                   mode=MODES.index(sc.command.mode), approach=APPROACHES.index(sc.command.approach),
                   v_cmd_B=np.array(sc.command.velocity), t_start=sc.command.start_time,
-                  waypoints=json.dumps([list(w) for w in sc.command.yaw_waypoints]))
+                  waypoints=json.dumps([list(w) for w in sc.command.yaw_waypoints]),
+                  path_waypoints=json.dumps([list(w) for w in sc.command.path_waypoints]))
 
 
 def mode_name(task) -> str:

@@ -37,6 +37,18 @@ def test_every_shipped_scenario_loads_and_round_trips():
     ({"plant": {"dt": 0.005}, "controller": {"rate_hz": 400.0}}, "controller.rate_hz", "1/plant.dt"),
     ({"box": {"size": [0.5, 0.5, 0.5], "position": [0.44, 0.0]}}, "box.position", "0.2 m from the robot"),
     ({"box": {"size": [0.5, 0.5, 0.5], "position": [0.3, 0.3], "yaw": 0.785}}, "box.position", "0.2 m"),
+    ({"command": {"mode": "walk", "path_waypoints": [[1.0, 0.0]]}}, "command.path_waypoints",
+     "[t_s, x_m, y_m] triples"),
+    ({"command": {"mode": "walk", "path_waypoints": [[1.0, 0.0, 0.0], [1.0, 1.0, 0.0]]}},
+     "command.path_waypoints", "strictly increasing"),
+    ({"command": {"mode": "walk", "path_waypoints": [[-1.0, 0.0, 0.0]]}}, "command.path_waypoints",
+     "times >= 0"),
+    ({"command": {"mode": "stand", "path_waypoints": [[1.0, 0.0, 0.0]]}}, "command.path_waypoints",
+     "walk or push"),
+    ({"command": {"mode": "walk", "velocity": [0.3, 0.0, 0.0], "path_waypoints": [[1.0, 0.0, 0.0]]}},
+     "command.velocity", "[0, 0, yaw_rate]"),
+    ({"command": {"mode": "walk", "yaw_waypoints": [[1.0, 0.0, 2.0]]}}, "command.yaw_waypoints",
+     "[t_s, yaw_rad] pairs"),
 ])
 def test_bad_values_name_the_field_and_range(data, field, allowed):
     with pytest.raises(ScenarioError) as ei:

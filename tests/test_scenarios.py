@@ -74,6 +74,43 @@ def test_walk_forward_tracks_speed(walk_forward):
     assert np.max(a["tau_cmd_ratio"]) <= 1.0 + 1e-9
 
 
+def _path_reference(sc, t):
+    """The scenario's position waypoints at times t: (len(t), 2), W, m (linear, held at the ends)."""
+    wp = np.array(sc.command.path_waypoints)
+    return np.stack([np.interp(t, wp[:, 0], wp[:, 1]), np.interp(t, wp[:, 0], wp[:, 2])], axis=1)
+
+
+def _com_W(r, every=50):
+    """(t, CoM (n, 3)) from the recorded plant states (every ``every``-th), Pinocchio on the same
+    MJCF (the CoM is not a protocol field)."""
+    from kinopush.robot import PinRobot, mj_to_pin_q
+
+    robot = PinRobot.load()
+    ts, cs = [], []
+    for s in r.states[::every]:
+        robot.update(q_pin=mj_to_pin_q(np.concatenate([s.p_WB, s.quat_WB_wxyz, s.q])))
+        ts.append(s.t)
+        cs.append(robot.com_W())
+    return np.array(ts), np.array(cs)
+
+
+def test_walk_follows_position_waypoints():
+    """walk_path.toml: 1 m forward in 4 s, 0.6 m sideways in 3 s, then hold (the waypoints are the
+    CoM reference). Measured: CoM within 0.052 m of the waypoint reference after 1.5 s (RMS
+    0.023 m; the sideways walk lags most), 0.002 m at the end; roll/pitch <= 6.5 deg, heading
+    within 1.2 deg, trunk height within 0.03 m."""
+    sc, r, a = _run("walk_path.toml")
+    assert len(sc.command.path_waypoints) == 3 and sc.command.velocity[0] == 0.0
+    t, com = _com_W(r)
+    err = np.linalg.norm(com[:, :2] - _path_reference(sc, t), axis=1)
+    assert np.max(err[t >= 1.5]) < 0.08
+    assert err[-1] < 0.03
+    assert np.linalg.norm(com[-1, :2] - np.array(sc.command.path_waypoints[-1][1:])) < 0.03
+    _upright(a, a["p_WB"][0, 2])
+    assert np.degrees(np.max(np.abs(a["rpy_WB"][:, 2]))) < 5.0
+    assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
+
+
 @pytest.mark.parametrize("name", ["stand.toml", "walk_in_place.toml", "walk_forward.toml"])
 def test_locomotion_scenarios_run_the_mpc_at_the_paper_rate(name):
     assert load_scenario(ROOT / "scenarios" / name).controller.rate_hz == 25.0
@@ -293,6 +330,23 @@ def test_20kg_1m_box_is_pushed_2m_within_torque_limits(push_20kg_1m):
     assert sc.box.mass == 20.0 and tuple(sc.box.size) == (1.0, 1.0, 1.0)
     _pushes_2m_upright(sc, a, deg=10.0)
     assert np.degrees(np.max(np.abs(a["yaw_WO"]))) < 3.0
+
+
+def test_box_follows_position_waypoints_and_stops():
+    """push_path.toml: the 10 kg box held until 4 s, pushed 1 m in 5 s, then held (the waypoints are
+    the box centre's reference). Measured: box within 0.022 m of the reference after 4 s, it stops
+    0.015 m past the last point and stays (speed < 1e-3 m/s at the end), box yaw <= 0.3 deg,
+    roll/pitch <= 5.6 deg."""
+    sc, r, a = _run("push_path.toml")
+    t = a["t"]
+    err = np.linalg.norm(a["p_WO"][:, :2] - _path_reference(sc, t), axis=1)
+    assert np.max(err[t >= 4.5]) < 0.05
+    end = np.array(sc.command.path_waypoints[-1][1:])
+    assert np.linalg.norm(a["p_WO"][-1, :2] - end) < 0.04
+    assert np.max(np.linalg.norm(a["v_WO_W"][t >= 11.0, :2], axis=1)) < 0.02   # it stopped
+    assert np.degrees(np.max(np.abs(a["yaw_WO"]))) < 3.0
+    _upright(a, a["p_WB"][0, 2], tol=0.05, deg=10.0)
+    assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
 
 
 # --------------------------------------------------------------------------- disturbance

@@ -13,7 +13,9 @@ Modes (Task.mode): stand, walk_in_place, walk, push. Approaches (Task.approach):
 Reference trajectory: the desired heading yaw_des integrates the commanded yaw rate (or follows
 the task's yaw waypoints, linear interpolation). The desired velocity is v_cmd_B rotated by
 yaw_des. Without a box the CoM reference (anchor) integrates v_des; the MPC sees it kept within
-5 cm of the measured CoM. Pushing: state machine approach -> contact -> push
+5 cm of the measured CoM. Position waypoints (Task.path_waypoints, [t, x, y] in W) replace the
+velocity command: their point at t is the CoM reference (walking) or the box reference (pushing),
+their segment's velocity v_des, and the MPC previews them over its horizon. Pushing: state machine approach -> contact -> push
 (``_push_references``): walk up to the pose location relative to the measured box with nominal
 foot offsets, put the hands on the face, then (both hands on) blend the foot offsets to the
 pose's (the lean), then the box reference integrates v_des (kept within 5 cm of the measured box) and the CoM reference is
@@ -231,6 +233,13 @@ class ControllerCore:
             self.waypoints = [tuple(map(float, w)) for w in json.loads(task.waypoints or "[]")]
         except (ValueError, TypeError):
             self.waypoints = []
+        #: position waypoints [(t, x, y)] (s, m, m, W): the CoM (walk) or box (push) reference
+        try:
+            self.path = [tuple(map(float, w)) for w in json.loads(task.path_waypoints or "[]")]
+            if any(len(w) != 3 for w in self.path):
+                self.path = []
+        except (ValueError, TypeError):
+            self.path = []
         self.v_cmd_B = np.array(task.v_cmd_B, float)
         #: pushing through a heading change (yaw waypoints or a yaw rate)
         self.turning = bool(self.waypoints) or abs(float(self.v_cmd_B[2])) > 0
@@ -275,6 +284,18 @@ class ControllerCore:
         r = float(self.v_cmd_B[2])
         return self.yaw_des + r * self.ctrl_dt, r
 
+    def _path_at(self, t):
+        """Position waypoints at time t: (p (2,), v (2,)), W, m and m/s; linear in time between
+        the points, at the first / last point (at rest) before / after them."""
+        wp = self.path
+        if t <= wp[0][0]:
+            return np.array(wp[0][1:]), np.zeros(2)
+        for (t0, x0, y0), (t1, x1, y1) in zip(wp[:-1], wp[1:]):
+            if t0 <= t < t1:
+                v = np.array([x1 - x0, y1 - y0]) / (t1 - t0)
+                return np.array([x0, y0]) + v * (t - t0), v
+        return np.array(wp[-1][1:]), np.zeros(2)
+
     def _weight_shift(self, t, *, yaw, extend=False):
         """Gait initiation: lateral CoM sway (offset (2,), velocity (2,), W) before the first step.
 
@@ -315,7 +336,8 @@ class ControllerCore:
         return d * math.sin(math.pi * sft) * e_y, d * math.pi / T_WS * math.cos(math.pi * sft) * e_y
 
     # ------------------------------------------------------------------ pushing references
-    def _push_references(self, *, t, com, p_o, yaw_o, R_rel, v_des, walking, yaw, hand_on, v_o):
+    def _push_references(self, *, t, com, p_o, yaw_o, R_rel, v_des, walking, yaw, hand_on, v_o,
+                         p_path=None):
         """Approach -> contact -> push state machine (mode push). Updates p_c_des, p_o_des.
 
         approach: the CoM reference moves toward the pose location relative to the measured box
@@ -324,7 +346,8 @@ class ControllerCore:
           T_CONTACT while the CoM holds the pose location; once both hands are on (or after
           T_LEAN_WAIT) the feet blend from the nominal offsets to the pose's (the lean) over T_LEAN.
         push: the box reference integrates the commanded velocity (kept within BOX_LEAD of the
-          measured box); the CoM reference = box reference + the pose's CoM-box offset (kept
+          measured box; with position waypoints it is their point ``p_path``); the CoM reference
+          = box reference + the pose's CoM-box offset (kept
           within 5 cm of the measured CoM). Loco-manipulation approaches give the MPC the hand
           forces and the box model; locomotion baselines integrate the CoM reference from v_des
           only and press with the hands by PD (box unknown to the MPC).
@@ -400,7 +423,10 @@ class ControllerCore:
             self.foot_off_cur = self.pose.foot_off
             v_c_ref = v_des.copy()
             v_o_ref = v_des.copy()
-            self.p_o_des[:2] += v_des[:2] * dtc
+            if p_path is None:
+                self.p_o_des[:2] += v_des[:2] * dtc
+            else:
+                self.p_o_des[:2] = p_path
             self.p_o_des[:2] = p_o[:2] + np.clip(self.p_o_des[:2] - p_o[:2], -BOX_LEAD, BOX_LEAD)
             if self.loco_manip:
                 self.p_c_des[:2] = (self.p_o_des + R_rel @ self.pose.com_rel_box)[:2]
@@ -436,6 +462,12 @@ class ControllerCore:
         Ry = Rz(yaw_des)
         v_des = Ry @ np.array([vB[0], vB[1], 0.0])
         dt, N = self.mpc_dt, self.N
+        p_path = None
+        if self.path and moving:
+            # position waypoints: their point is the reference (CoM, or box while pushing), their
+            # segment's velocity the desired velocity (the scenario makes v_cmd_B x, y zero)
+            p_path, v_path = self._path_at(t)
+            v_des = np.array([v_path[0], v_path[1], 0.0])
 
         # --- box state
         if self.has_box:
@@ -469,14 +501,16 @@ class ControllerCore:
             z_ref = (1 - a) * self.com_home[2] + a * self.pose.com_z
             p_hand_des, v_c_ref, v_o_ref, use_hands = self._push_references(
                 t=t, com=com, p_o=p_o, yaw_o=rpy_o[2], R_rel=R_rel, v_des=v_des, walking=walking,
-                yaw=rpy[2], hand_on=hand_on, v_o=v_o)
+                yaw=rpy[2], hand_on=hand_on, v_o=v_o, p_path=p_path)
         else:
             p_hand_des = com + (Rz(rpy[2]) @ self.pose.hand_rel_com.T).T
             use_hands = False
             self.foot_off_cur = self.pose.foot_off
             if self.p_anchor is None:
                 self.p_anchor = com.copy()
-            if moving:
+            if moving and p_path is not None:
+                self.p_anchor[:2] = p_path
+            elif moving:
                 self.p_anchor[:2] += v_des[:2] * self.ctrl_dt
             if not walking:
                 # standing: keep the CoM over the centre of the support
@@ -534,13 +568,22 @@ class ControllerCore:
         A_list = []
         Fh = R_rel @ self.pose.F_hand_ref.T  # (3, 2)
         hand_c = hand_site + (Rz(rpy_o[2]) @ np.array([HAND_RADIUS, 0, 0]))
+        #: the waypoints drive the CoM reference (walking, or pushing: via the box reference)
+        path_preview = p_path is not None and (not self.has_box or self.push_state == "push")
         for i in range(N):
             ti = t + i * dt
             ph = phase_at(ti + 1e-6, self.t_gait0) if walking else 0.0
             st = stance_of_phase(ph) if walking else (1, 1)
-            pc_i = self.p_c_des + v_des * dt * (i + 1)
+            if not path_preview:
+                pc_i = self.p_c_des + v_des * dt * (i + 1)
+                vc_i = v_des
+            else:
+                # preview the waypoints (a segment change inside the horizon)
+                p_i, v_i = self._path_at(t + (i + 1) * dt)
+                pc_i = self.p_c_des.copy()
+                pc_i[:2] += p_i - p_path
+                vc_i = np.array([v_i[0], v_i[1], 0.0])
             pc_i[2] = z_ref
-            vc_i = v_des
             if ws_prev is not None:
                 pc_i[:2] = self.p_ws0 + ws_prev[i][0]
                 vc_i = np.array([ws_prev[i][1][0], ws_prev[i][1][1], 0.0])
@@ -569,7 +612,13 @@ class ControllerCore:
                     pf = foothold(p_c=com, v_c=vcom, v_des=v_fh, offset=offsets[m], t_remaining=t_rem)
                     foot_yaw[i, m] = yaw_des + yaw_rate * t_rem
                 r_f[i, m] = pf - pc_i
-            po_i = self.p_o_des + v_o_ref * dt * (i + 1)
+            if path_preview and self.has_box:
+                po_i = self.p_o_des.copy()
+                po_i[:2] += p_i - p_path
+                vo_i = np.array([v_i[0], v_i[1], 0.0])
+            else:
+                po_i = self.p_o_des + v_o_ref * dt * (i + 1)
+                vo_i = v_o_ref
             po_i[2] = p_o[2]
             for n in range(2):
                 hc = hand_c[n] + (po_i - p_o)
@@ -585,7 +634,7 @@ class ControllerCore:
             xr[12:15] = [0, 0, box_yaw[i]]
             xr[15:18] = po_i
             xr[18:21] = [0, 0, yaw_rate]
-            xr[21:24] = [v_o_ref[0], v_o_ref[1], 0]
+            xr[21:24] = [vo_i[0], vo_i[1], 0]
             xr[24:27] = [0, 0, -GRAVITY]
             F_ref[i, 0:3] = Fh[:, 0]
             F_ref[i, 3:6] = Fh[:, 1]

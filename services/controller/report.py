@@ -3,11 +3,13 @@
 The CLI hooks it to ``kinopush report``. Usage:
 ``python -m kinopush.controller.report [--quick] [--only NAME ...]``.
 
-Rows: the locomotion scenarios (stand, walk in place, walk 0.3 m/s), the pushing task with the
-four approaches (the paper's comparison, one scenario file each, see COMPARISON) and the further
-pushing scenarios (paper box setups, 20 kg and 22.5 kg / 1 m box, disturbance, 90-degree turn). Columns, all from the recorded trajectory:
+Rows: the locomotion scenarios (stand, walk in place, walk 0.3 m/s, walk a waypoint path), the
+pushing task with the four approaches (the paper's comparison, one scenario file each, see
+COMPARISON) and the further pushing scenarios (paper box setups, 20 kg and 22.5 kg / 1 m box,
+disturbance, 90-degree turn, waypoint path). Columns, all from the recorded trajectory:
 fell (trunk below 0.3 m or roll/pitch > 45 deg), trunk height deviation, roll/pitch max, forward
-speed tracking RMS (after the command starts + 1 s), box displacement, box |yaw| max, hand slip
+speed tracking RMS (after the command starts + 1 s; with position waypoints: the x-y velocity
+against their segment's, trunk or box, so a walk's lateral sway counts), box displacement, box |yaw| max, hand slip
 (range of the hand contact point along the face, box frame y and z, while in contact), max
 commanded / applied torque over the limit, MPC build+solve median and p99.
 """
@@ -29,12 +31,12 @@ COMPARISON = {"loco_manip+pose": "push_10kg.toml", "loco_manip": "push_10kg_loco
               "locomotion": "push_10kg_locomotion.toml"}
 #: further pushing scenarios (proposed approach)
 PUSH_SCENARIOS = ("push_5kg", "push_10kg_mu04", "push_15kg", "push_20kg_1m", "push_22kg_1m", "push_disturbance",
-                  "push_turn")
+                  "push_turn", "push_path")
 
 
 def _runs(quick: bool):
     out = [("stand", "stand.toml", {}), ("walk_in_place", "walk_in_place.toml", {}),
-           ("walk_forward", "walk_forward.toml", {})]
+           ("walk_forward", "walk_forward.toml", {}), ("walk_path", "walk_path.toml", {})]
     for a in APPROACHES:
         out.append((f"push_10kg [{a}]", COMPARISON[a], {}))
     for n in PUSH_SCENARIOS:
@@ -72,6 +74,18 @@ def hand_slip(states, diags, box_size) -> float:
     return slip
 
 
+def path_velocity(waypoints, t) -> np.ndarray:
+    """(len(t), 2) velocity (m/s, W) of position waypoints [(t, x, y)]: their segment's, 0
+    outside them."""
+    wp = np.asarray(waypoints, float)
+    t = np.asarray(t, float)
+    v = np.zeros((len(t), 2))
+    for (t0, x0, y0), (t1, x1, y1) in zip(wp[:-1], wp[1:]):
+        m = (t >= t0) & (t < t1)
+        v[m] = [(x1 - x0) / (t1 - t0), (y1 - y0) / (t1 - t0)]
+    return v
+
+
 def outcome(name, r) -> dict:
     from kinopush.models import TAU_MAX
     from kinopush.summary import trajectory_arrays
@@ -88,6 +102,11 @@ def outcome(name, r) -> dict:
     else:
         v_meas = a["v_WB_W"][m, 0]
     rms = float(np.sqrt(np.mean((v_meas - v_cmd) ** 2))) if m.any() else float("nan")
+    if sc.command.path_waypoints and m.any():
+        # speed tracking against the waypoints' segment velocity (x and y)
+        v_xy = (a["v_WO_W"] if sc.command.mode == "push" else a["v_WB_W"])[m, :2]
+        e = v_xy - path_velocity(sc.command.path_waypoints, a["t"][m])
+        rms = float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
     st = np.array([w.solve_time_s for w in r.wrenches]) * 1e3
     row = dict(name=name, rate=sc.controller.rate_hz, T=float(a["t"][-1]), fell=fell,
                dz=float(np.max(np.abs(z - z[0]))), rp=float(rp), v_rms=rms,
