@@ -15,13 +15,16 @@ the task's yaw waypoints, linear interpolation). The desired velocity is v_cmd_B
 yaw_des. Without a box the CoM reference (anchor) integrates v_des; the MPC sees it kept within
 5 cm of the measured CoM. Position waypoints (Task.path_waypoints, [t, x, y] in W) replace the
 velocity command: their point at t is the CoM reference (walking) or the box reference (pushing),
-their segment's velocity v_des, and the MPC previews them over its horizon. Pushing: state machine approach -> contact -> push
-(``_push_references``): walk up to the pose location relative to the measured box with nominal
-foot offsets, put the hands on the face, then (both hands on) blend the foot offsets to the
-pose's (the lean), then the box reference integrates v_des (kept within 5 cm of the measured box) and the CoM reference is
-the box reference plus the pose's CoM-box offset. Footholds: Raibert with the pose's offset and
-a CoM position feedback term (K_POS_FOOT along the heading, K_POS_FOOT_LAT across it) on the
-foothold velocity.
+their segment's velocity v_des, and the MPC previews them over its horizon.
+
+Pushing: state machine approach -> contact -> push (``_push_references``): walk up to the pose
+location relative to the measured box with nominal foot offsets, put the hands on the face, then
+(both hands on) blend the foot offsets to the pose's (the lean), then the box reference integrates
+v_des (kept within 5 cm of the measured box) and the CoM reference is the box reference plus the
+pose's CoM-box offset.
+
+Footholds: Raibert with the pose's offset and a CoM position feedback term (K_POS_FOOT along the
+heading, K_POS_FOOT_LAT across it) on the foothold velocity.
 
 Low-hand plans (hands below LOW_HANDS: short, grippy boxes that tip unless pushed low, the robot
 crouched): the gait starts with the lateral sway of walking (``_weight_shift``). Straight
