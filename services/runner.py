@@ -100,6 +100,8 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
                 a = time.perf_counter()
                 wrench = emit("controller/wrench", controller.step(state=state, plan=plan, task=task), k)
                 t_ctrl.append(time.perf_counter() - a)
+                while controller.task_problems:
+                    log.warning("%s", controller.task_problems.pop(0))
                 if keep:
                     res.wrenches.append(wrench)
             a = time.perf_counter()

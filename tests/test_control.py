@@ -332,3 +332,22 @@ def test_box_friction_grows_with_the_hands_downward_force(cls):
     assert np.sum(U[:, [2, 5]]) > np.sum(U_free[:, [2, 5]]) + 1.0
     _, U_ref = solve(True, CondensedLocoManipMPC)
     assert np.max(np.abs(U[0] - U_ref[0])) < 0.2
+
+
+def test_malformed_task_waypoints_are_ignored_and_reported():
+    """A Task from a replacement supervisor with a malformed waypoint list: the controller drops
+    that field (no path, no yaw waypoints), keeps running and records why (the node logs it)."""
+    from pathlib import Path
+
+    from kinopush.controller.core import ControllerCore
+    from kinopush.scenario import load_scenario
+    from kinopush.tasks import task_from_scenario
+
+    sc = load_scenario(Path(__file__).resolve().parents[1] / "scenarios" / "walk_path.toml")
+    core = ControllerCore(scenario=sc)
+    good = task_from_scenario(sc)
+    assert core._waypoints(good.path_waypoints, 3, "path_waypoints") == [tuple(w) for w in sc.command.path_waypoints]
+    assert core.task_problems == []
+    for text in ("[[1, 2]]", "not json", '[["a", 1, 2]]', "[[1, 2, NaN]]", "{}"):
+        assert core._waypoints(text, 3, "path_waypoints") == []
+    assert len(core.task_problems) == 5 and all("Task.path_waypoints ignored" in p for p in core.task_problems)

@@ -216,6 +216,8 @@ class ControllerCore:
         self.p_anchor = None
         self.p_ws0 = None           # CoM reference at the start of the gait-initiation sway
         self.last_info = {}
+        #: what was wrong with the Task (ignored fields), for the node to log
+        self.task_problems: list[str] = []
 
     # ------------------------------------------------------------------ setup
     def _setup(self, state, plan, task):
@@ -232,17 +234,9 @@ class ControllerCore:
         p = MpcParams(horizon=self.N, dt=self.mpc_dt, mass=self.m, inertia_B=self.I_B,
                       mu_foot=float(task.mu_foot), mu_hand=float(task.mu_hand),
                       tau_max=TAU_MAX.copy())
-        try:
-            self.waypoints = [tuple(map(float, w)) for w in json.loads(task.waypoints or "[]")]
-        except (ValueError, TypeError):
-            self.waypoints = []
+        self.waypoints = self._waypoints(task.waypoints, 2, "waypoints")
         #: position waypoints [(t, x, y)] (s, m, m, W): the CoM (walk) or box (push) reference
-        try:
-            self.path = [tuple(map(float, w)) for w in json.loads(task.path_waypoints or "[]")]
-            if any(len(w) != 3 for w in self.path):
-                self.path = []
-        except (ValueError, TypeError):
-            self.path = []
+        self.path = self._waypoints(task.path_waypoints, 3, "path_waypoints")
         self.v_cmd_B = np.array(task.v_cmd_B, float)
         #: pushing through a heading change (yaw waypoints or a yaw rate)
         self.turning = bool(self.waypoints) or abs(float(self.v_cmd_B[2])) > 0
@@ -269,6 +263,19 @@ class ControllerCore:
         self.yaw0 = float(rpy[2])
         self.yaw_des = self.yaw0
         self.box_yaw0 = float(task.yaw_box0)
+
+    def _waypoints(self, text, n, field):
+        """Task waypoint list (JSON) -> [tuple of n floats]; a malformed one is ignored (and
+        recorded in ``task_problems`` for the node to log): the scenario validated ours."""
+        try:
+            raw = json.loads(text or "[]")
+            wp = [tuple(map(float, w)) for w in raw] if isinstance(raw, list) else None
+            if wp is not None and all(len(w) == n and all(math.isfinite(x) for x in w) for w in wp):
+                return wp
+        except (ValueError, TypeError):
+            pass
+        self.task_problems.append(f"Task.{field} ignored: not a JSON list of {n}-number lists: {text!r:.200}")
+        return []
 
     # ------------------------------------------------------------------ references
     def _yaw_command(self, t):

@@ -44,6 +44,8 @@ def run_controller(*, scenario: Scenario, transport, core: ControllerCore | None
         a = time.perf_counter()
         w = core.step(state=state, plan=plan, task=task)
         compute.append(time.perf_counter() - a)
+        while core.task_problems:
+            ctx.log.warning("%s", core.task_problems.pop(0))
         last_payload = ctx.publish("wrench", w)
         ctx.set_tick(k)
     ctx.status(DONE, stats_json(compute))
