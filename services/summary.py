@@ -27,6 +27,7 @@ def trajectory_arrays(states, diags=None) -> dict[str, np.ndarray]:
         out["tau_cmd_ratio"] = np.array([d.tau_cmd_max_ratio for d in diags])
         out["f_hand_box_W"] = np.array([d.f_hand_box_W for d in diags])
         out["f_friction_box_W"] = np.array([d.f_friction_box_W for d in diags])
+        out["f_body_box_N"] = np.array([d.f_body_box_max_N for d in diags])
     return out
 
 

@@ -9,7 +9,9 @@ drawn independently, mass 1-20 kg, mu_ground 0.2-0.7; the same seed gives the sa
 - box moved >= 2 m along x,
 - box |yaw| < 5 deg throughout,
 - robot upright: trunk roll/pitch < 10 deg throughout and never fell,
-- applied torques within the motor limits (the plant clips; the commanded ratio is printed).
+- applied torques within the motor limits (the plant clips; the commanded ratio is printed),
+- only the hands touch the box: the contact force between the box and any other robot geom
+  (feet, legs, trunk, arms; PlantDiag.f_body_box_max_N) stays below BODY_TOUCH_N.
 
 Runs are independent and deterministic, so ``--jobs`` only changes the wall time.
 """
@@ -29,6 +31,7 @@ FACE_X = 0.35          # m, box face ahead of the trunk at the start (as the sce
 DX_MIN = 2.0           # m
 YAW_MAX_DEG = 5.0
 RP_MAX_DEG = 10.0
+BODY_TOUCH_N = 5.0     # N, a foot / trunk contact with the box above this fails the run ("touch")
 
 
 @dataclass(frozen=True)
@@ -47,6 +50,7 @@ class SweepRow:
     fell: bool
     tau_cmd_max_ratio: float
     tau_applied_max_ratio: float
+    body_box_max_n: float = 0.0   # N, max contact force between the box and non-hand robot geoms
 
     @property
     def failed_checks(self) -> list[str]:
@@ -63,6 +67,8 @@ class SweepRow:
             out.append("yaw")
         if self.tau_applied_max_ratio > 1.0 + 1e-9:
             out.append("torque")
+        if self.body_box_max_n >= BODY_TOUCH_N:
+            out.append("touch")
         return out
 
     @property
@@ -105,7 +111,7 @@ def run_setup(index: int, sc) -> SweepRow:
                     plan_hand_z_m=float(np.mean(np.asarray(plan.p_hand_W)[[2, 5]])) if plan is not None else float("nan"),
                     box_dx_m=o["box_dx"], box_yaw_max_deg=o["box_yaw"], rp_max_deg=o["rp"],
                     fell=o["fell"], tau_cmd_max_ratio=o["tau"],
-                    tau_applied_max_ratio=float(o["tau_app"]))
+                    tau_applied_max_ratio=float(o["tau_app"]), body_box_max_n=float(o.get("body_n", 0.0)))
 
 
 def _run_one(args):
@@ -114,14 +120,14 @@ def _run_one(args):
 
 def format_rows(rows) -> str:
     head = (f"{'#':>3s} {'l x w x h m':>17s} {'kg':>5s} {'mu':>5s} {'plan':>4s} {'CoM/hand z':>10s} {'box dx':>7s} "
-            f"{'yaw deg':>7s} {'r/p deg':>7s} {'tau cmd/app':>11s}  result")
+            f"{'yaw deg':>7s} {'r/p deg':>7s} {'tau cmd/app':>11s} {'body N':>7s}  result")
     lines = [head, "-" * len(head)]
     for r in rows:
         size = "x".join(f"{v:.2f}" for v in r.size_m)
         res = "ok" if r.success else "FAIL " + ",".join(r.failed_checks)
         lines.append(f"{r.index:3d} {size:>17s} {r.mass_kg:5.1f} {r.mu_ground:5.2f} "
                      f"{'ok' if r.plan_ok else 'no':>4s} {r.plan_com_z_m:5.2f}/{r.plan_hand_z_m:<4.2f} {r.box_dx_m:7.3f} {r.box_yaw_max_deg:7.1f} "
-                     f"{r.rp_max_deg:7.1f} {r.tau_cmd_max_ratio:5.2f}/{r.tau_applied_max_ratio:<5.2f}  {res}")
+                     f"{r.rp_max_deg:7.1f} {r.tau_cmd_max_ratio:5.2f}/{r.tau_applied_max_ratio:<5.2f} {r.body_box_max_n:7.0f}  {res}")
     return "\n".join(lines)
 
 
@@ -131,7 +137,7 @@ def summary_lines(rows) -> list[str]:
         sel = list(sel)
         return f"{sum(r.success for r in sel)}/{len(sel)}" if sel else "-"
     out = [f"success {rate(rows)}  (box dx >= {DX_MIN} m, |yaw| < {YAW_MAX_DEG} deg, roll/pitch < "
-           f"{RP_MAX_DEG} deg, no fall, torques within limits)"]
+           f"{RP_MAX_DEG} deg, no fall, torques within limits, no box contact but the hands' >= {BODY_TOUCH_N} N)"]
     bins = [("box height m", lambda r: r.size_m[2], (0.3, 0.5, 0.75, 1.0)),
             ("plan hand z m", lambda r: r.plan_hand_z_m, (0.0, 0.3, 0.4, 1.0)),
             ("mass kg", lambda r: r.mass_kg, (1.0, 7.0, 14.0, 20.0)),

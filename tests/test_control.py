@@ -351,3 +351,18 @@ def test_malformed_task_waypoints_are_ignored_and_reported():
     for text in ("[[1, 2]]", "not json", '[["a", 1, 2]]', "[[1, 2, NaN]]", "{}"):
         assert core._waypoints(text, 3, "path_waypoints") == []
     assert len(core.task_problems) == 5 and all("Task.path_waypoints ignored" in p for p in core.task_problems)
+
+
+def test_foothold_clamp_keeps_the_half_plane():
+    """gait.clamp_foothold: a foothold beyond n . p <= d moves back along -n onto the line (its
+    lateral position kept); one inside it is unchanged."""
+    from kinopush.controller.gait import clamp_foothold
+
+    c, s = math.cos(0.3), math.sin(0.3)
+    lim = np.array([c, s, 0.4])
+    p = np.array([0.6, 0.1])
+    q = clamp_foothold(p, lim)
+    assert q @ lim[:2] == pytest.approx(0.4, abs=1e-12)
+    assert (q - p) @ np.array([-s, c]) == pytest.approx(0.0, abs=1e-12)
+    inside = np.array([0.1, 0.0])
+    assert np.array_equal(clamp_foothold(inside, lim), inside)

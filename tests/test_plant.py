@@ -129,3 +129,25 @@ def test_fmu_friction_recorded_equals_fmu_output():
             checked += 1
     assert checked > 50
     assert p.data.qpos[p.box_qadr] > 1.55  # and the box did slide
+
+
+def test_box_contact_with_the_robot_body_is_reported_not_the_hands():
+    """PlantDiag.f_body_box_max_N: a box touching the toes (its face 6 mm behind the toe tips,
+    placed past the scenario check on purpose) reports the contact force; the standard box far
+    ahead reports 0. The box must move only through the hands and the ground."""
+    import dataclasses
+
+    def diags(sc, n=30):
+        p = PlantCore(scenario=sc)
+        out = []
+        for _ in range(n):
+            d = p.step(tau=np.zeros(16)).diag
+            if d is not None:
+                out.append(d.f_body_box_max_N)
+        return np.array(out)
+
+    far = _sc(box={"size": [0.3, 0.3, 0.3], "mass": 5.0})
+    assert np.all(diags(far) == 0.0)
+    near = dataclasses.replace(far, box=dataclasses.replace(far.box, position=(0.08 + 0.15, 0.0)))
+    f = diags(near)
+    assert f.max() > 1.0

@@ -34,6 +34,14 @@ def walk_forward():
     return _run("walk_forward.toml")
 
 
+def _only_hands_touch(a):
+    """The box moved only through the hands and the ground: no foot, leg, trunk or arm contact
+    with it above the sweep's threshold (PlantDiag.f_body_box_max_N, max over every tick)."""
+    from kinopush.sweep import BODY_TOUCH_N
+
+    assert np.max(a["f_body_box_N"]) < BODY_TOUCH_N
+
+
 def _upright(a, z0, tol=0.05, deg=10.0):
     z = a["p_WB"][:, 2]
     assert np.max(np.abs(z - z0)) < tol
@@ -156,6 +164,7 @@ def test_push_10kg_moves_the_box_2m_straight_and_stays_upright(push_10kg):
     # torques within the limits (applied and commanded)
     assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
     assert np.max(a["tau_cmd_ratio"]) <= 1.0 + 1e-9
+    _only_hands_touch(a)
 
 
 def test_hands_do_not_creep_down_the_box_face(push_10kg):
@@ -191,6 +200,7 @@ def test_push_does_not_pass_by_luck(over):
     assert a["p_WO"][-1, 0] - a["p_WO"][0, 0] >= 2.0
     _upright(a, a["p_WB"][0, 2])
     assert np.degrees(np.max(np.abs(a["yaw_WO"]))) < 5.0
+    _only_hands_touch(a)
 
 
 def test_long_push_stays_upright():
@@ -205,6 +215,7 @@ def test_long_push_stays_upright():
     _upright(a, a["p_WB"][0, 2])
     assert np.degrees(np.max(np.abs(a["yaw_WO"]))) < 5.0
     assert np.max(a["tau_cmd_ratio"]) <= 1.0 + 1e-9
+    _only_hands_touch(a)
 
 
 # --------------------------------------------------------------------------- approach comparison
@@ -241,6 +252,7 @@ def test_proposed_approach_beats_the_three_baselines(comparison):
         # noise level), the locomotion + pose one yaws the box 22 deg
     assert p["box_yaw"] < 1.0 and p["box_dx"] >= 2.0 and p["v_rms"] < 0.05
     assert p["tau"] <= 1.0 + 1e-9 and p["tau_app"] <= 1.0 + 1e-9
+    assert p["body_n"] < 5.0   # only the hands touch the box
 
 
 # --------------------------------------------------------------------------- heavier boxes, 0.3 m/s
@@ -260,6 +272,7 @@ def _pushes_2m_upright(sc, a, deg):
     _upright(a, a["p_WB"][0, 2], tol=0.05, deg=deg)
     assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
     assert np.max(a["tau_cmd_ratio"]) <= 1.0 + 1e-9
+    _only_hands_touch(a)
 
 
 def test_paper_box_setups_are_pushed_2m_at_0p3(paper_box):
@@ -275,12 +288,14 @@ def test_paper_box_setups_are_pushed_2m_at_0p3(paper_box):
 @pytest.mark.parametrize("over", [{}, {"mass": 4.5}, {"mu_ground": 0.65}])
 def test_5kg_short_grippy_box_is_pushed_2m_crouched(over):
     """Paper: 5 kg, 0.3 m cube, mu_g 0.7 (a short, grippy box: the plan pushes it low, hands at
-    0.18 m, CoM crouched to 0.36 m), 0.3 m/s, 11 s; with 4.5 kg and mu_g 0.65 so that it does not
-    pass by luck. Measured: box 2.29 / 2.30 / 2.30 m, roll/pitch <= 7.1 / 6.6 / 6.0 deg, box yaw
-    <= 1.2 / 2.0 / 1.3 deg. Needed: box friction growing with the hands' downward force in the
-    MPC's box model (else the box stalled and the robot ran into it) and the lateral foothold
-    gain (else the trunk rolled over ~5 s and the robot fell at 8.6 s). Not yet: 5.5 / 6 kg pitch
-    10.8 / 13.3 deg, mu_g 0.75 and the box 2 cm to the right fall at ~5-6 s."""
+    0.18 m, CoM crouched to 0.36 m and 0.1 m from the face), 0.3 m/s, 11 s; with 4.5 kg and mu_g
+    0.65 so that it does not pass by luck. Measured: box 2.37 / 2.38 / 2.34 m, roll/pitch <= 9.9 /
+    7.4 / 6.1 deg, box yaw <= 2.5 / 1.3 / 2.2 deg, only the hands touch the box. Needed: box
+    friction growing with the hands' downward force in the MPC's box model (else the box stalled
+    and the robot ran into it), the lateral foothold gain (else the trunk rolled over ~5 s and the
+    robot fell at 8.6 s), and the foothold limit of close-stance poses (else the approach's last
+    steps kicked the box with 436 N). Not yet: 4 / 5.5 / 6 kg, mu_g 0.75 and the box 2 cm to the
+    right fall; the box 2 cm to the left pitches 12 deg."""
     sc = load_scenario(ROOT / "scenarios" / "push_5kg.toml").with_overrides(box=over) if over else \
         load_scenario(ROOT / "scenarios" / "push_5kg.toml")
     r = run_inprocess(sc)
@@ -294,6 +309,7 @@ def test_5kg_short_grippy_box_is_pushed_2m_crouched(over):
     assert np.max(np.abs(a["p_WB"][late, 2] - r.plan.p_WB[2])) < 0.05
     assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
     assert np.max(a["tau_cmd_ratio"]) <= 1.0 + 1e-9
+    _only_hands_touch(a)
 
 
 @pytest.mark.parametrize("x", [0.84, 0.86])
@@ -319,6 +335,7 @@ def test_22kg_1m_box_is_pushed_2m():
     assert np.degrees(np.max(np.abs(a["yaw_WO"]))) < 3.0
     assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
     assert np.max(a["tau_cmd_ratio"]) <= 1.0 + 1e-9
+    _only_hands_touch(a)
 
 
 def test_20kg_1m_box_is_pushed_2m_within_torque_limits(push_20kg_1m):
@@ -347,6 +364,7 @@ def test_box_follows_position_waypoints_and_stops():
     assert np.degrees(np.max(np.abs(a["yaw_WO"]))) < 3.0
     _upright(a, a["p_WB"][0, 2], tol=0.05, deg=10.0)
     assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
+    _only_hands_touch(a)
 
 
 # --------------------------------------------------------------------------- disturbance
@@ -390,6 +408,7 @@ def test_disturbance_box_let_go_re_approached_and_pushed_on(push_disturbance):
     assert np.degrees(np.max(np.abs(a["yaw_WO"][i11:]))) < 1.0
     assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
     assert np.max(a["tau_cmd_ratio"]) <= 1.0 + 1e-9
+    _only_hands_touch(a)
 
 
 # --------------------------------------------------------------------------- 3-D: turn
@@ -426,3 +445,4 @@ def test_push_turn_box_follows_the_90deg_yaw_command_upright(push_turn):
     _upright(a, a["p_WB"][0, 2], tol=0.1, deg=15.0)
     assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
     assert np.max(a["tau_cmd_ratio"]) <= 1.0 + 1e-9
+    _only_hands_touch(a)

@@ -39,6 +39,8 @@ def _row(**kw):
     ({"fell": True, "rp_max_deg": 90.0, "box_dx_m": 0.3}, ["fell", "dx"]),
     ({"tau_applied_max_ratio": 1.01}, ["torque"]),
     ({"plan_ok": False}, ["plan"]),
+    ({"body_box_max_n": 5.0}, ["touch"]),
+    ({"body_box_max_n": 4.9}, []),
 ])
 def test_scoring(kw, failed):
     r = _row(**kw)
@@ -67,15 +69,17 @@ def test_a_non_cubic_low_friction_setup_is_pushed():
     assert r.box_dx_m >= 2.0 and r.box_yaw_max_deg < 5.0 and r.rp_max_deg < 10.0
 
 
-@pytest.mark.parametrize("index", [22, 28])
-def test_low_hand_setups_are_pushed(index):
-    """Short, grippy boxes that must be pushed low or they tip (seed 2024: #22 0.39 x 0.57 x
-    0.85 m, 5.5 kg, mu_g 0.62, hands at 0.26 m; #28 0.39 x 0.35 x 0.41 m, 5.2 kg, mu_g 0.67,
-    hands at 0.25 m): the gait-initiation sway, the planner's toe clearance and the MPC's box
-    friction that grows with the hands' downward force push them >= 2 m, upright. (#14, 0.34 x
-    0.31 x 0.53 m, 8.7 kg, mu_g 0.63, passed with session 3's narrow hand cone; now it pitches
-    10.1 deg when its hands slide up the face and let go, and it is not tested.)"""
-    sc = sweep_scenarios(n=index + 1, seed=2024, speed=0.3, duration=13.0)[index]
+@pytest.mark.parametrize("seed,index", [(2024, 22), (2024, 28), (7, 7)])
+def test_low_hand_setups_are_pushed(seed, index):
+    """Short, grippy or short, heavy boxes the plan pushes low (hands < 0.3 m), with the robot
+    close to the face. Seed 2024 #22: 0.39 x 0.57 x 0.85 m, 5.5 kg, mu_g 0.62, hands at 0.26 m;
+    #28: 0.39 x 0.35 x 0.41 m, 5.2 kg, mu_g 0.67, hands at 0.25 m; seed 7 #7: 0.44 x 0.56 x 0.30 m,
+    16.8 kg, mu_g 0.28, hands at 0.24 m. Pushed >= 2 m, upright, and only the hands touch the box
+    (the sweep's "touch" check). Before the foothold limit of close-stance poses
+    (ControllerCore._foot_limit) the approach's last steps kicked the box: #22 / #28 with 177 /
+    293 N (they "passed" by kicking), seed 7 #7 with 2.7 kN, and it fell."""
+    sc = sweep_scenarios(n=index + 1, seed=seed, speed=0.3, duration=13.0)[index]
     r = run_setup(index, sc)
     assert r.plan_hand_z_m < 0.3
     assert r.success, r
+    assert r.body_box_max_n < 5.0

@@ -51,7 +51,7 @@ from kinopush.protocol import message_types
 from kinopush.robot import PinRobot, R_from_quat_wxyz, mj_to_pin_q, mj_to_pin_v, rpy_from_R
 from kinopush.scenario import Scenario
 
-from .gait import GAIT_PERIOD, foothold, gait_start_time, phase_at, stance_of_phase
+from .gait import GAIT_PERIOD, clamp_foothold, foothold, gait_start_time, phase_at, stance_of_phase
 from .mpc import NU, NX, LocoManipMPC, MpcParams, Rz, S_inv, StageData
 
 _T = message_types()
@@ -90,6 +90,12 @@ YAW_LEAD_MAX = 0.0
 #: MPC stance-foot torsion bound (m) with the box model: the mapper limits the torsion about the
 #: centre of pressure while pushing (see services/mapper/core.py), so the MPC does not plan on it
 TORSION_PUSH = 0.0
+#: m, foot site to the tip of the toe (the foot capsule ends 0.09 m ahead of the ankle axis, radius
+#: 0.01 m: models/hector/hector.xml, class foot)
+TOE_REACH = 0.10
+#: m, least gap the footholds keep between the toe tip and the box face (MpcWrench.foot_limit_W,
+#: close-stance poses only, see ControllerCore._foot_limit). Negative: no limit
+FOOT_CLEARANCE = 0.03
 
 
 def wrap(a):
@@ -346,8 +352,35 @@ class ControllerCore:
         return d * math.sin(math.pi * sft) * e_y, d * math.pi / T_WS * math.cos(math.pi * sft) * e_y
 
     # ------------------------------------------------------------------ pushing references
+    def _foot_limit(self, *, p_o, yaw_o, R_rel, com, task):
+        """Foothold half-plane [n_x, n_y, d] (MpcWrench.foot_limit_W): n the box face normal, d
+        keeps the toe tip FOOT_CLEARANCE behind the near face. Only for a close-stance pose: one
+        whose CoM location, with the feet under the CoM as in the approach walk, would put the
+        toes nearer the face than that (the short, grippy boxes pushed low: the plan's feet are
+        set back and the CoM is 0.08-0.1 m from the face; measured: the approach's last steps
+        kicked the box with 100-900 N before the hands touched it). Zeros (no limit) otherwise,
+        or unless the CoM is behind the face and within the box's width + 0.2 m of its centre
+        line."""
+        Ro = Rz(yaw_o)
+        n = Ro[:2, 0]
+        rel = com[:2] - p_o[:2]
+        l, w = float(task.box_size_m[0]), float(task.box_size_m[1])
+        if FOOT_CLEARANCE < 0 or float(n @ rel) >= -l / 2 or abs(float(Ro[:2, 1] @ rel)) >= w / 2 + 0.2:
+            return np.zeros(3)
+        d = float(n @ p_o[:2]) - l / 2 - TOE_REACH - FOOT_CLEARANCE
+        pose_c = (p_o + R_rel @ self.pose.com_rel_box)[:2]
+        if float(n @ pose_c) + self._front_foot(n, yaw_o) <= d:
+            return np.zeros(3)
+        return np.array([n[0], n[1], d])
+
+    def _front_foot(self, n, yaw_o) -> float:
+        """How far (m) along n the foremost foot stands ahead of the CoM with the nominal (home)
+        foot offsets, the robot facing the box (yaw_o)."""
+        off = (self.feet_home - self.com_home)[:, :2] @ Rz(yaw_o)[:2, :2].T
+        return float(np.max(off @ n))
+
     def _push_references(self, *, t, com, p_o, yaw_o, R_rel, v_des, walking, yaw, hand_on, v_o,
-                         p_path=None):
+                         p_path=None, foot_limit=None):
         """Approach -> contact -> push state machine (mode push). Updates p_c_des, p_o_des.
 
         approach: the CoM reference moves toward the pose location relative to the measured box
@@ -393,6 +426,14 @@ class ControllerCore:
                 self.reapproach, self.t_release = True, t
                 self.p_c_des[:2] = com[:2]
         if self.push_state == "approach":
+            target = target.copy()
+            if foot_limit is not None and (foot_limit[0] != 0.0 or foot_limit[1] != 0.0):
+                # stop where the feet (nominal offsets, under the CoM) keep the toes off the box;
+                # the contact state then moves the CoM onto the pose (the footholds stay back)
+                n2 = foot_limit[:2]
+                excess = float(n2 @ target[:2]) + self._front_foot(n2, yaw_o) - float(foot_limit[2])
+                if excess > 0:
+                    target[:2] -= excess * n2
             d = target[:2] - self.p_c_des[:2]
             nd = float(np.linalg.norm(d))
             step = min(nd, (V_REAPPROACH if self.reapproach else V_APPROACH) * dtc)
@@ -509,10 +550,16 @@ class ControllerCore:
             # crouch to the pose height while standing, before the gait starts
             a = min(1.0, t / max(self.t_gait0, 1e-3))
             z_ref = (1 - a) * self.com_home[2] + a * self.pose.com_z
+            # until the push: in the push state the footholds follow the pose's offsets, and the
+            # robot must be free to step forward to brake (with the limit there too push_5kg's
+            # trunk ran into the box at 4.4 s)
+            foot_limit = self._foot_limit(p_o=p_o, yaw_o=rpy_o[2], R_rel=R_rel, com=com, task=task) \
+                if self.push_state != "push" else np.zeros(3)
             p_hand_des, v_c_ref, v_o_ref, use_hands = self._push_references(
                 t=t, com=com, p_o=p_o, yaw_o=rpy_o[2], R_rel=R_rel, v_des=v_des, walking=walking,
-                yaw=rpy[2], hand_on=hand_on, v_o=v_o, p_path=p_path)
+                yaw=rpy[2], hand_on=hand_on, v_o=v_o, p_path=p_path, foot_limit=foot_limit)
         else:
+            foot_limit = np.zeros(3)
             p_hand_des = com + (Rz(rpy[2]) @ self.pose.hand_rel_com.T).T
             use_hands = False
             self.foot_off_cur = self.pose.foot_off
@@ -560,6 +607,8 @@ class ControllerCore:
         x0[18:21] = w_o
         x0[21:24] = v_o
         x0[24:27] = [0, 0, -GRAVITY]
+
+        lim = foot_limit if foot_limit[0] != 0.0 or foot_limit[1] != 0.0 else None
 
         # --- contact schedule and footholds over the horizon
         foot_now = np.array([robot.site_position_W(f"{s}_foot") for s in ("left", "right")])
@@ -620,6 +669,8 @@ class ControllerCore:
                         k -= 1
                     t_rem = k * dt
                     pf = foothold(p_c=com, v_c=vcom, v_des=v_fh, offset=offsets[m], t_remaining=t_rem)
+                    if lim is not None:
+                        pf[:2] = clamp_foothold(pf[:2], lim)
                     foot_yaw[i, m] = yaw_des + yaw_rate * t_rem
                 r_f[i, m] = pf - pc_i
             if path_preview and self.has_box:
@@ -701,5 +752,5 @@ class ControllerCore:
             tick=state.tick, F_hand_W=u0[0:6], F_foot_W=u0[6:12], M_foot=u0[12:16],
             stance=list(map(float, stance_now)), phase=phase,
             gait_period=GAIT_PERIOD if walking else 0.0, v_des_W=v_fh, yaw_des=yaw_des,
-            p_hand_des_W=p_hand_des.ravel(), p_com_offset_foot=offsets.ravel(),
+            p_hand_des_W=p_hand_des.ravel(), p_com_offset_foot=offsets.ravel(), foot_limit_W=foot_limit,
             qp_status=int(status), solve_time_s=wall)

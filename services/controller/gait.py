@@ -55,6 +55,16 @@ def foothold(*, p_c, v_c, v_des, offset, t_remaining: float, stance_time: float 
     return np.array([base[0] + step[0], base[1] + step[1], 0.0])
 
 
+def clamp_foothold(p_xy, limit) -> np.ndarray:
+    """Foothold (2,) moved back onto the half-plane n . p <= d if it lies beyond it (``limit`` =
+    [n_x, n_y, d], unit n, W; MpcWrench.foot_limit_W): along -n, so its lateral position stays."""
+    p = np.asarray(p_xy, float)
+    e = float(limit[0] * p[0] + limit[1] * p[1] - limit[2])
+    if e <= 0.0:
+        return p
+    return np.array([p[0] - e * limit[0], p[1] - e * limit[1]])
+
+
 def swing_point(p0, p1, s: float, *, height: float, duration: float):
     """Swing-foot position and velocity at progress s: cubic in xy, bump in z."""
     s = min(max(s, 0.0), 1.0)

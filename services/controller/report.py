@@ -11,7 +11,9 @@ fell (trunk below 0.3 m or roll/pitch > 45 deg), trunk height deviation, roll/pi
 speed tracking RMS (after the command starts + 1 s; with position waypoints: the x-y velocity
 against their segment's, trunk or box, so a walk's lateral sway counts), box displacement, box |yaw| max, hand slip
 (range of the hand contact point along the face, box frame y and z, while in contact), max
-commanded / applied torque over the limit, MPC build+solve median and p99.
+commanded / applied torque over the limit, MPC build+solve median and p99, QP failures, and the
+largest contact force between the box and a robot part other than the hands ("body N": the box
+must move only through the hands and the ground).
 """
 from __future__ import annotations
 
@@ -118,6 +120,7 @@ def outcome(name, r) -> dict:
         row["box_dx"] = float(a["p_WO"][-1, 0] - a["p_WO"][0, 0])
         row["box_yaw"] = float(np.degrees(np.max(np.abs(a["yaw_WO"] - a["yaw_WO"][0]))))
         row["slip"] = hand_slip(r.states, r.diags, sc.box.size) if sc.command.mode == "push" else float("nan")
+        row["body_n"] = float(np.max(a["f_body_box_N"])) if "f_body_box_N" in a else float("nan")
     return row
 
 
@@ -126,14 +129,15 @@ def format_table(rows) -> str:
         return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else fmt.format(v)
     head = (f"{'run':32s} {'Hz':>4s} {'T s':>5s} {'fell':>5s} {'|dz| m':>7s} {'r/p deg':>7s} "
             f"{'v RMS':>6s} {'box dx':>7s} {'yaw deg':>7s} {'slip m':>7s} {'tau cmd/app':>11s} "
-            f"{'MPC ms med/p99':>15s} {'QP fail':>7s}")
+            f"{'MPC ms med/p99':>15s} {'QP fail':>7s} {'body N':>7s}")
     lines = [head, "-" * len(head)]
     for r in rows:
         lines.append(
             f"{r['name']:32s} {r['rate']:4.0f} {r['T']:5.1f} {str(r['fell']):>5s} {r['dz']:7.3f} "
             f"{r['rp']:7.1f} {f(r['v_rms'], '{:6.3f}'):>6s} {f(r.get('box_dx'), '{:7.3f}'):>7s} "
             f"{f(r.get('box_yaw'), '{:7.1f}'):>7s} {f(r.get('slip'), '{:7.3f}'):>7s} "
-            f"{f(r['tau'], '{:5.2f}'):>5s}/{r['tau_app']:<5.2f} {r['mpc_med']:7.2f}/{r['mpc_p99']:<7.2f} {r['qp_fail']:7d}")
+            f"{f(r['tau'], '{:5.2f}'):>5s}/{r['tau_app']:<5.2f} {r['mpc_med']:7.2f}/{r['mpc_p99']:<7.2f} {r['qp_fail']:7d} "
+            f"{f(r.get('body_n'), '{:7.0f}'):>7s}")
     return "\n".join(lines)
 
 

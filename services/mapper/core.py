@@ -6,7 +6,8 @@ into desired hand positions and foot offsets). Output: JointCommand every plant 
 * Stance leg m: ``tau = -J_f^T [F_f; L_f M_f]`` with the foot site's 6-D Jacobian (LOCAL_WORLD_ALIGNED,
   5 leg columns), ``L_f = Rz(yaw_foot)[:, 1:3]``. Turning pushes: ``M_z`` is limited so that
   the torsion about the centre of pressure stays within ``cop_torsion * F_z`` (else the foot spins).
-* Swing leg: Raibert foothold with the pose's capture-point offset (``gait.foothold``), cubic
+* Swing leg: Raibert foothold with the pose's capture-point offset (``gait.foothold``), kept
+  behind the wrench's foothold half-plane (the toes off the box, ``gait.clamp_foothold``), cubic
   swing trajectory with a 0.08 m lift; Cartesian PD force plus a foot-orientation PD moment
   (flat, heading yaw) through the same Jacobian.
 * Hands: ``tau = J_h^T (F_hand + F_PD)``, the MPC hand force BY the hand ON the box plus a
@@ -22,7 +23,7 @@ import math
 import numpy as np
 import pinocchio as pin
 
-from kinopush.controller.gait import SWING_TIME, foothold, swing_point
+from kinopush.controller.gait import SWING_TIME, clamp_foothold, foothold, swing_point
 from kinopush.models import TAU_MAX
 from kinopush.protocol import message_types
 from kinopush.robot import PinRobot, Rz
@@ -121,6 +122,8 @@ class MapperCore:
         v_des = np.asarray(wrench.v_des_W)
         offs = np.asarray(wrench.p_com_offset_foot).reshape(2, 3)
         F_hand = np.asarray(wrench.F_hand_W)
+        foot_lim = np.asarray(wrench.foot_limit_W)
+        foot_lim = foot_lim if foot_lim[0] != 0.0 or foot_lim[1] != 0.0 else None
         # pushing: the MPC commands a hand contact force
         pushing = math.hypot(F_hand[0], F_hand[1]) > 1.0 or math.hypot(F_hand[3], F_hand[4]) > 1.0
         for m, s in enumerate(SIDES):
@@ -153,6 +156,8 @@ class MapperCore:
                 t_rem = (1.0 - s_sw) * SWING_TIME
                 p1 = foothold(p_c=com, v_c=vcom, v_des=v_des, offset=offs[m], t_remaining=t_rem)
                 p1[2] = -0.003
+                if foot_lim is not None:
+                    p1[:2] = clamp_foothold(p1[:2], foot_lim)
                 pd, vd = swing_point(self.p_lift[m], p1, s_sw, height=self.h_sw, duration=SWING_TIME)
                 vel = pin.getFrameVelocity(model, data, fid, LWA)
                 F = self.kp_sw * (pd - p) + self.kd_sw * (vd - vel.linear)

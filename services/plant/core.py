@@ -68,6 +68,7 @@ class PlantCore:
     def __init__(self, *, scenario: Scenario, friction_model=None):
         self.sc = scenario
         self._ratio_max = 0.0
+        self._body_box_max = 0.0
         self.model = build_scene(box=_box_geometry(scenario))
         self.model.opt.timestep = scenario.plant.dt / scenario.plant.substeps
         # Floor friction = foot-ground coefficient of the scenario.
@@ -88,6 +89,12 @@ class PlantCore:
             self.box_qadr, self.box_vadr = m.jnt_qposadr[jid], m.jnt_dofadr[jid]
         self.floor_geom = m.geom(FLOOR_GEOM).id
         self.hand_geoms = [m.geom(f"{s}_hand").id for s in ("left", "right")]
+        # robot geoms that are not the hands (feet, legs, trunk, arms): the box must not touch them
+        # (the box moves only through the hands and the ground: PlantDiag.f_body_box_max_N)
+        box_root = m.body(BOX_BODY).id if self.has_box else -1
+        self._body_geom = np.array([m.body_rootid[m.geom_bodyid[g]] != box_root and g != self.floor_geom
+                                    and g not in self.hand_geoms and m.geom_bodyid[g] != 0
+                                    for g in range(m.ngeom)], bool)
         self.foot_geoms = [m.geom(f"{s}_foot").id for s in ("left", "right")]
         self.friction_model = friction_model
         if scenario.plant.friction == "fmu" and friction_model is None:
@@ -116,6 +123,7 @@ class PlantCore:
         mujoco.mj_forward(m, d)
         self.tick = 0
         self.tau_applied[:] = 0
+        self._body_box_max = 0.0
         return StepResult(self._state(), self._diag(np.zeros(3), 0.0, 0.0))
 
     # -- step -----------------------------------------------------------------------------------
@@ -148,13 +156,33 @@ class PlantCore:
                     self._apply_fmu_friction(t)
             mujoco.mj_step(m, d)
         wall = time.perf_counter() - t0
+        if self.has_box and d.ncon:
+            self._body_box_max = max(self._body_box_max, self._body_box_force())
         self.tick += 1
         self._ratio_max = max(self._ratio_max, ratio)
         diag = None
         if self.tick % self.DIAG_EVERY == 0:
             diag = self._diag(f_dist, self._ratio_max, wall)
             self._ratio_max = 0.0
+            self._body_box_max = 0.0
         return StepResult(self._state(), diag)
+
+    def _body_box_force(self) -> float:
+        """Sum (N) of the contact force magnitudes between the box and robot geoms other than
+        the hands (0 when none touches it)."""
+        m, d = self.model, self.data
+        g = d.contact.geom[:d.ncon]
+        bx = self.box_geom
+        sel = np.nonzero(((g[:, 0] == bx) & self._body_geom[g[:, 1]]) |
+                         ((g[:, 1] == bx) & self._body_geom[g[:, 0]]))[0]
+        if not len(sel):
+            return 0.0
+        total = 0.0
+        cf = self._cf
+        for i in sel.tolist():
+            mujoco.mj_contactForce(m, d, i, cf)
+            total += math.sqrt(cf[0] * cf[0] + cf[1] * cf[1] + cf[2] * cf[2])
+        return total
 
     def _box_normal_force(self) -> float:
         m, d = self.model, self.data
@@ -256,4 +284,5 @@ class PlantCore:
             f_fric, m_fric = self._f_fric_W.copy(), self._m_fric_W.copy()
         return _T["PlantDiag"].make(tick=self.tick, f_dist_box_W=f_dist, f_friction_box_W=f_fric,
                                      m_friction_box_W=m_fric, f_hand_box_W=hand, f_foot_W=foot,
-                                     tau_cmd_max_ratio=ratio, step_wall_s=wall)
+                                     tau_cmd_max_ratio=ratio, step_wall_s=wall,
+                                     f_body_box_max_N=self._body_box_max)
