@@ -380,7 +380,7 @@ class ControllerCore:
         return float(np.max(off @ n))
 
     def _push_references(self, *, t, com, p_o, yaw_o, R_rel, v_des, walking, yaw, hand_on, v_o,
-                         p_path=None, foot_limit=None):
+                         foot_limit, p_path=None):
         """Approach -> contact -> push state machine (mode push). Updates p_c_des, p_o_des.
 
         approach: the CoM reference moves toward the pose location relative to the measured box
@@ -426,14 +426,13 @@ class ControllerCore:
                 self.reapproach, self.t_release = True, t
                 self.p_c_des[:2] = com[:2]
         if self.push_state == "approach":
-            target = target.copy()
-            if foot_limit is not None and (foot_limit[0] != 0.0 or foot_limit[1] != 0.0):
-                # stop where the feet (nominal offsets, under the CoM) keep the toes off the box;
-                # the contact state then moves the CoM onto the pose (the footholds stay back)
-                n2 = foot_limit[:2]
-                excess = float(n2 @ target[:2]) + self._front_foot(n2, yaw_o) - float(foot_limit[2])
-                if excess > 0:
-                    target[:2] -= excess * n2
+            # stop where the feet (nominal offsets, under the CoM) keep the toes off the box; the
+            # contact state then moves the CoM onto the pose (the footholds stay back). No limit
+            # (zeros): excess 0
+            n2 = foot_limit[:2]
+            excess = float(n2 @ target[:2]) + self._front_foot(n2, yaw_o) - float(foot_limit[2])
+            if excess > 0:
+                target[:2] -= excess * n2
             d = target[:2] - self.p_c_des[:2]
             nd = float(np.linalg.norm(d))
             step = min(nd, (V_REAPPROACH if self.reapproach else V_APPROACH) * dtc)
@@ -608,8 +607,6 @@ class ControllerCore:
         x0[21:24] = v_o
         x0[24:27] = [0, 0, -GRAVITY]
 
-        lim = foot_limit if foot_limit[0] != 0.0 or foot_limit[1] != 0.0 else None
-
         # --- contact schedule and footholds over the horizon
         foot_now = np.array([robot.site_position_W(f"{s}_foot") for s in ("left", "right")])
         foot_yaw_now = np.array([math.atan2(robot.site_rotation_W(f"{s}_foot")[1, 0],
@@ -669,8 +666,7 @@ class ControllerCore:
                         k -= 1
                     t_rem = k * dt
                     pf = foothold(p_c=com, v_c=vcom, v_des=v_fh, offset=offsets[m], t_remaining=t_rem)
-                    if lim is not None:
-                        pf[:2] = clamp_foothold(pf[:2], lim)
+                    pf[:2] = clamp_foothold(pf[:2], foot_limit)   # zeros: unchanged
                     foot_yaw[i, m] = yaw_des + yaw_rate * t_rem
                 r_f[i, m] = pf - pc_i
             if path_preview and self.has_box:

@@ -57,7 +57,8 @@ def foothold(*, p_c, v_c, v_des, offset, t_remaining: float, stance_time: float 
 
 def clamp_foothold(p_xy, limit) -> np.ndarray:
     """Foothold (2,) moved back onto the half-plane n . p <= d if it lies beyond it (``limit`` =
-    [n_x, n_y, d], unit n, W; MpcWrench.foot_limit_W): along -n, so its lateral position stays."""
+    [n_x, n_y, d], unit n, W; MpcWrench.foot_limit_W): along -n, so its lateral position stays.
+    The no-limit value [0, 0, 0] leaves every foothold unchanged."""
     p = np.asarray(p_xy, float)
     e = float(limit[0] * p[0] + limit[1] * p[1] - limit[2])
     if e <= 0.0:

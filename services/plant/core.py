@@ -92,9 +92,9 @@ class PlantCore:
         # robot geoms that are not the hands (feet, legs, trunk, arms): the box must not touch them
         # (the box moves only through the hands and the ground: PlantDiag.f_body_box_max_N)
         box_root = m.body(BOX_BODY).id if self.has_box else -1
-        self._body_geom = np.array([m.body_rootid[m.geom_bodyid[g]] != box_root and g != self.floor_geom
-                                    and g not in self.hand_geoms and m.geom_bodyid[g] != 0
-                                    for g in range(m.ngeom)], bool)
+        self._body_geoms = frozenset(g for g in range(m.ngeom)
+                                     if m.body_rootid[m.geom_bodyid[g]] != box_root and m.geom_bodyid[g] != 0
+                                     and g not in self.hand_geoms)
         self.foot_geoms = [m.geom(f"{s}_foot").id for s in ("left", "right")]
         self.friction_model = friction_model
         if scenario.plant.friction == "fmu" and friction_model is None:
@@ -170,18 +170,15 @@ class PlantCore:
     def _body_box_force(self) -> float:
         """Sum (N) of the contact force magnitudes between the box and robot geoms other than
         the hands (0 when none touches it)."""
+        # every tick (a toe tap lasts ~2 ms): a plain loop over the few contacts is cheaper than
+        # numpy masks on them (1.4 vs 4.8 us)
         m, d = self.model, self.data
-        g = d.contact.geom[:d.ncon]
-        bx = self.box_geom
-        sel = np.nonzero(((g[:, 0] == bx) & self._body_geom[g[:, 1]]) |
-                         ((g[:, 1] == bx) & self._body_geom[g[:, 0]]))[0]
-        if not len(sel):
-            return 0.0
+        bx, body, cf = self.box_geom, self._body_geoms, self._cf
         total = 0.0
-        cf = self._cf
-        for i in sel.tolist():
-            mujoco.mj_contactForce(m, d, i, cf)
-            total += math.sqrt(cf[0] * cf[0] + cf[1] * cf[1] + cf[2] * cf[2])
+        for i, (a, b) in enumerate(d.contact.geom[:d.ncon].tolist()):
+            if (a == bx and b in body) or (b == bx and a in body):
+                mujoco.mj_contactForce(m, d, i, cf)
+                total += math.sqrt(cf[0] * cf[0] + cf[1] * cf[1] + cf[2] * cf[2])
         return total
 
     def _box_normal_force(self) -> float:
