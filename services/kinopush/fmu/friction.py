@@ -19,6 +19,8 @@ import zipfile
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 
+from kinopush import SHARE_DIR
+
 import numpy as np
 
 __all__ = [
@@ -30,7 +32,7 @@ __all__ = [
 INPUT_NAMES = ("vx", "vy", "wz", "fn")
 OUTPUT_NAMES = ("fx", "fy", "mx", "my", "mz")
 PARAM_NAMES = ("mu_s", "mu_k", "v_stribeck", "v_eps", "c_visc", "length", "width", "height")
-REFERENCE_DIR = Path(__file__).resolve().parent / "box_friction" / "reference"
+REFERENCE_DIR = SHARE_DIR / "fmu" / "box_friction" / "reference"
 
 # 8-point Gauss-Legendre rule on [-1, 1]; the very same literals are in box_friction.c.
 QUAD_N = 8

@@ -7,10 +7,14 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
+from kinopush import SHARE_DIR
+
 from .codec import message_types
 from .manifest import load_manifest
 
-HERE = Path(__file__).resolve().parent
+#: the wire docs, and the project README beside them (present in a source checkout only)
+PROTOCOL_README = (SHARE_DIR / "protocol" / "README.md").resolve()
+PROJECT_README = PROTOCOL_README.parents[1] / "README.md"
 BEGIN, END = "<!-- BEGIN GENERATED: {} -->", "<!-- END GENERATED: {} -->"
 
 
@@ -68,7 +72,7 @@ def expected(path: Path) -> str:
 
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
-    targets = [HERE / "README.md", HERE.parent / "README.md"]
+    targets = [PROTOCOL_README, PROJECT_README]
     stale = [p for p in targets if p.exists() and p.read_text() != expected(p)]
     if "--write" in argv:
         for p in stale:

@@ -6,7 +6,9 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
-MANIFEST_PATH = Path(__file__).resolve().parent / "manifest.toml"
+from kinopush import SHARE_DIR
+
+MANIFEST_PATH = SHARE_DIR / "protocol" / "manifest.toml"
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -21,9 +21,11 @@ import argparse
 import math
 from pathlib import Path
 
+from kinopush import SHARE_DIR
+
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[2]
+
 APPROACHES = ("loco_manip+pose", "loco_manip", "locomotion+pose", "locomotion")
 
 
@@ -148,7 +150,7 @@ def main_report(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="kinopush report")
     ap.add_argument("--quick", action="store_true", help="4 s per run (smoke test)")
     ap.add_argument("--only", nargs="*", default=None, help="run names containing these strings")
-    ap.add_argument("--scenarios", default=str(ROOT / "scenarios"))
+    ap.add_argument("--scenarios", default=str(SHARE_DIR / "scenarios"))
     a = ap.parse_args(argv)
     rows = []
     for name, fn, ov in _runs(a.quick):

@@ -25,8 +25,9 @@ from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-TEMPLATE = ROOT / "scenarios" / "push_10kg.toml"
+from kinopush import SHARE_DIR
+
+TEMPLATE = SHARE_DIR / "scenarios" / "push_10kg.toml"
 FACE_X = 0.35          # m, box face ahead of the trunk at the start (as the scenario files)
 DX_MIN = 2.0           # m
 YAW_MAX_DEG = 5.0

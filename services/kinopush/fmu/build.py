@@ -22,8 +22,10 @@ import tempfile
 import zipfile
 from pathlib import Path
 
+from kinopush import SHARE_DIR
+
 MODEL_IDENTIFIER = "BoxFriction"
-SRC_DIR = Path(__file__).resolve().parent / "box_friction"
+SRC_DIR = SHARE_DIR / "fmu" / "box_friction"
 DEFAULT_OUT_DIR = SRC_DIR / "build"
 PLATFORM = "linux64"  # FMI 2.0 platform folder name (this project targets Linux x86_64)
 CFLAGS = ["-O2", "-std=c99", "-fPIC", "-shared", "-fvisibility=default",

@@ -10,9 +10,11 @@ from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
 
+from kinopush import SHARE_DIR
+
 import numpy as np
 
-MODEL_DIR = Path(__file__).resolve().parent / "hector"
+MODEL_DIR = SHARE_DIR / "models" / "hector"
 HECTOR_XML = MODEL_DIR / "hector.xml"
 SCENE_XML = MODEL_DIR / "scene.xml"
 

@@ -9,9 +9,11 @@ import json
 import tempfile
 from pathlib import Path
 
+from kinopush import SHARE_DIR
+
 import numpy as np
 
-ROOT_SCENARIO = Path(__file__).resolve().parents[1] / "scenarios" / "stand.toml"
+ROOT_SCENARIO = SHARE_DIR / "scenarios" / "stand.toml"
 
 
 def _scenario(path, duration, **over):
