@@ -236,6 +236,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("report", help="run the scenarios and print the outcome table", add_help=False)
     sub.add_parser("sweep", help="seeded sweep of pushing setups over the paper's object ranges, "
                    "success table (see kinopush sweep --help)", add_help=False)
+    sub.add_parser("robustness", help="controller robustness grids: disturbance | turn | neighbours | walk "
+                   "(see kinopush robustness --help)", add_help=False)
     f = sub.add_parser("fmu", help="friction FMU tools", add_help=False)
     f.add_argument("fmu_args", nargs=argparse.REMAINDER)
     return p
@@ -254,6 +256,9 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] == "sweep":
         from kinopush.sweep import main_sweep
         return main_sweep(argv[1:])
+    if argv and argv[0] == "robustness":
+        from kinopush.controller.robustness import main_robustness
+        return main_robustness(argv[1:])
     if argv and argv[0] == "fmu":
         from kinopush.fmu.build import main as fmu_main
         return fmu_main(argv[1:])

@@ -94,6 +94,18 @@ class Inbox:
                 self._cv.wait(min(left, 0.05))
             return self._latest
 
+    def wait_for(self, pred, timeout: float, *, stop: threading.Event | None = None):
+        """The latest message once ``pred(msg)`` holds for it, or None after ``timeout`` s."""
+        deadline = time.monotonic() + timeout
+        with self._cv:
+            while True:
+                if self._latest is not None and pred(self._latest):
+                    return self._latest
+                left = deadline - time.monotonic()
+                if left <= 0 or (stop is not None and stop.is_set()):
+                    return None
+                self._cv.wait(min(left, 0.05))
+
     def wait_newer(self, tick: int, timeout: float, *, stop: threading.Event | None = None):
         """Smallest tick > ``tick`` (in order, lockstep), or None after timeout."""
         deadline = time.monotonic() + timeout

@@ -45,12 +45,14 @@ class RunResult:
 def make_cores(sc: Scenario):
     """Construct the four service cores for a scenario (planner, controller, mapper, plant)."""
     from kinopush.controller.core import ControllerCore
-    from kinopush.mapper.core import MapperCore
+    from kinopush.controller.params import ControllerParams
+    from kinopush.mapper.core import MapperCore, MapperParams
     from kinopush.plant.core import PlantCore
     from kinopush.plant.friction import friction_model_for
     from kinopush.planner.core import PlannerCore
 
-    return (PlannerCore(), ControllerCore(scenario=sc), MapperCore(scenario=sc),
+    return (PlannerCore(), ControllerCore(params=ControllerParams.from_scenario(sc)),
+            MapperCore(params=MapperParams.from_scenario(sc)),
             PlantCore(scenario=sc, friction_model=friction_model_for(sc)))
 
 
@@ -68,7 +70,7 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
     run = sc.run.name
     keys = {n: man.expr(*n.split("/"), run=run) for n in (
         "supervisor/task", "planner/plan", "plant/state", "plant/diag", "controller/wrench",
-        "mapper/joint_cmd")}
+        "controller/plan_request", "mapper/joint_cmd")}
     rec = Recorder.create(run_dir, scenario=sc) if run_dir is not None else None
     planner, controller, mapper, plant = cores or make_cores(sc)
     res = RunResult(scenario=sc, wall_s=0.0, sim_s=0.0, ticks=0, plan=None, run_dir=run_dir)
@@ -91,6 +93,7 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
         state, diag = emit("plant/state", r.state, 0), emit("plant/diag", r.diag, 0)
         dec = sc.decimation
         wrench = None
+        asked, n_req = None, 0
         for k in range(sc.n_ticks):
             if keep:
                 res.states.append(state)
@@ -100,6 +103,14 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
                 a = time.perf_counter()
                 wrench = emit("controller/wrench", controller.step(state=state, plan=plan, task=task), k)
                 t_ctrl.append(time.perf_counter() - a)
+                if controller.plan_request is not None and controller.plan_request is not asked:
+                    # a re-plan: the planner answers before the controller's next update (the
+                    # multi-process run does the same: the controller waits for the answer)
+                    asked = controller.plan_request
+                    n_req += 1
+                    req = emit("controller/plan_request", plan_request_message(
+                        seq=n_req, tick=k, request=asked), k)
+                    plan = emit("planner/plan", planner.solve(task=task, request=req), k)
                 while controller.task_problems:
                     log.warning("%s", controller.task_problems.pop(0))
                 if keep:
@@ -134,6 +145,12 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
                                                extra={"runner": "inprocess", "error": res.error,
                                                       "timings": res.timings}) if keep else None)
     return res
+
+
+def plan_request_message(*, seq: int, tick: int, request):
+    """ControllerCore.plan_request ((p_box_W, yaw)) as a PlanRequest message."""
+    p_box, yaw = request
+    return _T["PlanRequest"].make(seq=seq, tick=tick, p_box_W=np.asarray(p_box, float), yaw_box=float(yaw))
 
 
 def _stats(v) -> dict:

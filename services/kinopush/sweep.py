@@ -9,7 +9,8 @@ drawn independently, mass 1-20 kg, mu_ground 0.2-0.7; the same seed gives the sa
 - box moved >= 2 m along x,
 - box |yaw| < 5 deg throughout,
 - robot upright: trunk roll/pitch < 10 deg throughout and never fell,
-- applied torques within the motor limits (the plant clips; the commanded ratio is printed),
+- no joint at its torque limit (the mapper clips its demand to the limit, the plant clips what it
+  gets: a tick at the limit is a demand the motor could not meet),
 - only the hands touch the box: the contact force between the box and any other robot geom
   (feet, legs, trunk, arms; PlantDiag.f_body_box_max_N) stays below BODY_TOUCH_N.
 
@@ -52,6 +53,7 @@ class SweepRow:
     tau_cmd_max_ratio: float
     tau_applied_max_ratio: float
     body_box_max_n: float = 0.0   # N, max contact force between the box and non-hand robot geoms
+    tau_at_limit_ticks: int = 0   # ticks with a joint's applied torque at its motor limit
 
     @property
     def failed_checks(self) -> list[str]:
@@ -66,7 +68,7 @@ class SweepRow:
             out.append("dx")
         if self.box_yaw_max_deg >= YAW_MAX_DEG:
             out.append("yaw")
-        if self.tau_applied_max_ratio > 1.0 + 1e-9:
+        if self.tau_at_limit_ticks > 0:
             out.append("torque")
         if self.body_box_max_n >= BODY_TOUCH_N:
             out.append("touch")
@@ -112,7 +114,8 @@ def run_setup(index: int, sc) -> SweepRow:
                     plan_hand_z_m=float(np.mean(np.asarray(plan.p_hand_W)[[2, 5]])) if plan is not None else float("nan"),
                     box_dx_m=o["box_dx"], box_yaw_max_deg=o["box_yaw"], rp_max_deg=o["rp"],
                     fell=o["fell"], tau_cmd_max_ratio=o["tau"],
-                    tau_applied_max_ratio=float(o["tau_app"]), body_box_max_n=float(o.get("body_n", 0.0)))
+                    tau_applied_max_ratio=float(o["tau_app"]), body_box_max_n=float(o.get("body_n", 0.0)),
+                    tau_at_limit_ticks=int(o["tau_lim"]))
 
 
 def _run_one(args):
@@ -138,7 +141,7 @@ def summary_lines(rows) -> list[str]:
         sel = list(sel)
         return f"{sum(r.success for r in sel)}/{len(sel)}" if sel else "-"
     out = [f"success {rate(rows)}  (box dx >= {DX_MIN} m, |yaw| < {YAW_MAX_DEG} deg, roll/pitch < "
-           f"{RP_MAX_DEG} deg, no fall, torques within limits, no box contact but the hands' >= {BODY_TOUCH_N} N)"]
+           f"{RP_MAX_DEG} deg, no fall, no joint at its torque limit, no box contact but the hands' >= {BODY_TOUCH_N} N)"]
     bins = [("box height m", lambda r: r.size_m[2], (0.3, 0.5, 0.75, 1.0)),
             ("plan hand z m", lambda r: r.plan_hand_z_m, (0.0, 0.3, 0.4, 1.0)),
             ("mass kg", lambda r: r.mass_kg, (1.0, 7.0, 14.0, 20.0)),

@@ -1,13 +1,19 @@
 """Controller service wiring: plant/state (+ planner/plan, supervisor/task) -> controller/wrench.
 
 Computes a wrench for every state whose tick is a multiple of the decimation (25 Hz at 1 kHz).
+When the core wants a new plan (``ControllerCore.plan_request``: the box got away) the node
+publishes a PlanRequest on controller/plan_request; in lockstep it waits for the planner's answer
+(planner/plan with that request_seq) before its next update, so the run stays deterministic (the
+in-process runner does the same); in real time the answer is used when it arrives.
 """
 from __future__ import annotations
 
 import time
 
 from kinopush.controller.core import ControllerCore
-from kinopush.node import DONE, RUNNING, NodeContext, stats_json
+from kinopush.controller.params import ControllerParams
+from kinopush.node import DONE, RUNNING, NodeContext, ServiceError, stats_json
+from kinopush.runner import plan_request_message
 from kinopush.scenario import Scenario
 
 
@@ -20,12 +26,13 @@ def run_controller(*, scenario: Scenario, transport, core: ControllerCore | None
     state_in = ctx.inbox("plant", "state", tick_filter=(lambda t: t % dec == 0) if lockstep else None)
     plan_in = ctx.inbox("planner", "plan")
     task_in = ctx.inbox("supervisor", "task")
-    core = core or ControllerCore(scenario=sc)
+    core = core or ControllerCore(params=ControllerParams.from_scenario(sc))
     ctx.announce_ready()
     task = ctx.fetch_latched("supervisor", "task", task_in, timeout=sc.run.startup_timeout)
     plan = ctx.fetch_latched("planner", "plan", plan_in, timeout=sc.run.startup_timeout)
     ctx.status(RUNNING)
     last_tick, last_payload, compute = -1, None, []
+    asked, n_req = None, 0
     while not ctx.stop.is_set():
         state = state_in.wait_newer(last_tick - 1 if lockstep else last_tick, 0.25, stop=ctx.stop)
         if state is None:
@@ -41,11 +48,23 @@ def run_controller(*, scenario: Scenario, transport, core: ControllerCore | None
             continue
         if not lockstep and last_payload is not None and k % dec != 0:
             continue
+        if n_req and int(getattr(plan, "request_seq", 0)) != n_req:
+            answered = lambda m: int(m.request_seq) == n_req   # noqa: E731
+            newer = plan_in.wait_for(answered, sc.run.startup_timeout if lockstep else 0.0, stop=ctx.stop)
+            if newer is not None:
+                plan = newer
+            elif lockstep:
+                raise ServiceError(f"no answer to plan request {n_req}", service="planner")
         a = time.perf_counter()
         w = core.step(state=state, plan=plan, task=task)
         compute.append(time.perf_counter() - a)
         while core.task_problems:
             ctx.log.warning("%s", core.task_problems.pop(0))
         last_payload = ctx.publish("wrench", w)
+        if core.plan_request is not None and core.plan_request is not asked:
+            asked = core.plan_request
+            n_req += 1
+            ctx.publish("plan_request", plan_request_message(seq=n_req, tick=k, request=asked))
         ctx.set_tick(k)
     ctx.status(DONE, stats_json(compute))
+

@@ -11,9 +11,10 @@ fell (trunk below 0.3 m or roll/pitch > 45 deg), trunk height deviation, roll/pi
 speed tracking RMS (after the command starts + 1 s; with position waypoints: the x-y velocity
 against their segment's, trunk or box, so a walk's lateral sway counts), box displacement, box |yaw| max, hand slip
 (range of the hand contact point along the face, box frame y and z, while in contact), max
-commanded / applied torque over the limit, MPC build+solve median and p99, QP failures, and the
+commanded / applied torque over the limit, MPC build+solve median and p99, QP failures, the
 largest contact force between the box and a robot part other than the hands ("body N": the box
-must move only through the hands and the ground).
+must move only through the hands and the ground), and the ticks with a joint at its torque limit
+("at lim": the mapper clips its demand to the limit, so a demand over it shows there).
 """
 from __future__ import annotations
 
@@ -91,6 +92,7 @@ def path_velocity(waypoints, t) -> np.ndarray:
 
 
 def outcome(name, r) -> dict:
+    from kinopush.controller.robustness import trajectory_checks
     from kinopush.models import TAU_MAX
     from kinopush.summary import trajectory_arrays
 
@@ -116,6 +118,7 @@ def outcome(name, r) -> dict:
                dz=float(np.max(np.abs(z - z[0]))), rp=float(rp), v_rms=rms,
                tau=float(np.max(a["tau_cmd_ratio"])) if "tau_cmd_ratio" in a else float("nan"),
                tau_app=float(np.max(np.abs(a["tau"]) / TAU_MAX)),
+               tau_lim=trajectory_checks(a)["tau_at_limit_ticks"],
                mpc_med=float(np.median(st)), mpc_p99=float(np.percentile(st, 99)),
                qp_fail=int(sum(w.qp_status != 0 for w in r.wrenches)))
     if sc.box.enabled:
@@ -131,7 +134,7 @@ def format_table(rows) -> str:
         return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else fmt.format(v)
     head = (f"{'run':32s} {'Hz':>4s} {'T s':>5s} {'fell':>5s} {'|dz| m':>7s} {'r/p deg':>7s} "
             f"{'v RMS':>6s} {'box dx':>7s} {'yaw deg':>7s} {'slip m':>7s} {'tau cmd/app':>11s} "
-            f"{'MPC ms med/p99':>15s} {'QP fail':>7s} {'body N':>7s}")
+            f"{'MPC ms med/p99':>15s} {'QP fail':>7s} {'body N':>7s} {'at lim':>6s}")
     lines = [head, "-" * len(head)]
     for r in rows:
         lines.append(
@@ -139,7 +142,7 @@ def format_table(rows) -> str:
             f"{r['rp']:7.1f} {f(r['v_rms'], '{:6.3f}'):>6s} {f(r.get('box_dx'), '{:7.3f}'):>7s} "
             f"{f(r.get('box_yaw'), '{:7.1f}'):>7s} {f(r.get('slip'), '{:7.3f}'):>7s} "
             f"{f(r['tau'], '{:5.2f}'):>5s}/{r['tau_app']:<5.2f} {r['mpc_med']:7.2f}/{r['mpc_p99']:<7.2f} {r['qp_fail']:7d} "
-            f"{f(r.get('body_n'), '{:7.0f}'):>7s}")
+            f"{f(r.get('body_n'), '{:7.0f}'):>7s} {r.get('tau_lim', 0):6d}")
     return "\n".join(lines)
 
 

@@ -4,15 +4,16 @@ Inputs: PlantState, MpcWrench (and the PosePlan, unused here: the controller alr
 into desired hand positions and foot offsets). Output: JointCommand every plant tick.
 
 * Stance leg m: ``tau = -J_f^T [F_f; L_f M_f]`` with the foot site's 6-D Jacobian (LOCAL_WORLD_ALIGNED,
-  5 leg columns), ``L_f = Rz(yaw_foot)[:, 1:3]``. Turning pushes: ``M_z`` is limited so that
-  the torsion about the centre of pressure stays within ``cop_torsion * F_z`` (else the foot spins).
+  5 leg columns), ``L_f = Rz(yaw_foot)[:, 1:3]`` (the MPC's line-foot wrench: its toe and heel
+  forces, so a wrench the foot can hold).
 * Swing leg: Raibert foothold with the pose's capture-point offset (``gait.foothold``), kept
   behind the wrench's foothold half-plane (the toes off the box, ``gait.clamp_foothold``), cubic
   swing trajectory with a 0.08 m lift; Cartesian PD force plus a foot-orientation PD moment
   (flat, heading yaw) through the same Jacobian.
 * Hands: ``tau = J_h^T (F_hand + F_PD)``, the MPC hand force BY the hand ON the box plus a
   Cartesian PD toward the desired contact point; while the MPC commands a contact force the PD
-  acts only along the face normal (hybrid force/position control, see ``hand_tangential_pd``).
+  acts only along the face normal (hybrid force/position control: a tangential PD would fight
+  the commanded tangential force as the soft contact creeps).
 * Every joint gets its gravity torque g(q) (joint rows of the floating-base gravity vector:
   the torque that holds the links below each joint), and all torques are clipped to the limits.
 """
@@ -27,7 +28,7 @@ from kinopush.controller.gait import SWING_TIME, clamp_foothold, foothold, swing
 from kinopush.models import TAU_MAX
 from kinopush.protocol import message_types
 from kinopush.robot import PinRobot, Rz
-from kinopush.scenario import Scenario
+from dataclasses import dataclass
 
 _T = message_types()
 _JointCommand = _T["JointCommand"]
@@ -51,36 +52,40 @@ def _clip_tau(tau):
     return np.minimum(np.maximum(tau, _TAU_LO), TAU_MAX)
 
 
+@dataclass(frozen=True)
+class MapperParams:
+    """Gains of the low-level control (SI units; Cartesian PD per axis, W)."""
+    dt: float = 0.001                         # s, plant tick (the swing trajectory advances by it)
+    kp_swing: tuple = (600.0, 600.0, 600.0)   # N/m
+    kd_swing: tuple = (20.0, 20.0, 20.0)      # N s/m
+    kp_rot: float = 15.0                      # N m/rad, swing-foot orientation
+    kd_rot: float = 0.4                       # N m s/rad
+    kp_hand: float = 300.0                    # N/m
+    kd_hand: float = 8.0                      # N s/m
+    f_pd_max: float = 25.0                    # N, bound of the hand PD force
+    swing_height: float = 0.08                # m
+    arm_damping: float = 0.3                  # N m s/rad, joint damping on the arms
+
+    @classmethod
+    def from_scenario(cls, sc) -> "MapperParams":
+        return cls(dt=float(sc.plant.dt))
+
+
 class MapperCore:
     inputs = {"state": "PlantState", "wrench": "MpcWrench"}
     outputs = {"joint_cmd": "JointCommand"}
 
-    def __init__(self, *, scenario: Scenario, kp_swing=(600.0, 600.0, 600.0), kd_swing=(20.0, 20.0, 20.0),
-                 kp_rot=15.0, kd_rot=0.4, kp_hand=300.0, kd_hand=8.0, swing_height=0.08):
-        self.sc = scenario
-        self.dt = scenario.plant.dt
+    def __init__(self, *, params: MapperParams):
+        self.params = params
+        self.dt = params.dt
         self.robot = PinRobot.load()
         self.data2 = self.robot.model.createData()
-        self.kp_sw = np.asarray(kp_swing)
-        self.kd_sw = np.asarray(kd_swing)
-        self.kp_rot, self.kd_rot = kp_rot, kd_rot
-        self.kp_h, self.kd_h = kp_hand, kd_hand
-        self.h_sw = swing_height
-        self.f_pd_max = 25.0
-        #: stance-foot torsion bound about the centre of pressure while pushing through a heading
-        #: change (m, times F_z; None: off). Only for turning pushes (yaw waypoints or a yaw
-        #: rate): the straight pushes (15/20 kg, disturbance) need the site torsion the MPC plans.
-        #: 0.005 m with elliptic friction cones (measured on push_turn: 0.004-0.005 pass, 0.002
-        #: and 0.01 fall; with the MPC planning foot torsion > 0 every variant fell at ~6 s).
-        cmd = scenario.command
-        turning = bool(cmd.yaw_waypoints) or abs(float(cmd.velocity[2])) > 0
-        self.cop_torsion = 0.005 if turning else None
-        #: gain factor of the hand PD along the box face while in contact (0 = hybrid control:
-        #: force along the face, PD only along the normal). A tangential PD fights the MPC's hand
-        #: force: MuJoCo's soft friction lets a loaded contact creep (~3.5 cm/s down the face at
-        #: 14 N tangential, 25-30 N normal), the PD error grows and cancels the commanded
-        #: tangential force (measured: the hand z-force went from -14 N to ~0/positive in 2 s).
-        self.hand_tangential_pd = 0.0
+        self.kp_sw = np.asarray(params.kp_swing)
+        self.kd_sw = np.asarray(params.kd_swing)
+        self.kp_rot, self.kd_rot = params.kp_rot, params.kd_rot
+        self.kp_h, self.kd_h = params.kp_hand, params.kd_hand
+        self.h_sw = params.swing_height
+        self.f_pd_max = params.f_pd_max
         self.fid = {f"{s}_{p}": self.robot.frame_id(f"{s}_{p}") for s in SIDES for p in ("foot", "hand")}
         self._foot_fid = [self.fid[f"{s}_foot"] for s in SIDES]
         self._hand_fid = [self.fid[f"{s}_hand"] for s in SIDES]
@@ -124,8 +129,6 @@ class MapperCore:
         F_hand = np.asarray(wrench.F_hand_W)
         foot_lim = np.asarray(wrench.foot_limit_W)
         foot_lim = foot_lim if foot_lim[0] != 0.0 or foot_lim[1] != 0.0 else None
-        # pushing: the MPC commands a hand contact force
-        pushing = math.hypot(F_hand[0], F_hand[1]) > 1.0 or math.hypot(F_hand[3], F_hand[4]) > 1.0
         for m, s in enumerate(SIDES):
             fid = self._foot_fid[m]
             J = pin.getFrameJacobian(model, data, fid, LWA)[:, 6 + 5 * m:11 + 5 * m]
@@ -135,17 +138,6 @@ class MapperCore:
                 yaw_f = math.atan2(Rf[1, 0], Rf[0, 0])
                 c, sn = math.cos(yaw_f), math.sin(yaw_f)
                 My, Mz = M_foot[2 * m], M_foot[2 * m + 1]
-                Fz = F_foot[3 * m + 2]
-                if pushing and self.cop_torsion is not None and Fz > 1.0:
-                    # torsion about the centre of pressure (x_c = -My / Fz along the foot) kept
-                    # within cop_torsion * Fz: the line foot's contacts (condim 3) hold little
-                    # torsion about a loaded toe/heel, and the pushing pose's large horizontal
-                    # foot forces at the site ahead of/behind the CoP made the stance foot spin
-                    # (1-3 deg per step in a turn, then tens of degrees)
-                    x_c = -My / Fz
-                    fy_f = -sn * F_foot[3 * m] + c * F_foot[3 * m + 1]
-                    lim = self.cop_torsion * Fz
-                    Mz = x_c * fy_f + min(max(Mz - x_c * fy_f, -lim), lim)
                 w = np.array([F_foot[3 * m], F_foot[3 * m + 1], F_foot[3 * m + 2], -sn * My, c * My, Mz])
                 tau[5 * m:5 * m + 5] -= J.T @ w
                 self.p_lift[m] = None
@@ -179,13 +171,12 @@ class MapperCore:
                 Fpd *= self.f_pd_max / npd
             Ff = F_hand[3 * n:3 * n + 3]
             fn = float(np.hypot(Ff[0], Ff[1]))
-            if fn > 1.0 and self.hand_tangential_pd < 1.0:
+            if fn > 1.0:
                 # in contact (the MPC commands a contact force): force control along the face,
                 # the PD acts only along the face normal (hybrid force/position control)
                 nrm = np.array([Ff[0] / fn, Ff[1] / fn, 0.0])
-                Fn = float(Fpd @ nrm) * nrm
-                Fpd = Fn + self.hand_tangential_pd * (Fpd - Fn)
+                Fpd = float(Fpd @ nrm) * nrm
             F = Ff + Fpd
             tau[10 + 3 * n:13 + 3 * n] += J.T @ F
-        tau[10:] -= 0.3 * np.asarray(state.qd)[10:]
+        tau[10:] -= self.params.arm_damping * np.asarray(state.qd)[10:]
         return _JointCommand.make_owned(tick=int(state.tick), tau=_clip_tau(tau))

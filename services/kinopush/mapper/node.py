@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import time
 
-from kinopush.mapper.core import MapperCore
+from kinopush.mapper.core import MapperCore, MapperParams
 from kinopush.node import DONE, RUNNING, NodeContext, ServiceError, stats_json
 from kinopush.scenario import Scenario
 
@@ -18,7 +18,7 @@ def run_mapper(*, scenario: Scenario, transport, core: MapperCore | None = None)
     state_in = ctx.inbox("plant", "state")
     wrench_in = ctx.inbox("controller", "wrench")
     plan_in = ctx.inbox("planner", "plan")
-    core = core or MapperCore(scenario=sc)
+    core = core or MapperCore(params=MapperParams.from_scenario(sc))
     ctx.announce_ready()
     lockstep = sc.run.timing == "lockstep"
     dec = sc.decimation

@@ -18,22 +18,27 @@ _T = message_types()
 
 
 class PlannerCore:
-    inputs = {"task": "Task"}
+    inputs = {"task": "Task", "request": "PlanRequest"}
     outputs = {"plan": "PosePlan"}
 
     def __init__(self):
         self.planner = PosePlanner.build()
 
-    def solve(self, *, task):
-        """Solve the pushing pose for ``task``; an infeasible task gives ``ok=0`` + the reason."""
+    def solve(self, *, task, request=None):
+        """Solve the pushing pose for ``task`` (the box at the Task's initial pose, or at the
+        ``request``'s: a PlanRequest); an infeasible task gives ``ok=0`` + the reason."""
+        seq = int(request.seq) if request is not None else 0
+        p_box = tuple(request.p_box_W) if request is not None else tuple(task.p_box0_W)
+        # the NLP plans for the box at yaw 0 (its face normal along W x): the pose in the box frame
+        where = dict(request_seq=seq, p_box_W=p_box, yaw_box=0.0)
         try:
             pt = PoseTask(size_m=tuple(task.box_size_m), mass_kg=float(task.box_mass_kg),
                           mu_ground=float(task.mu_ground), mu_hand=float(task.mu_hand),
-                          mu_foot=float(task.mu_foot), p_box_W=tuple(task.p_box0_W))
+                          mu_foot=float(task.mu_foot), p_box_W=p_box)
             sol = self.planner.solve(pt)
         except (PlanInfeasible, TaskError) as exc:
             log.error("plan infeasible: %s", exc)
-            return _T["PosePlan"].make(ok=0, quat_WB_wxyz=[1, 0, 0, 0], message=f"infeasible: {exc}")
+            return _T["PosePlan"].make(ok=0, quat_WB_wxyz=[1, 0, 0, 0], message=f"infeasible: {exc}", **where)
         report = verify_solution(task=pt, solution=sol)
         msg = sol.status if report.ok else f"{sol.status}; verification failed: " + ", ".join(
             c.name for c in report.checks if not c.passed)
@@ -42,4 +47,4 @@ class PlannerCore:
             p_com_W=sol.p_com_W, q=sol.q, p_hand_W=np.ravel(sol.p_hand_W),
             p_foot_W=np.ravel(sol.p_foot_W), F_hand_W=np.ravel(sol.F_hand_W),
             F_foot_W=np.ravel(sol.F_foot_W), M_foot=np.ravel(sol.M_foot),
-            solve_time_s=sol.solve_time_s, iterations=sol.iterations, message=msg)
+            solve_time_s=sol.solve_time_s, iterations=sol.iterations, message=msg, **where)

@@ -1,4 +1,5 @@
-"""Planner service wiring: supervisor/task -> planner/plan (latched: served to late joiners)."""
+"""Planner service wiring: supervisor/task (+ controller/plan_request) -> planner/plan (latched:
+served to late joiners). Each PlanRequest is answered with a new plan (request_seq = its seq)."""
 from __future__ import annotations
 
 from kinopush.node import DONE, ERROR, RUNNING, NodeContext
@@ -10,6 +11,7 @@ def run_planner(*, scenario: Scenario, transport, core=None) -> None:
 
     ctx = NodeContext(service="planner", run=scenario.run.name, transport=transport)
     task_in = ctx.inbox("supervisor", "task")
+    req_in = ctx.inbox("controller", "plan_request")
     core = core or PlannerCore()
     latest = {"payload": None}
     ctx.t.serve_latched(ctx.key("planner", "plan"), lambda: latest["payload"])
@@ -20,5 +22,12 @@ def run_planner(*, scenario: Scenario, transport, core=None) -> None:
     plan = core.solve(task=task)
     latest["payload"] = ctx.publish("plan", plan)
     ctx.status(RUNNING if plan.ok else ERROR, plan.message)
-    ctx.stop.wait()
+    last_seq = 0
+    while not ctx.stop.is_set():
+        req = req_in.wait_for(lambda m: int(m.seq) > last_seq, 0.25, stop=ctx.stop)
+        if req is None:
+            continue
+        last_seq = int(req.seq)
+        plan = core.solve(task=task, request=req)
+        latest["payload"] = ctx.publish("plan", plan)
     ctx.status(DONE)

@@ -22,7 +22,7 @@ def key_table() -> str:
     man = load_manifest()
     rows = ["| key expression | message type | publisher | rate |", "| --- | --- | --- | --- |"]
     for k in man.keys:
-        rate = "latched (also a queryable)" if k.latched else f"{k.rate_hz:g} Hz"
+        rate = "latched (also a queryable)" if k.latched else (f"{k.rate_hz:g} Hz" if k.rate_hz > 0 else "on event")
         if k.signal == "wrench":
             rate += " (scenario `controller.rate_hz`)"
         if k.signal == "status":

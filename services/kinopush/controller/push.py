@@ -1,0 +1,225 @@
+"""The pushing state machine: approach, contact, lean, push, recover (mode push).
+
+States (:class:`PushState`) and transitions, all timed in simulation seconds:
+
+- APPROACH: walk the CoM reference (<= v_approach, v_reapproach after a loss; <= v_approach_lat
+  across the heading; slowing down at a_approach to stop at its target) to the pose location relative to the measured box (box + R com_rel_box),
+  stopped early where the feet, at their nominal offsets under the CoM, keep the toe
+  ``foot_clearance`` off the face; hands ``pre_gap`` behind their face points. -> CONTACT once the
+  reference is there, the CoM within 0.06 m of it and slower than v_contact, and the box at rest.
+- CONTACT: the hands move onto the face (the pose's hand points, ``preload`` into it) over
+  ``t_contact`` while the CoM holds the pose location. -> LEAN once both hands are on the face
+  (or ``t_lean_wait`` after ``t_contact``).
+- LEAN: the feet blend from the nominal offsets to the pose's (the pose leans on the box, which
+  balances only with the hands pushing) over ``t_lean``. -> PUSH.
+- PUSH: the box reference integrates the commanded velocity (or follows the position
+  waypoints), kept within ``box_lead`` of the measured box; the CoM reference = box reference +
+  the pose's CoM-box offset. -> RECOVER when both hands have been off the face for ``t_lost``,
+  or the box got away (faster than commanded by ``v_slip`` along the push or ``v_slip_lat``
+  across it).
+- RECOVER: let go: hands back to their pose location relative to the CoM, the CoM reference
+  held on the measured CoM for ``t_recover`` (step under it: the pose leaned it on the box),
+  then a new pose plan is requested for the box where it will come to rest (``replan_request``:
+  its position plus v |v| / (2 mu_g g), sliding on the ground) -> APPROACH (at v_reapproach)
+  once the new plan is in.
+
+Before the gait starts the machine stays in APPROACH with the CoM held.
+Before the push the footholds keep the toe ``foot_clearance`` behind the face
+(MpcWrench.foot_limit_W).
+"""
+from __future__ import annotations
+
+import enum
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from kinopush.robot import Rz
+
+
+class PushState(enum.IntEnum):
+    APPROACH = 0
+    CONTACT = 1
+    LEAN = 2
+    PUSH = 3
+    RECOVER = 4
+
+
+#: m, foot site to the tip of the toe (the foot capsule ends 0.09 m ahead of the ankle axis,
+#: radius 0.01 m: models/hector/hector.xml, class foot)
+TOE_REACH = 0.10
+
+
+@dataclass
+class PushOutput:
+    p_hand_des: np.ndarray      # (2, 3) W
+    v_c_ref: np.ndarray         # (3,) CoM reference velocity, W
+    v_o_ref: np.ndarray         # (3,) box reference velocity, W
+    use_hands: bool             # the MPC plans hand forces
+    foot_off: np.ndarray        # (2, 3) foot offsets from the CoM (heading frame of the pose)
+    foot_limit: np.ndarray      # (3,) foothold half-plane [n_x, n_y, d], zeros: none
+
+
+class PushMachine:
+    """State and transitions of the push; ``update`` moves ``p_c_des`` / ``p_o_des`` (W, m)."""
+
+    def __init__(self, params, *, pose, feet_home, com_home):
+        self.P = params
+        self.pose = pose
+        self.nominal_off = feet_home - com_home
+        self.nominal_off[:, 2] = 0.0
+        self._front_home = (feet_home - com_home)[:, :2]
+        self.state = PushState.APPROACH
+        self.t_enter = 0.0
+        self.t_lean = None
+        self.t_lost = None
+        self.reapproach = False
+        #: box pose (p_WO (3,), yaw) a new plan is wanted for; None: none pending
+        self.replan_request = None
+        self.replan_pending = False
+
+    def _go(self, state: PushState, t: float) -> None:
+        self.state, self.t_enter = state, t
+
+    def set_pose(self, pose) -> None:
+        """A new plan arrived (the answer to ``replan_request``)."""
+        self.pose = pose
+        self.replan_pending = False
+
+    # ------------------------------------------------------------------ geometry
+    def foot_limit(self, *, p_o, yaw_o, R_rel, com, box_size) -> np.ndarray:
+        """Foothold half-plane [n_x, n_y, d] before the push: n the face normal, d keeps the toe
+        tip ``foot_clearance`` behind the near face; zeros (no limit) in the push, or unless the
+        CoM is behind the face and within the box's width + 0.2 m of its centre line."""
+        if self.state in (PushState.PUSH,) or self.P.foot_clearance < 0:
+            return np.zeros(3)
+        Ro = Rz(yaw_o)
+        n = Ro[:2, 0]
+        rel = com[:2] - p_o[:2]
+        l, w = float(box_size[0]), float(box_size[1])
+        if float(n @ rel) >= -l / 2 or abs(float(Ro[:2, 1] @ rel)) >= w / 2 + 0.2:
+            return np.zeros(3)
+        d = float(n @ p_o[:2]) - l / 2 - TOE_REACH - self.P.foot_clearance
+        return np.array([n[0], n[1], d])
+
+    def _front_foot(self, n, yaw_o) -> float:
+        """How far (m) along n the foremost foot stands ahead of the CoM at the nominal offsets,
+        the robot facing the box (yaw_o)."""
+        off = self._front_home @ Rz(yaw_o)[:2, :2].T
+        return float(np.max(off @ n))
+
+    # ------------------------------------------------------------------ update
+    def update(self, *, t, dtc, walking, com, vcom, yaw, p_o, yaw_o, v_o, R_rel, v_des, hand_on,
+               p_path, foot_limit, loco_manip, refs, mu_ground) -> PushOutput:
+        """One controller update. ``refs`` holds p_c_des, p_o_des, p_anchor (W, m; updated)."""
+        P, pose = self.P, self.pose
+        target = p_o + R_rel @ pose.com_rel_box
+        hand_face = p_o + (R_rel @ pose.hand_rel_box.T).T
+        hands_rel_com = com + (Rz(yaw) @ pose.hand_rel_com.T).T
+        n_o = Rz(yaw_o) @ np.array([1.0, 0.0, 0.0])   # box face normal (push direction)
+        v_c_ref, v_o_ref = np.zeros(3), np.zeros(3)
+        foot_off = self.nominal_off
+        if not walking:
+            self._go(PushState.APPROACH, t)
+            refs.p_c_des[:2] = com[:2]
+            refs.p_o_des = p_o.copy()
+            refs.p_anchor = refs.p_c_des.copy()
+            return PushOutput(hands_rel_com - P.pre_gap * n_o, v_c_ref, v_o_ref, False, foot_off, foot_limit)
+        if self.state == PushState.PUSH:
+            if hand_on.any():
+                self.t_lost = None
+            elif self.t_lost is None:
+                self.t_lost = t
+            e = v_o[:2] - v_des[:2]
+            e_fwd = float(e @ n_o[:2])
+            got_away = e_fwd > P.v_slip or float(np.linalg.norm(e - e_fwd * n_o[:2])) > P.v_slip_lat
+            if got_away or (self.t_lost is not None and t - self.t_lost >= P.t_lost - 1e-9):
+                self._go(PushState.RECOVER, t)
+                self.t_lost = None
+                self.reapproach = True
+                refs.p_c_des[:2] = com[:2]
+        if self.state == PushState.RECOVER:
+            refs.p_c_des[:2] = com[:2]
+            refs.p_o_des = p_o.copy()
+            if t - self.t_enter >= P.t_recover - 1e-9 and not self.replan_pending:
+                if self.replan_request is None:
+                    # ask for a plan for the box where it will stop (sliding: deceleration
+                    # mu_g g); APPROACH once the plan is in
+                    v = v_o[:2]
+                    p_rest = p_o.copy()
+                    p_rest[:2] += v * float(np.linalg.norm(v)) / (2 * max(mu_ground, 0.05) * 9.81)
+                    self.replan_request = (p_rest, float(yaw_o))
+                    self.replan_pending = True
+                else:
+                    self.replan_request = None
+                    self._go(PushState.APPROACH, t)
+            if self.state == PushState.RECOVER:
+                refs.p_anchor = refs.p_c_des.copy()
+                return PushOutput(hands_rel_com - P.pre_gap * n_o, v_c_ref, v_o_ref, False, foot_off, foot_limit)
+        if self.state == PushState.APPROACH:
+            # stop where the feet (nominal offsets, under the CoM) keep the toes off the box; the
+            # contact state then moves the CoM onto the pose (no limit, zeros: excess 0)
+            n2 = foot_limit[:2]
+            excess = float(n2 @ target[:2]) + self._front_foot(n2, yaw_o) - float(foot_limit[2])
+            if excess > 0:
+                target[:2] -= excess * n2
+            d = target[:2] - refs.p_c_des[:2]
+            nd = float(np.linalg.norm(d))
+            if nd > 1e-9:
+                # the reference speed along d: v_approach, bounded across the heading
+                e = d / nd
+                lat = abs(float(-math.sin(yaw) * e[0] + math.cos(yaw) * e[1]))
+                v = min(P.v_reapproach if self.reapproach else P.v_approach, P.v_approach_lat / max(lat, 1e-9))
+                # slow down to stop at the target with deceleration a_approach
+                v = min(v, math.sqrt(2 * P.a_approach * nd))
+                step = min(nd, v * dtc)
+                refs.p_c_des[:2] += e * step
+                v_c_ref[:2] = e * step / dtc
+            hands = hand_face - P.pre_gap * n_o
+            if self.reapproach:
+                # far from the face: hands at their pose location relative to the CoM
+                far = float(np.linalg.norm(com[:2] - target[:2]))
+                b = float(np.clip((far - 0.05) / 0.1, 0.0, 1.0))
+                if float(np.linalg.norm(v_o[:2])) > 0.05:
+                    b = 1.0   # the box is still sliding: keep the hands off it
+                hands = (1 - b) * hands + b * (hands_rel_com - P.pre_gap * n_o)
+            refs.p_o_des = p_o.copy()
+            box_still = not self.reapproach or float(np.linalg.norm(v_o[:2])) < 0.05
+            slow = float(np.linalg.norm(vcom[:2])) < P.v_contact
+            if nd < 0.005 and np.linalg.norm(com[:2] - target[:2]) < 0.06 and box_still and slow:
+                self._go(PushState.CONTACT, t)
+                self.t_lean = None
+        elif self.state in (PushState.CONTACT, PushState.LEAN):
+            s = min(1.0, (t - self.t_enter if self.state == PushState.CONTACT else P.t_contact) / P.t_contact)
+            refs.p_c_des[:2] = target[:2]
+            hands = hand_face - (1 - s) * P.pre_gap * n_o + s * P.preload * n_o
+            if self.state == PushState.CONTACT and s >= 1.0 and (
+                    hand_on.all() or t - self.t_enter > P.t_contact + P.t_lean_wait):
+                self._go(PushState.LEAN, t)
+            sl = 0.0 if self.state == PushState.CONTACT else min(1.0, (t - self.t_enter) / P.t_lean)
+            foot_off = (1 - sl) * self.nominal_off + sl * pose.foot_off
+            refs.p_o_des = p_o.copy()
+            if self.state == PushState.LEAN and sl >= 1.0:
+                self._go(PushState.PUSH, t)
+        else:   # PUSH
+            hands = hand_face + P.preload * n_o
+            foot_off = pose.foot_off
+            v_c_ref = v_des.copy()
+            v_o_ref = v_des.copy()
+            if p_path is None:
+                refs.p_o_des[:2] += v_des[:2] * dtc
+            else:
+                refs.p_o_des[:2] = p_path
+            refs.p_o_des[:2] = p_o[:2] + np.clip(refs.p_o_des[:2] - p_o[:2], -P.box_lead, P.box_lead)
+            if loco_manip:
+                refs.p_c_des[:2] = (refs.p_o_des + R_rel @ pose.com_rel_box)[:2]
+            else:
+                refs.p_c_des[:2] += v_des[:2] * dtc
+                hands = hands_rel_com
+            refs.p_anchor = refs.p_c_des.copy()
+            refs.p_c_des[:2] = com[:2] + np.clip(refs.p_c_des[:2] - com[:2], -P.com_lead, P.com_lead)
+        if self.state != PushState.PUSH:
+            refs.p_anchor = refs.p_c_des.copy()
+        use = loco_manip and self.state in (PushState.CONTACT, PushState.LEAN, PushState.PUSH)
+        return PushOutput(hands, v_c_ref, v_o_ref, use, foot_off, foot_limit)
