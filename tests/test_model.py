@@ -109,6 +109,67 @@ def test_pinocchio_reads_armature_and_damping(mj, robot):
     np.testing.assert_array_equal(model.jnt_stiffness, 0.0)
 
 
+def test_collision_geoms_do_not_change_the_dynamics(mj):
+    """The body shells (issue 15) have no mass: without any geom but the feet and hands the
+    model has the same body masses, centres of mass and inertias, to the bit."""
+    model, _ = mj
+    spec = mujoco.MjSpec.from_file(str(HECTOR_XML))
+    for g in list(spec.geoms):
+        if g.name not in ("left_foot", "right_foot", "left_hand", "right_hand"):
+            spec.delete(g)
+    bare = spec.compile()
+    assert bare.ngeom == 4 and model.ngeom > 20
+    for f in ("body_mass", "body_ipos", "body_iquat", "body_inertia", "body_pos", "body_quat"):
+        np.testing.assert_array_equal(getattr(bare, f), getattr(model, f), err_msg=f)
+
+
+def _collides(m, a, b):
+    return bool((m.geom_contype[a] & m.geom_conaffinity[b]) | (m.geom_contype[b] & m.geom_conaffinity[a]))
+
+
+def test_what_collides_with_what():
+    """Every robot geom (a collision geom for each part, motor housings included) touches the
+    box; only the feet, hands and trunk touch the floor; no robot geom touches another."""
+    m = build_scene(box=BoxGeometry(size_m=(0.5, 0.5, 0.5), mass_kg=10.0, mu_ground=0.5, p_xy_W=(0.6, 0.0)))
+    trunk = m.body("trunk").id
+    robot = [g for g in range(m.ngeom) if m.body_rootid[m.geom_bodyid[g]] == trunk]
+    names = {m.geom(g).name for g in robot}
+    for part in ("hip_roll_motor", "hip_pitch_motor", "thigh", "thigh_motor1", "thigh_motor2", "calf",
+                 "foot", "foot_upper", "shoulder_motor", "upper_arm", "forearm", "hand"):
+        assert {f"left_{part}", f"right_{part}"} <= names, part
+    box, floor = m.geom("box").id, m.geom("floor").id
+    assert all(_collides(m, g, box) for g in robot)
+    assert {m.geom(g).name for g in robot if _collides(m, g, floor)} == {
+        "trunk", "left_foot", "right_foot", "left_hand", "right_hand"}
+    assert not any(_collides(m, a, b) for a in robot for b in robot)
+    assert all(m.geom_group[g] <= 2 for g in robot)   # drawn by default
+
+
+def test_a_motor_housing_touching_the_box_makes_a_contact_the_plant_reports():
+    """The hip-roll motor housings stick out 0.036 m ahead of the trunk: a box there gets a
+    contact with them (before issue 15 they were visual only and passed through it), and the
+    plant counts it as body contact (PlantDiag.f_body_box_max_N), not as a hand's."""
+    from kinopush.plant.core import PlantCore
+    from kinopush.scenario import from_dict
+
+    sc = from_dict({"run": {"duration": 0.2}, "box": {"size": [0.3, 0.6, 0.1], "mass": 5.0, "mu_ground": 0.5,
+                                                      "position": [1.5, 0.0]}})
+    p = PlantCore(scenario=sc)
+    m, d = p.model, p.data
+    g = m.geom("left_hip_roll_motor").id
+    front = d.geom_xpos[g][0] + m.geom_size[g][1]   # the cylinder's axis is along x at home
+    assert front > 0.0625 + 0.03 and np.all(p.tau_applied == 0)   # well ahead of the trunk box
+    # the box at the housings' height (0.30-0.40 m; the hands are at 0.6 m, the feet on the
+    # floor, the knees behind the hips), its face 5 mm behind their front: placed by hand
+    d.qpos[p.box_qadr:p.box_qadr + 3] = [front - 0.005 + 0.15, 0.0, d.geom_xpos[g][2]]
+    mujoco.mj_forward(m, d)
+    hits = {m.geom(b if a == p.box_geom else a).name for a, b in d.contact.geom[:d.ncon].tolist()
+            if p.box_geom in (a, b)}
+    assert hits == {"left_hip_roll_motor", "right_hip_roll_motor"}
+    f = [r.diag.f_body_box_max_N for r in (p.step(tau=np.zeros(16)) for _ in range(10)) if r.diag is not None]
+    assert f and f[-1] > 1.0
+
+
 # ----------------------------------------------------------------------------- conventions
 
 

@@ -15,8 +15,12 @@
       <motor ctrlrange="-33.5 33.5"/>
       <geom contype="2" conaffinity="1" condim="3" friction="1.0 0.02 0.001" solref="0.005 1"/>
       <site group="4" size="0.01" rgba="1 0 0 1"/>
-      <default class="visual">
-        <geom contype="0" conaffinity="0" group="2" density="0" rgba="0.85 0.45 0.1 1"/>
+      <!-- Collision bits: 1 = the environment (floor, box), 4 = objects only (the box).
+           Feet, hands and trunk (this default) touch the floor and the box; the body shells (motor
+           housings, links) touch only objects: a leg on the floor is a fall, and walking must not
+           gain contacts. No robot geom collides with another (none did before the shells). -->
+      <default class="shell">
+        <geom contype="4" conaffinity="0" group="2" density="0" rgba="0.85 0.45 0.1 1"/>
       </default>
       <default class="foot">
         <!-- Line foot: toe 0.09 m, heel 0.06 m from the ankle axis, sole 0.04 m below it. -->
@@ -58,25 +62,27 @@
       <body name="left_hip_yaw_link" pos="0 0.0470 -0.1265">
         <inertial pos="0.065188 0.010568 -0.058770" mass="0.874000" fullinertia="0.00105900026 0.00127688098 0.000979797188 -0.00015524278 0.00041089241 0.000131843008"/>
         <joint name="left_hip_yaw" class="hip_yaw" range="-30 30"/>
-        <geom class="visual" type="cylinder" size="0.045 0.02" pos="0.079 0.0150 -0.0705" quat="0.7071068 0 0.7071068 0"/>
+        <geom name="left_hip_roll_motor" class="shell" type="cylinder" size="0.045 0.02" pos="0.079 0.0150 -0.0705" quat="0.7071068 0 0.7071068 0"/>
         <body name="left_hip_roll_link" pos="0.0465 0.0150 -0.0705">
           <inertial pos="-0.056585 -0.014392 0.000000" mass="0.745000" fullinertia="0.000491718104 0.000731563971 0.000593564576 -1.05868615e-05 0 0"/>
           <joint name="left_hip_roll" class="hip_roll" range="-18 18"/>
-          <geom class="visual" type="cylinder" size="0.045 0.02" pos="-0.06 -0.0150 0" quat="0.7071068 0.7071068 0 0"/>
+          <geom name="left_hip_pitch_motor" class="shell" type="cylinder" size="0.045 0.02" pos="-0.06 -0.0150 0" quat="0.7071068 0.7071068 0 0"/>
           <body name="left_thigh" pos="-0.06 0.0180 0">
             <inertial pos="-0.000049 0.019970 -0.059283" mass="1.942000" fullinertia="0.01117838 0.00961990783 0.00388745577 -5.68576622e-09 -2.06058485e-06 -0.00268088658"/>
             <joint name="left_hip_pitch" class="hip_pitch"/>
             <site name="left_hip" class="marker"/>
-            <geom class="visual" type="box" size="0.03 0.0175 0.09" pos="0 0.0175 -0.11"/>
-            <geom class="visual" type="cylinder" size="0.045 0.02" pos="0 0.0625 0" quat="0.7071068 0.7071068 0 0"/>
+            <geom name="left_thigh" class="shell" type="box" size="0.03 0.0175 0.09" pos="0 0.0175 -0.09"/>
+            <geom name="left_thigh_motor1" class="shell" type="cylinder" size="0.045 0.02" pos="0 0.0625 0" quat="0.7071068 0.7071068 0 0"/>
+            <geom name="left_thigh_motor2" class="shell" type="cylinder" size="0.045 0.02" pos="0 -0.0225 -0.097" quat="0.7071068 0.7071068 0 0"/>
             <body name="left_calf" pos="0 0 -0.22">
               <inertial pos="0.000000 0.020417 -0.114100" mass="0.303000" fullinertia="0.001911 0.00191038 6.8352e-05 0 0 0"/>
               <joint name="left_knee" class="knee"/>
-              <geom class="visual" type="capsule" size="0.015" fromto="0 0 0 0 0 -0.22"/>
+              <geom name="left_calf" class="shell" type="capsule" size="0.015" fromto="0 0 0 0 0 -0.22"/>
               <body name="left_foot" pos="0 0 -0.22">
                 <inertial pos="0.010569 0.000000 -0.017118" mass="0.214000" fullinertia="5.7298e-05 0.000290752 0.000249491 0 0 0"/>
                 <joint name="left_ankle" class="ankle"/>
                 <geom name="left_foot" class="foot"/>
+                <geom name="left_foot_upper" class="shell" type="box" size="0.075 0.01 0.01" pos="0.01 0 -0.01"/>
                 <site name="left_foot" class="marker" pos="0 0 -0.04"/>
                 <site name="left_toe" class="marker" pos="0.09 0 -0.04"/>
                 <site name="left_heel" class="marker" pos="-0.06 0 -0.04"/>
@@ -89,25 +95,27 @@
       <body name="right_hip_yaw_link" pos="0 -0.0470 -0.1265">
         <inertial pos="0.065188 -0.010568 -0.058770" mass="0.874000" fullinertia="0.00105900026 0.00127688098 0.000979797188 0.00015524278 0.00041089241 -0.000131843008"/>
         <joint name="right_hip_yaw" class="hip_yaw" range="-30 30"/>
-        <geom class="visual" type="cylinder" size="0.045 0.02" pos="0.079 -0.0150 -0.0705" quat="0.7071068 0 0.7071068 0"/>
+        <geom name="right_hip_roll_motor" class="shell" type="cylinder" size="0.045 0.02" pos="0.079 -0.0150 -0.0705" quat="0.7071068 0 0.7071068 0"/>
         <body name="right_hip_roll_link" pos="0.0465 -0.0150 -0.0705">
           <inertial pos="-0.056585 0.014392 0.000000" mass="0.745000" fullinertia="0.000491718104 0.000731563971 0.000593564576 1.05868615e-05 0 0"/>
           <joint name="right_hip_roll" class="hip_roll" range="-18 18"/>
-          <geom class="visual" type="cylinder" size="0.045 0.02" pos="-0.06 0.0150 0" quat="0.7071068 0.7071068 0 0"/>
+          <geom name="right_hip_pitch_motor" class="shell" type="cylinder" size="0.045 0.02" pos="-0.06 0.0150 0" quat="0.7071068 0.7071068 0 0"/>
           <body name="right_thigh" pos="-0.06 -0.0180 0">
             <inertial pos="-0.000049 -0.019970 -0.059283" mass="1.942000" fullinertia="0.01117838 0.00961990783 0.00388745577 5.68576622e-09 -2.06058485e-06 0.00268088658"/>
             <joint name="right_hip_pitch" class="hip_pitch"/>
             <site name="right_hip" class="marker"/>
-            <geom class="visual" type="box" size="0.03 0.0175 0.09" pos="0 -0.0175 -0.11"/>
-            <geom class="visual" type="cylinder" size="0.045 0.02" pos="0 -0.0625 0" quat="0.7071068 0.7071068 0 0"/>
+            <geom name="right_thigh" class="shell" type="box" size="0.03 0.0175 0.09" pos="0 -0.0175 -0.09"/>
+            <geom name="right_thigh_motor1" class="shell" type="cylinder" size="0.045 0.02" pos="0 -0.0625 0" quat="0.7071068 0.7071068 0 0"/>
+            <geom name="right_thigh_motor2" class="shell" type="cylinder" size="0.045 0.02" pos="0 0.0225 -0.097" quat="0.7071068 0.7071068 0 0"/>
             <body name="right_calf" pos="0 0 -0.22">
               <inertial pos="0.000000 -0.020417 -0.114100" mass="0.303000" fullinertia="0.001911 0.00191038 6.8352e-05 0 0 0"/>
               <joint name="right_knee" class="knee"/>
-              <geom class="visual" type="capsule" size="0.015" fromto="0 0 0 0 0 -0.22"/>
+              <geom name="right_calf" class="shell" type="capsule" size="0.015" fromto="0 0 0 0 0 -0.22"/>
               <body name="right_foot" pos="0 0 -0.22">
                 <inertial pos="0.010569 0.000000 -0.017118" mass="0.214000" fullinertia="5.7298e-05 0.000290752 0.000249491 0 0 0"/>
                 <joint name="right_ankle" class="ankle"/>
                 <geom name="right_foot" class="foot"/>
+                <geom name="right_foot_upper" class="shell" type="box" size="0.075 0.01 0.01" pos="0.01 0 -0.01"/>
                 <site name="right_foot" class="marker" pos="0 0 -0.04"/>
                 <site name="right_toe" class="marker" pos="0.09 0 -0.04"/>
                 <site name="right_heel" class="marker" pos="-0.06 0 -0.04"/>
@@ -120,16 +128,16 @@
       <body name="left_shoulder_pitch_link" pos="0 0.0470 0.1725">
         <inertial pos="-0.001568 -0.008134 0.000864" mass="0.548000" fullinertia="0.0004110565 0.000491598 0.0004323765 0 0 0"/>
         <joint name="left_shoulder_pitch" class="shoulder_pitch"/>
-        <geom class="visual" type="cylinder" size="0.041 0.04" pos="0 0.0300 0" quat="0.7071068 0.7071068 0 0"/>
+        <geom name="left_shoulder_motor" class="shell" type="cylinder" size="0.041 0.04" pos="0 0.0300 0" quat="0.7071068 0.7071068 0 0"/>
         <body name="left_upper_arm" pos="0 0.0723 0">
           <inertial pos="-0.000482 0.020010 -0.031996" mass="0.764000" fullinertia="0.004958055 0.0046400415 0.00089128 0 0 0"/>
           <joint name="left_shoulder_roll" class="shoulder_roll" range="-15 90"/>
           <site name="left_shoulder" class="marker"/>
-          <geom class="visual" type="box" size="0.017 0.0215 0.1025" pos="0 0 -0.1025"/>
+          <geom name="left_upper_arm" class="shell" type="box" size="0.0215 0.017 0.1025" pos="0 0 -0.1025"/>
           <body name="left_forearm" pos="0 0 -0.205">
             <inertial pos="-0.002196 -0.000381 -0.123380" mass="0.120500" fullinertia="0.0030909805 0.003098273 1.7387e-05 0 0 0"/>
             <joint name="left_elbow" class="elbow"/>
-            <geom class="visual" type="capsule" size="0.012" fromto="0 0 0 0 0 -0.22"/>
+            <geom name="left_forearm" class="shell" type="capsule" size="0.012" fromto="0 0 0 0 0 -0.22"/>
             <geom name="left_hand" class="hand" pos="0 0 -0.24"/>
             <site name="left_hand" class="marker" pos="0 0 -0.24"/>
           </body>
@@ -139,16 +147,16 @@
       <body name="right_shoulder_pitch_link" pos="0 -0.0470 0.1725">
         <inertial pos="-0.001568 0.008134 0.000864" mass="0.548000" fullinertia="0.0004110565 0.000491598 0.0004323765 0 0 0"/>
         <joint name="right_shoulder_pitch" class="shoulder_pitch"/>
-        <geom class="visual" type="cylinder" size="0.041 0.04" pos="0 -0.0300 0" quat="0.7071068 0.7071068 0 0"/>
+        <geom name="right_shoulder_motor" class="shell" type="cylinder" size="0.041 0.04" pos="0 -0.0300 0" quat="0.7071068 0.7071068 0 0"/>
         <body name="right_upper_arm" pos="0 -0.0723 0">
           <inertial pos="-0.000482 -0.020010 -0.031996" mass="0.764000" fullinertia="0.004958055 0.0046400415 0.00089128 0 0 0"/>
           <joint name="right_shoulder_roll" class="shoulder_roll" range="-90 15"/>
           <site name="right_shoulder" class="marker"/>
-          <geom class="visual" type="box" size="0.017 0.0215 0.1025" pos="0 0 -0.1025"/>
+          <geom name="right_upper_arm" class="shell" type="box" size="0.0215 0.017 0.1025" pos="0 0 -0.1025"/>
           <body name="right_forearm" pos="0 0 -0.205">
             <inertial pos="-0.002196 0.000381 -0.123380" mass="0.120500" fullinertia="0.0030909805 0.003098273 1.7387e-05 0 0 0"/>
             <joint name="right_elbow" class="elbow"/>
-            <geom class="visual" type="capsule" size="0.012" fromto="0 0 0 0 0 -0.22"/>
+            <geom name="right_forearm" class="shell" type="capsule" size="0.012" fromto="0 0 0 0 0 -0.22"/>
             <geom name="right_hand" class="hand" pos="0 0 -0.24"/>
             <site name="right_hand" class="marker" pos="0 0 -0.24"/>
           </body>

@@ -8,6 +8,10 @@ links) into one inertial, by the parallel-axis theorem, so the mass distribution
 reference's while the tree has one body per joint. Joint zeros are a straight leg and a
 hanging arm (the reference bakes the nominal 45/-90/45 degree bend into its URDF origins);
 the nominal bend is the ``home`` keyframe instead.
+
+Every part that can touch a box has a collision geom, taken from the reference's <collision>
+elements (motor housings "trans", thigh, calf, foot, arm links; see README.md): density 0, so
+the reference's mass and inertia (the explicit <inertial>) stay as they are.
 """
 from __future__ import annotations
 
@@ -57,25 +61,27 @@ def leg(side: str, s: int) -> str:
       <body name="{side}_hip_yaw_link" pos="0 {0.047 * s:.4f} -0.1265">
         {inertial(hip)}
         <joint name="{side}_hip_yaw" class="hip_yaw" range="{yaw_rng}"/>
-        <geom class="visual" type="cylinder" size="0.045 0.02" pos="0.079 {0.015 * s:.4f} -0.0705" quat="0.7071068 0 0.7071068 0"/>
+        <geom name="{side}_hip_roll_motor" class="shell" type="cylinder" size="0.045 0.02" pos="0.079 {0.015 * s:.4f} -0.0705" quat="0.7071068 0 0.7071068 0"/>
         <body name="{side}_hip_roll_link" pos="0.0465 {0.015 * s:.4f} -0.0705">
           {inertial(roll)}
           <joint name="{side}_hip_roll" class="hip_roll" range="{roll_rng}"/>
-          <geom class="visual" type="cylinder" size="0.045 0.02" pos="-0.06 {-0.015 * s:.4f} 0" quat="0.7071068 0.7071068 0 0"/>
+          <geom name="{side}_hip_pitch_motor" class="shell" type="cylinder" size="0.045 0.02" pos="-0.06 {-0.015 * s:.4f} 0" quat="0.7071068 0.7071068 0 0"/>
           <body name="{side}_thigh" pos="-0.06 {0.018 * s:.4f} 0">
             {inertial(thigh)}
             <joint name="{side}_hip_pitch" class="hip_pitch"/>
             <site name="{side}_hip" class="marker"/>
-            <geom class="visual" type="box" size="0.03 0.0175 0.09" pos="0 {0.0175 * s:.4f} -0.11"/>
-            <geom class="visual" type="cylinder" size="0.045 0.02" pos="0 {0.0625 * s:.4f} 0" quat="0.7071068 0.7071068 0 0"/>
+            <geom name="{side}_thigh" class="shell" type="box" size="0.03 0.0175 0.09" pos="0 {0.0175 * s:.4f} -0.09"/>
+            <geom name="{side}_thigh_motor1" class="shell" type="cylinder" size="0.045 0.02" pos="0 {0.0625 * s:.4f} 0" quat="0.7071068 0.7071068 0 0"/>
+            <geom name="{side}_thigh_motor2" class="shell" type="cylinder" size="0.045 0.02" pos="0 {-0.0225 * s:.4f} -0.097" quat="0.7071068 0.7071068 0 0"/>
             <body name="{side}_calf" pos="0 0 -0.22">
               {inertial(calf)}
               <joint name="{side}_knee" class="knee"/>
-              <geom class="visual" type="capsule" size="0.015" fromto="0 0 0 0 0 -0.22"/>
+              <geom name="{side}_calf" class="shell" type="capsule" size="0.015" fromto="0 0 0 0 0 -0.22"/>
               <body name="{side}_foot" pos="0 0 -0.22">
                 {inertial(foot)}
                 <joint name="{side}_ankle" class="ankle"/>
                 <geom name="{side}_foot" class="foot"/>
+                <geom name="{side}_foot_upper" class="shell" type="box" size="0.075 0.01 0.01" pos="0.01 0 -0.01"/>
                 <site name="{side}_foot" class="marker" pos="0 0 -0.04"/>
                 <site name="{side}_toe" class="marker" pos="0.09 0 -0.04"/>
                 <site name="{side}_heel" class="marker" pos="-0.06 0 -0.04"/>
@@ -97,16 +103,16 @@ def arm(side: str, s: int) -> str:
       <body name="{side}_shoulder_pitch_link" pos="0 {0.047 * s:.4f} 0.1725">
         {inertial(pitch)}
         <joint name="{side}_shoulder_pitch" class="shoulder_pitch"/>
-        <geom class="visual" type="cylinder" size="0.041 0.04" pos="0 {0.03 * s:.4f} 0" quat="0.7071068 0.7071068 0 0"/>
+        <geom name="{side}_shoulder_motor" class="shell" type="cylinder" size="0.041 0.04" pos="0 {0.03 * s:.4f} 0" quat="0.7071068 0.7071068 0 0"/>
         <body name="{side}_upper_arm" pos="0 {0.0723 * s:.4f} 0">
           {inertial(roll)}
           <joint name="{side}_shoulder_roll" class="shoulder_roll" range="{roll_rng}"/>
           <site name="{side}_shoulder" class="marker"/>
-          <geom class="visual" type="box" size="0.017 0.0215 0.1025" pos="0 0 -0.1025"/>
+          <geom name="{side}_upper_arm" class="shell" type="box" size="0.0215 0.017 0.1025" pos="0 0 -0.1025"/>
           <body name="{side}_forearm" pos="0 0 -0.205">
             {inertial(elbow)}
             <joint name="{side}_elbow" class="elbow"/>
-            <geom class="visual" type="capsule" size="0.012" fromto="0 0 0 0 0 -0.22"/>
+            <geom name="{side}_forearm" class="shell" type="capsule" size="0.012" fromto="0 0 0 0 0 -0.22"/>
             <geom name="{side}_hand" class="hand" pos="0 0 -0.24"/>
             <site name="{side}_hand" class="marker" pos="0 0 -0.24"/>
           </body>
@@ -143,8 +149,12 @@ def main() -> None:
       <motor ctrlrange="-33.5 33.5"/>
       <geom contype="2" conaffinity="1" condim="3" friction="1.0 0.02 0.001" solref="0.005 1"/>
       <site group="4" size="0.01" rgba="1 0 0 1"/>
-      <default class="visual">
-        <geom contype="0" conaffinity="0" group="2" density="0" rgba="0.85 0.45 0.1 1"/>
+      <!-- Collision bits: 1 = the environment (floor, box), 4 = objects only (the box).
+           Feet, hands and trunk (this default) touch the floor and the box; the body shells (motor
+           housings, links) touch only objects: a leg on the floor is a fall, and walking must not
+           gain contacts. No robot geom collides with another (none did before the shells). -->
+      <default class="shell">
+        <geom contype="4" conaffinity="0" group="2" density="0" rgba="0.85 0.45 0.1 1"/>
       </default>
       <default class="foot">
         <!-- Line foot: toe 0.09 m, heel 0.06 m from the ankle axis, sole 0.04 m below it. -->

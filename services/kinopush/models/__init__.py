@@ -34,6 +34,10 @@ SITES = tuple(f"{s}_{p}" for s in SIDES for p in ("hand", "foot", "hip", "should
 BOX_BODY = "box"
 BOX_GEOM = "box"
 FLOOR_GEOM = "floor"
+#: Collision bit of objects (the box): the robot's body shells (hector.xml class "shell": motor
+#: housings, links) have contype OBJECT_BIT and conaffinity 0, so they touch objects only, not the
+#: floor or the robot (bit 1 is the environment: floor and box, touched by feet, hands and trunk).
+OBJECT_BIT = 4
 
 
 @lru_cache(maxsize=1)
@@ -84,7 +88,7 @@ def build_scene_spec(*, box: BoxGeometry | None):
     body.add_geom(name=BOX_GEOM, type=mujoco.mjtGeom.mjGEOM_BOX, size=[l / 2, w / 2, h / 2],
                   mass=box.mass_kg, rgba=[0.55, 0.4, 0.25, 1.0],
                   # hand-box friction is MuJoCo's max of the two geoms: the box side is the hand's
-                  friction=[box.mu_hand, 0.005, 0.0001], contype=1, conaffinity=1)
+                  friction=[box.mu_hand, 0.005, 0.0001], contype=1, conaffinity=1 | OBJECT_BIT)
     body.add_site(name="box_center", pos=[0, 0, 0], size=[0.01, 0.01, 0.01], group=4)
     # Box-ground contact through an explicit pair so its friction is exactly mu_ground,
     # independent of the floor's (foot) friction; the automatic box-floor contact is excluded.
