@@ -86,9 +86,11 @@ def test_paper_setups_solve_and_verify(paper_solutions, name):
     for check in rep.checks:
         assert check.value <= check.limit, str(check)
     for res in ("robot force balance residual", "robot moment balance residual",
-                "box force balance residual", "box yaw moment balance residual",
-                "box moment balance residual (with N at its CoP)"):
+                "box side force balance residual", "box yaw moment balance residual",
+                "box slides (push >= mu_g N)", "no robot geom inside the box (mj_geomDistance)",
+                "reported static torques match MuJoCo"):
         assert rep[res].value < 1e-6
+    assert rep["static torques within the motor limits"].value == 0.0
     assert rep["box does not tip (CoP of N inside the footprint)"].value == 0.0
     assert rep["hands on the box face (sphere touches)"].value < 1e-6
     assert rep["feet on the ground"].value < 1e-6
@@ -104,9 +106,10 @@ def test_poses_differ_physically(planner, paper_solutions):
     rows = {}
     for name, task in PAPER_SETUPS.items():
         s = paper_solutions[name]
-        push = task.mu_ground * task.mass_kg * GRAVITY
         l, w, h = task.size_m
-        # box force balance: total push equals kinetic friction
+        # the box slides: the push equals kinetic friction on the true normal force (the box's
+        # weight plus the hands' downward force; MpcParams.box_normal_friction's model)
+        push = task.mu_ground * (task.mass_kg * GRAVITY - s.F_hand_W[:, 2].sum())
         assert s.F_hand_W[:, 0].sum() == pytest.approx(push, rel=1e-7)
         # robot vertical balance: feet carry the weight minus the box's reaction on the hands
         assert s.F_foot_W[:, 2].sum() == pytest.approx(m_r * GRAVITY + s.F_hand_W[:, 2].sum(), rel=1e-7)
@@ -127,7 +130,7 @@ def test_poses_differ_physically(planner, paper_solutions):
                           z_h=s.p_hand_W[:, 2].mean(), fz_feet=s.F_foot_W[:, 2].sum(),
                           com_z=s.p_com_W[2], elbow=s.q[12])
     a, b, c = (rows[k] for k in PAPER_SETUPS)
-    assert a["push"] < b["push"] < c["push"]  # 34.3 N < 39.2 N < 73.6 N
+    assert a["push"] < b["push"] < c["push"]  # 35.3 N < 39.9 N < 75.1 N
     # larger push -> CoM further ahead of the feet (the lean that balances the push moment)
     assert a["com_ahead_of_feet"] < b["com_ahead_of_feet"] < c["com_ahead_of_feet"]
     assert c["com_ahead_of_feet"] > 0.15 and a["com_ahead_of_feet"] > 0.03
@@ -187,7 +190,8 @@ def test_cli_plan_ok_json(capsys):
     assert rc == 0
     out = json.loads(capsys.readouterr().out)
     assert out["verification"]["ok"] and len(out["q"]) == 16
-    assert sum(f[0] for f in out["F_hand_W"]) == pytest.approx(0.4 * 10 * GRAVITY)
+    fz = sum(f[2] for f in out["F_hand_W"])
+    assert fz < 0 and sum(f[0] for f in out["F_hand_W"]) == pytest.approx(0.4 * (10 * GRAVITY - fz))
 
 
 def test_cli_infeasible_exit_3(capsys):
@@ -231,11 +235,13 @@ def test_render(tmp_path, planner, paper_solutions):
 
 @pytest.mark.parametrize("name", list(PAPER_SETUPS))
 def test_toes_keep_their_clearance_from_the_box_face(paper_solutions, name):
-    """MuJoCo FK of the pose: the toe sites stay toe_clearance (0.05 m) behind the face, the
-    feet and knees body_clearance; the 5 kg pose is the one where the toe bound is active."""
+    """MuJoCo FK of the pose: the toe sites stay toe_clearance (0.05 m) behind the face. In the
+    crouched 5 kg pose the hip-roll motor housings (collision geoms since issue 15) are the
+    nearest parts with a clearance of their own: exactly body_clearance (0.04 m) off the face
+    (to the 0.45 mm the smooth cylinder bound may add)."""
     import mujoco
 
-    from kinopush.models import HECTOR_XML, JOINT_NAMES
+    from kinopush.models import HECTOR_XML, JOINT_NAMES, BoxGeometry, build_scene
 
     sol, task, opts = paper_solutions[name], PAPER_SETUPS[name], PlannerOptions()
     m = mujoco.MjModel.from_xml_path(str(HECTOR_XML))
@@ -248,4 +254,13 @@ def test_toes_keep_their_clearance_from_the_box_face(paper_solutions, name):
     gap = [face - d.site(f"{s}_toe").xpos[0] for s in ("left", "right")]
     assert min(gap) >= opts.toe_clearance - 1e-6
     if name.startswith("5kg"):
-        assert min(gap) == pytest.approx(opts.toe_clearance, abs=1e-5)   # active
+        box = BoxGeometry(size_m=task.size_m, mass_kg=task.mass_kg, mu_ground=task.mu_ground,
+                          p_xy_W=task.p_box_W[:2])
+        ms = build_scene(box=box)
+        ds = mujoco.MjData(ms)
+        ds.qpos[:ms.nq - 7] = d.qpos
+        ds.qpos[ms.nq - 7:ms.nq - 4] = task.p_box_W
+        mujoco.mj_kinematics(ms, ds)
+        for s in ("left", "right"):
+            g = mujoco.mj_geomDistance(ms, ds, ms.geom(f"{s}_hip_roll_motor").id, ms.geom("box").id, 1.0, None)
+            assert opts.body_clearance - 1e-6 <= g <= opts.body_clearance + 5e-4   # active

@@ -29,7 +29,8 @@ class PlannerCore:
         try:
             pt = PoseTask(size_m=tuple(task.box_size_m), mass_kg=float(task.box_mass_kg),
                           mu_ground=float(task.mu_ground), mu_hand=float(task.mu_hand),
-                          mu_foot=float(task.mu_foot), p_box_W=tuple(task.p_box0_W))
+                          mu_foot=float(task.mu_foot), p_box_W=tuple(task.p_box0_W),
+                          yaw_rad=float(task.yaw_box0))
             sol = self.planner.solve(pt)
         except (PlanInfeasible, TaskError) as exc:
             log.error("plan infeasible: %s", exc)

@@ -94,12 +94,19 @@ def _const_mul(R: ca.SX, A: np.ndarray) -> ca.SX:
 
 @dataclass
 class SymbolicKinematics:
-    """Symbolic frames of all bodies and sites for one configuration."""
+    """Symbolic frames of all bodies, sites and geoms for one configuration (world frame, m),
+    and the hinge joints' world axes and anchors (``joint_axis``/``joint_p``, keyed by q index).
+    ``body_com``: each body's centre of mass."""
 
     body_R: list
     body_p: list
     site_p: dict
     site_R: dict
+    geom_p: dict
+    geom_R: dict
+    body_com: list
+    joint_axis: dict
+    joint_p: dict
     com: ca.SX
     total_mass: float
 
@@ -129,6 +136,11 @@ class HectorKinematics:
         self.qpos_home = np.array(qpos_home, dtype=float)
         self.total_mass = float(np.sum(m.body_mass[1:]))
         self.site_names = [mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_SITE, i) for i in range(m.nsite)]
+        #: named geoms of the robot (not the world's): name -> id
+        self.geom_ids = {mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g): g for g in range(m.ngeom)
+                         if m.geom_bodyid[g] != 0 and mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g)}
+        #: hinge joint (q index) -> its body
+        self.joint_body = {i: int(m.jnt_bodyid[j]) for j, i in self._jnt_to_q.items()}
 
     def body_id(self, name: str) -> int:
         import mujoco
@@ -171,11 +183,55 @@ class HectorKinematics:
             b = int(m.site_bodyid[s])
             site_p[name] = body_p[b] + ca.mtimes(body_R[b], ca.DM(m.site_pos[s]))
             site_R[name] = _const_mul(body_R[b], quat_to_matrix(m.site_quat[s]))
+        geom_p, geom_R = {}, {}
+        for name, g in self.geom_ids.items():
+            b = int(m.geom_bodyid[g])
+            geom_p[name] = body_p[b] + ca.mtimes(body_R[b], ca.DM(m.geom_pos[g]))
+            geom_R[name] = _const_mul(body_R[b], quat_to_matrix(m.geom_quat[g]))
+        # a hinge rotates about its axis through its anchor, so both are fixed in the body frame
+        joint_axis, joint_p = {}, {}
+        for j, i in self._jnt_to_q.items():
+            b = int(m.jnt_bodyid[j])
+            joint_axis[i] = ca.mtimes(body_R[b], ca.DM(m.jnt_axis[j]))
+            joint_p[i] = body_p[b] + ca.mtimes(body_R[b], ca.DM(m.jnt_pos[j]))
+        body_com = [None] + [body_p[b] + ca.mtimes(body_R[b], ca.DM(m.body_ipos[b])) for b in range(1, m.nbody)]
         com = ca.SX.zeros(3)
         for b in range(1, m.nbody):
-            com = com + float(m.body_mass[b]) * (body_p[b] + ca.mtimes(body_R[b], ca.DM(m.body_ipos[b])))
+            com = com + float(m.body_mass[b]) * body_com[b]
         com = com / self.total_mass
-        return SymbolicKinematics(body_R, body_p, site_p, site_R, com, self.total_mass)
+        return SymbolicKinematics(body_R, body_p, site_p, site_R, geom_p, geom_R, body_com, joint_axis,
+                                  joint_p, com, self.total_mass)
+
+    def static_torques(self, k: SymbolicKinematics, forces, *, gravity: float = 9.81) -> ca.SX:
+        """Joint torques (16, JOINT_NAMES order, N m) that hold configuration ``k`` at rest under
+        gravity and the external ``forces`` on the robot: a list of (body id, point W (3),
+        force W (3), moment W (3) or None). Per hinge j, the balance of its subtree about the
+        joint axis a_j through the anchor p_j:
+        tau_j = -a_j . sum_subtree [(c_b - p_j) x m_b g + sum (p - p_j) x F + M]
+        (= MuJoCo's qfrc_bias - J^T F at zero velocity; checked in the tests)."""
+        m = self.model
+        g_vec = ca.DM([0.0, 0.0, -gravity])
+        # per subtree, accumulated from the leaves: mass, sum m_b c_b, sum F, sum p x F + M
+        mass = [float(m.body_mass[b]) for b in range(m.nbody)]
+        mc = [None] + [mass[b] * k.body_com[b] for b in range(1, m.nbody)]
+        F_sub = [ca.SX.zeros(3) for _ in range(m.nbody)]
+        T_sub = [ca.SX.zeros(3) for _ in range(m.nbody)]
+        for body, p, F, M in forces:
+            F_sub[body] = F_sub[body] + F
+            T_sub[body] = T_sub[body] + ca.cross(p, F) + (0 if M is None else M)
+        for b in range(m.nbody - 1, 1, -1):   # children come after their parents in MuJoCo
+            par = int(m.body_parentid[b])
+            if par >= 1:
+                mass[par] += mass[b]
+                mc[par] = mc[par] + mc[b]
+                F_sub[par] = F_sub[par] + F_sub[b]
+                T_sub[par] = T_sub[par] + T_sub[b]
+        tau = []
+        for i in range(len(JOINT_NAMES)):
+            b, a, pj = self.joint_body[i], k.joint_axis[i], k.joint_p[i]
+            mom = ca.cross(mc[b] - mass[b] * pj, g_vec) + T_sub[b] - ca.cross(pj, F_sub[b])
+            tau.append(-ca.dot(a, mom))
+        return ca.vertcat(*tau)
 
     def qpos(self, p_base, quat_wxyz, q) -> np.ndarray:
         """MuJoCo qpos vector (robot model) for a base pose and joint angles."""
