@@ -111,7 +111,7 @@ def test_every_pose_verified_independently(planner):
         assert r["floor_min"] > 0.0 and r["floor_hands"] > -1e-6, where
         assert np.all(np.abs(r["feet_on_floor"]) < 1e-6), where
         assert r["statics"] < 1e-6, where
-        assert r["tau_ratio"] <= 1.0 + 1e-9, where
+        assert r["tau_ratio"] <= 1.0 + 1e-7, where   # IPOPT's bound relaxation: 1e-8
         np.testing.assert_allclose(sol.tau_static, r["tau"], atol=1e-6, err_msg=where)
         assert r["slide_margin_N"] >= 0.0, f"{where}: push short of friction by {-r['slide_margin_N']} N"
         assert abs(r["cop_x"]) <= 0.8 * task.size_m[0] / 2 + 1e-6 and abs(r["side_force"]) < 1e-6, where
@@ -123,7 +123,6 @@ def test_every_pose_verified_independently(planner):
     # the clearance the planner keeps (body_clearance 0.04 m; the forearm's wrist end, which joins
     # the hand, has none of its own) is what MuJoCo measures
     assert min(gaps) > 0.015
-    assert max(r["tau_ratio"] for r in found) <= 1.0
 
 
 def test_symbolic_geoms_joints_and_static_torques_match_mujoco():
@@ -208,7 +207,7 @@ def test_the_two_refused_tasks_of_the_issue_are_solved(planner):
         planner.precheck(task)
         sol = planner.solve(task)
         r = _independent_check(task, sol)
-        assert r["gap_body"] > 0 and r["tau_ratio"] <= 1.0 and r["slide_margin_N"] >= 0, task
+        assert r["gap_body"] > 0 and r["tau_ratio"] <= 1.0 + 1e-7 and r["slide_margin_N"] >= 0, task
         assert verify_solution(task=task, solution=sol).ok
 
 
@@ -296,3 +295,24 @@ def test_the_push_is_the_mpcs_steady_state_on_the_true_normal_force(planner):
     s = p.solve(PAPER[1])
     Fh = s.F_hand_W
     assert Fh[:, 0].sum() == pytest.approx(1.05 * 0.4 * (10 * GRAVITY - Fh[:, 2].sum()), rel=1e-7)
+
+
+def test_the_planner_service_plans_for_the_tasks_box_yaw():
+    """PlannerCore passes Task.yaw_box0: the plan faces the yawed box (trunk yaw = box yaw, the
+    hands on its face, the push along its x axis) and is verified (ok = 1)."""
+    from kinopush.planner.core import PlannerCore
+    from kinopush.scenario import from_dict
+    from kinopush.tasks import task_from_scenario
+
+    yaw = -0.4
+    sc = from_dict({"run": {"duration": 1.0}, "box": {"size": [0.5, 0.5, 0.5], "mass": 10.0, "mu_ground": 0.4,
+                                                      "position": [0.7, -0.2], "yaw": yaw}})
+    plan = PlannerCore().solve(task=task_from_scenario(sc))
+    assert plan.ok, plan.message
+    n = np.array([math.cos(yaw), math.sin(yaw), 0.0])
+    face = np.array([0.7, -0.2, 0.25]) - 0.25 * n
+    hands = np.array(plan.p_hand_W).reshape(2, 3)
+    np.testing.assert_allclose((hands + R_HAND * n - face) @ n, 0.0, atol=1e-6)
+    assert plan.rpy_WB[2] == pytest.approx(yaw, abs=1e-6)
+    Fh = np.array(plan.F_hand_W).reshape(2, 3)
+    assert np.all(Fh @ n > 0) and abs(Fh.sum(0) @ np.array([-math.sin(yaw), math.cos(yaw), 0.0])) < 1e-6

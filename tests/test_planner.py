@@ -90,7 +90,7 @@ def test_paper_setups_solve_and_verify(paper_solutions, name):
                 "box slides (push >= mu_g N)", "no robot geom inside the box (mj_geomDistance)",
                 "reported static torques match MuJoCo"):
         assert rep[res].value < 1e-6
-    assert rep["static torques within the motor limits"].value == 0.0
+    assert rep["static torques within the motor limits (N m)"].value == 0.0
     assert rep["box does not tip (CoP of N inside the footprint)"].value == 0.0
     assert rep["hands on the box face (sphere touches)"].value < 1e-6
     assert rep["feet on the ground"].value < 1e-6

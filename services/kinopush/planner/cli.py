@@ -165,17 +165,22 @@ def main_bench(argv: list[str] | None = None) -> int:
     t_build = time.perf_counter() - t0
     n_naive = len(tasks) if args.naive is None else max(0, min(args.naive, len(tasks)))
     times, naive_times, solved, verified, failures = [], [], 0, 0, []
+    cpu, naive_cpu = [], []   # process CPU time of the same calls: less sensitive to other load
     gaps, ratios, slides = [], [], []
     # ours and the naive baseline alternate setup by setup, so a change of machine load hits both
     for i, task in enumerate(tasks):
+        c0 = time.process_time()
         try:
             sol = planner.solve(task)
+            cpu.append(time.process_time() - c0)
         except PlanInfeasible as e:
             failures.append((i, e.reason))
             sol = None
         if i < n_naive:
+            c0 = time.process_time()
             try:
                 naive_times.append(solve_naive(task, kin=planner.kin).solve_time_s)
+                naive_cpu.append(time.process_time() - c0)
             except PlanInfeasible:
                 pass
         if sol is None:
@@ -199,6 +204,8 @@ def main_bench(argv: list[str] | None = None) -> int:
            "max_ms": float(np.max(t)) * 1e3, "naive_setups": len(naive_times),
            "naive_median_ms": naive_med * 1e3, "naive_p95_ms": naive_p95 * 1e3,
            "speedup_vs_naive": naive_med / med, "paper_mean_ms": PAPER_MEAN_S * 1e3,
+           "cpu_median_ms": float(np.median(cpu)) * 1e3 if cpu else float("nan"),
+           "naive_cpu_median_ms": float(np.median(naive_cpu)) * 1e3 if naive_cpu else float("nan"),
            "paper_over_our_median": PAPER_MEAN_S / med, "paper_mean_over_our_mean": PAPER_MEAN_S / mean,
            "min_body_gap_m": min(gaps, default=float("nan")), "max_tau_ratio": max(ratios, default=float("nan")),
            "min_slide_ratio": min(slides, default=float("nan")),
@@ -214,10 +221,10 @@ def main_bench(argv: list[str] | None = None) -> int:
               f"box {res['min_body_gap_m'] * 1e3:.1f} mm, static torque <= {res['max_tau_ratio']:.3f} of the "
               f"limit, push >= {res['min_slide_ratio']:.6f} mu_g N)")
         print(f"  solve time: median {med * 1e3:.2f} ms   p95 {p95 * 1e3:.2f} ms   mean {mean * 1e3:.2f} ms"
-              f"   max {np.max(t) * 1e3:.2f} ms")
+              f"   max {np.max(t) * 1e3:.2f} ms   (CPU time median {res['cpu_median_ms']:.2f} ms)")
         print(f"  rebuild every call (build + solve from home, {len(naive_times)} setups, same run): median "
               f"{naive_med * 1e3:.2f} ms   p95 {naive_p95 * 1e3:.2f} ms   -> ratio rebuild/ours (median): "
-              f"{naive_med / med:.1f}x")
+              f"{naive_med / med:.1f}x (CPU time: {res['naive_cpu_median_ms'] / res['cpu_median_ms']:.1f}x)")
         print(f"  paper: 250 ms average (other machine) -> ratio paper/ours: {PAPER_MEAN_S / med:.1f}x (median), "
               f"{PAPER_MEAN_S / mean:.1f}x (mean)")
         for i, r in failures:

@@ -59,20 +59,21 @@ import numpy as np
 
 from kinopush.models import HECTOR_XML, JOINT_NAMES, TAU_MAX
 
-from .kinematics import HectorKinematics, matrix_to_quat, rpy_to_matrix
 from . import precheck as _pre
+from .kinematics import HectorKinematics, matrix_to_quat, quat_to_matrix, rpy_to_matrix
 
 HAND_RADIUS = 0.025
 GRAVITY = 9.81
 SIDES = ("left", "right")
 #: Line foot geometry along the foot x axis (toe, heel) from the foot site, m.
 FOOT_TOE, FOOT_HEEL = 0.09, 0.06
-#: The hand geoms (the only robot geoms meant to touch the box) and the forearms that carry them.
+#: The hand geoms (the only robot geoms meant to touch the box), the forearms that carry them,
+#: and the feet's geoms (kept off the box through the toe sites, see _build_problem).
 HAND_GEOMS = tuple(f"{s}_hand" for s in SIDES)
 FOREARM_GEOMS = tuple(f"{s}_forearm" for s in SIDES)
+FOOT_GEOMS = tuple(f"{s}_{g}" for s in SIDES for g in ("foot", "foot_upper"))
 #: The push exceeds friction by at least this much (N): a numerical floor, see _build_problem.
 SLIDE_FLOOR_N = 1e-6
-FOOT_GEOMS = tuple(f"{s}_{g}" for s in SIDES for g in ("foot", "foot_upper"))
 #: Smoothing of the geoms' support functions (one smooth row per geom, an upper bound of the
 #: exact front): |v| -> sqrt(v^2 + _ABS_EPS^2) adds at most size * 1e-3 (0.28 mm for the trunk);
 #: a cylinder's rim r sqrt(1 - a_x^2) -> r sqrt(1 - a_x^2 + _CYL_EPS) at most r sqrt(eps) = 0.45 mm.
@@ -216,7 +217,7 @@ class PlannerOptions:
     w_base_y: float = 1e-3
     #: minimum lateral distance between the two foot sites (prevents leg crossing), m
     foot_separation_min: float = 0.12
-    #: keep the foot yaw zero (sole x along world x)
+    #: keep the foot yaw zero in the face frame (sole x along the face normal)
     foot_yaw_zero: bool = True
     #: keep the foot centre of pressure on the line foot (-heel <= x_cop <= toe)
     foot_cop: bool = True
@@ -238,9 +239,8 @@ class PlannerOptions:
     #: deg by 12 s with sqrt(2)/2; pitch < 4 deg, box yaw < 0.5 deg with 0.05).
     hand_cone_scale: float = 0.05
     #: clearance of every robot geom but the hands and feet (trunk, motor housings, links; the
-    #: forearm at its elbow end) from the box face, m. Walking and pushing, the hips come closer
-    #: to the face than planned (measured, 22.5 kg push: the hip-roll motor housings up to
-    #: 0.017 m closer, and with 0.02 they hit the box, 409 N); 0.04 keeps them off it
+    #: forearm at its elbow end) from the box face, m. Larger than a margin alone: walking and
+    #: pushing, the hips come nearer the face than planned (measured: RESULTS.md)
     body_clearance: float = 0.04
     #: clearance of the toe sites from the box face, m (the toe capsule's tip is 0.01 m ahead of
     #: the site). Larger than body_clearance: walking, the footholds land a few cm off the planned
@@ -317,19 +317,13 @@ def _geom_front(kin: HectorKinematics, k, name: str, *, joint_end_only: bool = F
     r, hh, ax = size[0], size[1], R[0, 2]
     if typ == mujoco.mjtGeom.mjGEOM_CAPSULE:
         if joint_end_only:
-            z_body = np.asarray(m.geom_pos[g]) @ _geom_z_in_body(m.geom_quat[g])
+            z_body = np.asarray(m.geom_pos[g]) @ quat_to_matrix(m.geom_quat[g])[:, 2]
             sgn = -1.0 if z_body > 0 else 1.0   # the end toward the body origin
             return c[0] + sgn * hh * ax + r
         return c[0] + hh * _sabs(ax) + r
     if typ == mujoco.mjtGeom.mjGEOM_CYLINDER:
         return c[0] + hh * _sabs(ax) + r * ca.sqrt(1 - ax ** 2 + _CYL_EPS)
     raise NotImplementedError(f"geom {name!r}: type {typ} has no support function here")
-
-
-def _geom_z_in_body(quat_wxyz) -> np.ndarray:
-    from .kinematics import quat_to_matrix
-
-    return quat_to_matrix(quat_wxyz)[:, 2]
 
 
 def _build_problem(kin: HectorKinematics, opts: PlannerOptions, p_value=None):

@@ -211,7 +211,8 @@ def verify_solution(*, task, solution, box_normal_cop: bool = True) -> Verificat
     dof = [m.jnt_dofadr[j] for j in jid]
     tau = (d.qfrc_bias - ext)[dof]
     ratio = np.abs(tau) / TAU_MAX
-    rep.add_residual("static torques within the motor limits", max(0.0, ratio.max() - 1.0), 1e-9)
+    rep.add_residual("static torques within the motor limits (N m)", max(0.0, (np.abs(tau) - TAU_MAX).max()),
+                     FORCE_TOL)
     if getattr(solution, "tau_static", None) is not None:
         rep.add_residual("reported static torques match MuJoCo",
                          np.abs(np.asarray(solution.tau_static) - tau).max(), FORCE_TOL)
