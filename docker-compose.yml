@@ -19,7 +19,7 @@ services:
     image: eclipse/zenoh:1.10.2
     command: ["--no-multicast-scouting", "--listen", "tcp/0.0.0.0:7447"]
     ports:
-      - "7447:7447"
+      - "127.0.0.1:7447:7447"  # this machine only (see README, "Security")
 
   plant:
     <<: *service

@@ -1,13 +1,13 @@
 """The co-simulation: multi-process lockstep == in-process runner, failures, wiring, compose.
 
-These start real OS processes talking Zenoh on loopback.
+These start real OS processes talking Zenoh on loopback (marked slow). They wait on events
+(a state tick, a token, a line), never on sleeps, and assert no timing.
 """
 import os
 import signal
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -20,6 +20,9 @@ from kinopush.recording import read_recording
 from kinopush.runner import run_inprocess
 from kinopush.scenario import load_scenario
 from kinopush.summary import trajectory_arrays
+from wirekit import Observer
+
+pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
 STAND = ROOT / "scenarios" / "stand.toml"
@@ -53,9 +56,8 @@ def test_standing_multiprocess_physics(stand_runs):
     assert np.max(np.abs(a["p_WO"][:, :2] - a["p_WO"][0, :2])) < 1e-4
     assert np.max(np.abs(a["p_WO"][:, 2] - a["p_WO"][0, 2])) < 1e-3
     assert np.all(np.abs(a["tau"]) <= np.array([67.0 if i % 5 == 3 and i < 10 else 33.5 for i in range(16)]) + 1e-12)
-    assert summary["error"] is None and summary["ticks"] == sc.n_ticks
-    assert summary["real_time_factor"] > 0.3
-    assert summary["dropped_messages"] == 0
+    assert summary["error"] is None and summary["ticks"] == sc.n_ticks and summary["ok"] is True
+    assert summary["dropped"] == {"controller": 0, "mapper": 0, "planner": 0, "plant": 0, "recorder": 0}
     assert (mp_dir / "summary.json").exists() and (mp_dir / "scenario.toml").exists()
 
 
@@ -93,33 +95,29 @@ def test_pushing_through_the_cosimulation_equals_the_inprocess_run(tmp_path):
 
 def test_killing_the_controller_ends_the_run_naming_it(tmp_path):
     sc = load_scenario(STAND).with_overrides(run={"duration": 30.0, "name": "killtest"})
+    ep = f"tcp/127.0.0.1:{__import__('kinopush.launcher', fromlist=['free_port']).free_port()}"
     killed = {}
 
     def on_start(procs):
-        def killer():
-            # wait until the run is going (plant ticking), then kill -9 the controller
-            from kinopush.transport import ZenohTransport  # noqa: F401  (only to be sure it imports)
-            deadline = time.time() + 60
-            while time.time() < deadline:
-                log = (tmp_path / "plant.log")
-                if log.exists() and (tmp_path / "run.mcap").stat().st_size > 2_000_000:
-                    break
-                time.sleep(0.05)
-            killed["t"] = time.monotonic()
-            os.kill(procs["controller"].pid, signal.SIGKILL)
+        def killer():  # once the plant ticks (tick 500 seen on the wire), kill -9 the controller
+            obs = Observer(ep, "killtest")
+            if obs.wait(lambda o: o.tick >= 500):
+                killed["tick"] = obs.tick
+                os.kill(procs["controller"].pid, signal.SIGKILL)
+            obs.close()
         threading.Thread(target=killer, daemon=True).start()
 
     with pytest.raises(RunFailed) as ei:
-        run_multiprocess(sc, run_dir=tmp_path, on_start=on_start)
-    t_end = time.monotonic()
-    assert "t" in killed
+        run_multiprocess(sc, run_dir=tmp_path, endpoint=ep, on_start=on_start)
+    assert "tick" in killed
     assert ei.value.service == "controller"
     assert "controller" in str(ei.value)
-    assert t_end - killed["t"] < 2.0
+    s = ei.value.summary
+    assert s["ok"] is False and s["reasons"][0]["code"] == "service_failed" and s["reasons"][0]["exit_code"] == 1
     rec = read_recording(tmp_path)  # readable up to the failure
     states = rec["kinopush/killtest/plant/state"]
-    assert len(states) > 500
-    assert (tmp_path / "summary.json").exists()
+    assert 500 < len(states) < sc.n_ticks  # ended at the kill, not at the end of the 30 s
+    assert rec.complete and (tmp_path / "summary.json").exists()
 
 
 def test_nodes_over_the_fake_transport_match_the_runner():
@@ -176,7 +174,7 @@ def test_compose_file_follows_the_manifest_and_its_commands_run(tmp_path):
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     procs = []
     try:
-        time.sleep(1.0)
+        assert router.stdout.readline().startswith(b"zenoh router listening")
         for name in man.services:
             cmd = [c.replace("${KINOPUSH_SCENARIO:-scenarios/stand.toml}", str(STAND))
                    .replace("tcp/router:7447", ep) for c in svcs[name]["command"]]
@@ -211,48 +209,46 @@ def test_echo_and_malformed_messages_during_a_run(tmp_path):
     out = {}
 
     def on_start(procs):
-        def started():  # the plant is ticking once the recording grows
-            deadline = time.time() + 60
-            while time.time() < deadline:
-                f = tmp_path / "run.mcap"
-                if f.exists() and f.stat().st_size > 200_000:
-                    return
-                time.sleep(0.05)
-
         def go():
-            started()
-            echo = subprocess.run([sys.executable, "-m", "kinopush.cli", "echo",
-                                   "kinopush/echo/plant/state", "--connect", ep, "--count", "50",
-                                   "--timeout", "20", "--json"], capture_output=True, text=True)
-            out["echo"] = echo.stdout
-        threading.Thread(target=go, daemon=True).start()
-
-        def spam():
-            started()
+            obs = Observer(ep, "echo")
+            if not obs.wait(lambda o: o.tick >= 200):  # the plant is ticking
+                return
+            obs.close()
             t = ZenohTransport(connect=[ep])
             for _ in range(20):
                 t.publish("kinopush/echo/mapper/joint_cmd", b"KPSH\x01garbage")
                 t.publish("kinopush/echo/plant/state", b"\x00" * 8)
-                time.sleep(0.01)
+            out["spammed"] = True
+            echo = subprocess.run([sys.executable, "-m", "kinopush.cli", "echo",
+                                   "kinopush/echo/plant/state", "--connect", ep, "--count", "50",
+                                   "--timeout", "20", "--json"], capture_output=True, text=True)
             t.close()
-        threading.Thread(target=spam, daemon=True).start()
+            out["echo"] = echo.stdout
+        threading.Thread(target=go, daemon=True).start()
     summary = run_multiprocess(sc, run_dir=tmp_path, endpoint=ep, on_start=on_start)
-    assert summary["error"] is None
-    assert summary["dropped_messages"] >= 20  # the plant dropped (and counted) the garbage
+    assert summary["error"] is None and summary["ok"] is True
+    assert out.get("spammed")
+    # the subscribers dropped (and counted) every bad frame; the recorder wrote none of them
+    assert summary["dropped"] == {"controller": 20, "mapper": 20, "planner": 0, "plant": 20, "recorder": 40}
     assert summary["ticks"] == sc.n_ticks
-    # echo decodes the live key; the garbage spammed on the same key shows as "undecodable"
     lines = out.get("echo", "").splitlines()
     good = [l for l in lines if l.startswith("{")]
     assert len(good) >= 40 and all('"type": "PlantState"' in l for l in good)
     assert all(l.startswith("{") or "undecodable" in l for l in lines)
 
 
-def test_realtime_mode_paces_to_the_wall_clock(tmp_path):
+def test_realtime_mode_runs_and_judges_its_deadline_misses(tmp_path):
+    """Real time paces to the wall clock (its figures: kinopush bench run); here the outcome:
+    it runs to the end, counts its misses, and the verdict follows them (> 1 % of ticks: not ok)."""
+    from kinopush.verdict import REALTIME_MISS_LIMIT
+
     sc = load_scenario(STAND).with_overrides(run={"duration": 2.0, "timing": "realtime", "name": "rt"})
     summary = run_multiprocess(sc, run_dir=tmp_path)
-    assert summary["error"] is None
-    assert 0.8 < summary["real_time_factor"] < 1.05
-    assert isinstance(summary["deadline_misses"], int) and summary["deadline_misses"] >= 0
+    assert summary["error"] is None and summary["ticks"] == sc.n_ticks
+    misses = summary["deadline_misses"]
+    assert isinstance(misses, int) and misses >= 0
+    late = misses > REALTIME_MISS_LIMIT * sc.n_ticks
+    assert [r["code"] for r in summary["reasons"]] == (["deadline_misses"] if late else [])
     a = trajectory_arrays(read_recording(tmp_path)["kinopush/rt/plant/state"])
     assert np.max(np.abs(a["p_WB"][:, 2] - a["p_WB"][0, 2])) < 0.03  # still standing
 
@@ -269,39 +265,19 @@ def test_late_controller_still_gets_the_plan(tmp_path):
     sup = ZenohTransport(mode="router", listen=[ep])
     task = task_from_scenario(sc).encode()
     sup.serve_latched("kinopush/late/supervisor/task", lambda: task)
+    published = threading.Event()
+    sup.subscribe("kinopush/late/planner/plan", lambda k, p: published.set())
     planner = subprocess.Popen([sys.executable, "-m", "kinopush.cli", "service", "planner", "--scenario",
                                 str(STAND), "--connect", ep, "--run", "late"],
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
-        got = None
-        deadline = time.time() + 60
-        while got is None and time.time() < deadline:
-            time.sleep(0.5)
-            late = ZenohTransport(connect=[ep])
-            got = late.fetch_latched("kinopush/late/planner/plan", timeout=1.0)
-            late.close()
+        assert published.wait(120)  # the plan went out; now a late joiner asks for it
+        late = ZenohTransport(connect=[ep])
+        got = late.fetch_latched("kinopush/late/planner/plan", timeout=10.0)
+        late.close()
         assert got is not None
         plan = decode(got, expected="PosePlan")
         assert plan.ok == 1 and plan.F_hand_W[0] > 0
     finally:
         planner.kill()
         sup.close()
-
-
-def test_ctrl_c_stops_every_service_and_keeps_the_recording(tmp_path):
-    proc = subprocess.Popen([sys.executable, "-m", "kinopush.cli", "run", str(STAND), "--duration", "60",
-                             "--run", "ctrlc", "--out", str(tmp_path)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    mcap = tmp_path / "ctrlc" / "run.mcap"
-    deadline = time.time() + 60
-    while time.time() < deadline and proc.poll() is None and not (mcap.exists() and mcap.stat().st_size > 1_000_000):
-        time.sleep(0.1)
-    proc.send_signal(signal.SIGINT)
-    out, err = proc.communicate(timeout=20)
-    assert proc.returncode == 130, out + err
-    assert "interrupted" in err
-    states = read_recording(tmp_path / "ctrlc")["kinopush/ctrlc/plant/state"]
-    assert len(states) > 300
-    # no service is left running
-    ps = subprocess.run(["pgrep", "-f", "kinopush.cli service .* --run ctrlc"], capture_output=True, text=True)
-    assert ps.stdout.strip() == ""

@@ -150,7 +150,7 @@ def test_random_setups_converge_and_verify(planner):
         s = planner.solve(task)
         rep = verify_solution(task=task, solution=s)
         assert rep.ok, f"{task}\n{rep}"
-        assert s.solve_time_s < 0.5
+        assert s.iterations <= 100  # well inside max_iter; solve times: kinopush bench plan
 
 
 # ---------------------------------------------------------------- infeasible & errors

@@ -1,7 +1,12 @@
 """The ``kinopush`` command line.
 
-Exit codes: 0 ok, 1 run failed (the message names the service), 2 bad input (scenario or
-arguments: the message names the field and the allowed range), 3 infeasible plan, 130 Ctrl-C.
+Exit codes (README, "Exit codes"; kinopush.verdict): 0 ok, 1 a service failed (named), 2 bad
+input (scenario, arguments, run name, an existing run directory without --force: the message
+names the field and the allowed range), 3 infeasible plan, 4 the robot fell, 5 real-time
+deadline misses above 1 % of the ticks, 6 services did not join (both sides' run ids named),
+7 network (port in use, router unreachable: the endpoint named), 8 output not writable,
+130/143 interrupted (SIGINT/SIGTERM), 141 broken pipe. Every expected failure is one line on
+stderr.
 """
 from __future__ import annotations
 
@@ -11,8 +16,37 @@ import logging
 import sys
 from pathlib import Path
 
-EXIT_OK, EXIT_FAIL, EXIT_INPUT, EXIT_INFEASIBLE = 0, 1, 2, 3
+from kinopush.verdict import EXIT_BROKEN_PIPE, EXIT_CODES, EXIT_INPUT, EXIT_OK
+
+EXIT_FAIL, EXIT_DID_NOT_JOIN = EXIT_CODES["service_failed"], EXIT_CODES["did_not_join"]
+EXIT_NETWORK, EXIT_UNWRITABLE = EXIT_CODES["network"], EXIT_CODES["unwritable"]
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+class CliError(Exception):
+    """An expected failure: one line on stderr, then exit ``code``."""
+
+    def __init__(self, message: str, *, code: int):
+        super().__init__(message)
+        self.code = code
+
+
+def _run_id(value: str) -> str:
+    """argparse type of --run: a valid run id (exit 2 otherwise)."""
+    from kinopush.scenario import run_id_problem
+
+    why = run_id_problem(value)
+    if why:
+        raise argparse.ArgumentTypeError(f"{value!r}: allowed {why}")
+    return value
+
+
+def _warn_exposed(endpoint: str, what: str) -> None:
+    from kinopush.transport import is_loopback
+
+    if not is_loopback(endpoint):
+        print(f"kinopush: warning: {what} listens on {endpoint}, reachable from other machines; "
+              f"anyone who reaches it can command the robot unless --secure is on", file=sys.stderr)
 
 
 def _load(path: str, overrides: dict | None = None):
@@ -24,71 +58,128 @@ def _load(path: str, overrides: dict | None = None):
     return sc
 
 
-def _overrides(args) -> dict:
+def _overrides(args, *, with_name: bool = True) -> dict:
     o: dict = {}
     if getattr(args, "duration", None) is not None:
         o.setdefault("run", {})["duration"] = args.duration
     if getattr(args, "timing", None):
         o.setdefault("run", {})["timing"] = args.timing
-    if getattr(args, "run", None):
+    if with_name and getattr(args, "run", None):
         o.setdefault("run", {})["name"] = args.run
     return o
 
 
-def cmd_run(args) -> int:
+def _claim(args, sc, *, key_prefix_from_run: bool = True):
+    """Claim the run directory: (scenario with the run id as its key prefix, RunDir)."""
+    from kinopush.recording import claim_run_dir
+
+    rd = claim_run_dir(Path(args.out), name=sc.run.name, run_id=args.run, force=args.force)
+    if key_prefix_from_run and rd.run_id != sc.run.name:
+        sc = sc.with_overrides(run={"name": rd.run_id})
+    return sc, rd
+
+
+def _secure_arg(args):
+    """--secure [DIR] / KINOPUSH_SECURE: a credentials directory, "auto" (fresh ones), or None."""
+    from kinopush.security import secure_dir
+
+    return getattr(args, "secure", None) or (str(secure_dir(None)) if secure_dir(None) else None)
+
+
+def _finish(cmd: str, summary: dict, out: Path) -> int:
     from kinopush.summary import format_summary
+    from kinopush.verdict import exit_code
 
-    sc = _load(args.scenario, _overrides(args))
-    out = Path(args.out) / sc.run.name
-    if args.runner == "inprocess":
-        from kinopush.runner import run_inprocess
-
-        run_inprocess(sc, run_dir=out)
-        summary = json.loads((out / "summary.json").read_text())
-    else:
-        from kinopush.launcher import RunFailed, run_multiprocess
-
-        try:
-            summary = run_multiprocess(sc, run_dir=out)
-        except RunFailed as exc:
-            print(f"kinopush run: FAILED: {exc}", file=sys.stderr)
-            s = out / "summary.json"
-            if s.exists():
-                print(format_summary(json.loads(s.read_text())))
-            print(f"recording: {out / 'run.mcap'}", file=sys.stderr)
-            return 130 if "Ctrl-C" in str(exc) else EXIT_FAIL
-    print(format_summary(summary))
+    if summary.get("ticks"):
+        print(format_summary(summary))
     print(f"run directory: {out}")
-    return EXIT_OK
+    rc = exit_code(summary)
+    if rc:
+        print(f"kinopush {cmd}: {summary['reasons'][0]['message']}", file=sys.stderr)
+    return rc
+
+
+def cmd_run(args) -> int:
+    import shutil
+    import tempfile
+
+    sc = _load(args.scenario, _overrides(args, with_name=False))
+    sc, rd = _claim(args, sc)
+    out = rd.path
+    try:
+        if args.runner == "inprocess":
+            from kinopush.runner import run_inprocess
+
+            print(f"run {rd.run_id} (in process): {out}", flush=True)
+            run_inprocess(sc, run_dir=out)
+            return _finish("run", json.loads((out / "summary.json").read_text()), out)
+        from kinopush.launcher import RunFailed, free_port, run_multiprocess
+        from kinopush.security import init
+
+        endpoint = args.listen or f"tcp/127.0.0.1:{free_port()}"
+        _warn_exposed(endpoint, "the run's router")
+        secure, tmp = _secure_arg(args), None
+        if secure == "auto":  # fresh credentials for this run only, removed after it
+            tmp = tempfile.mkdtemp(prefix="kinopush-secure-")
+            secure = init(Path(tmp))
+        print(f"run {rd.run_id}: router {endpoint}{' (secure)' if secure else ''}, directory {out}",
+              flush=True)
+        try:
+            summary = run_multiprocess(sc, run_dir=out, endpoint=endpoint,
+                                       secure=Path(secure) if secure else None)
+        except RunFailed as exc:
+            summary = exc.summary or {"reasons": [{"message": str(exc), "exit_code": EXIT_FAIL}]}
+        finally:
+            if tmp:
+                shutil.rmtree(tmp, ignore_errors=True)
+        return _finish("run", summary, out)
+    finally:
+        rd.release()
 
 
 def cmd_supervise(args) -> int:
     from kinopush.launcher import RunFailed, run_multiprocess
-    from kinopush.summary import format_summary
 
-    sc = _load(args.scenario, _overrides(args))
-    out = Path(args.out) / sc.run.name
+    sc = _load(args.scenario, _overrides(args, with_name=False))
+    if args.run:
+        sc = sc.with_overrides(run={"name": args.run})
+    # the services started elsewhere use the scenario's run id: the key prefix stays; only
+    # the directory is made unique (without --run)
+    sc, rd = _claim(args, sc, key_prefix_from_run=False)
+    secure = _secure_arg(args)
+    print(f"supervising run {sc.run.name} at {args.connect}: {rd.path}", flush=True)
     try:
-        summary = run_multiprocess(sc, run_dir=out, spawn=False, connect=args.connect)
+        summary = run_multiprocess(sc, run_dir=rd.path, spawn=False, connect=args.connect,
+                                   secure=Path(secure) if secure else None)
     except RunFailed as exc:
-        print(f"kinopush supervise: FAILED: {exc}", file=sys.stderr)
-        return EXIT_FAIL
-    print(format_summary(summary))
-    print(f"run directory: {out}")
-    return EXIT_OK
+        summary = exc.summary or {"reasons": [{"message": str(exc), "exit_code": EXIT_FAIL}]}
+    finally:
+        rd.release()
+    return _finish("supervise", summary, rd.path)
 
 
 def cmd_service(args) -> int:
+    import signal
+
     from kinopush.node import ServiceError
+    from kinopush.security import client_config, secure_dir
     from kinopush.transport import ZenohTransport
 
     sc = _load(args.scenario, _overrides(args))
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {args.name} %(levelname)s %(message)s")
-    t = ZenohTransport(connect=[args.connect], mode=args.zenoh_mode,
-                       listen=[args.listen] if args.zenoh_mode == "peer" else None)
-    import signal
+    secure = secure_dir(args.secure)
+    mode = args.zenoh_mode
+    if secure and mode == "peer":
+        mode = "client"  # through the router only: peer links would bypass its access control
+    if mode == "peer":
+        _warn_exposed(args.listen, f"service {args.name}")
+    t = ZenohTransport(connect=[args.connect], mode=mode,
+                       listen=[args.listen] if mode == "peer" else None,
+                       extra=client_config(secure, args.name) if secure else None)
+    got = {}
 
-    def _term(*_):
+    def _term(signum, _frame):
+        got["signum"] = signum
         raise KeyboardInterrupt
     signal.signal(signal.SIGTERM, _term)
     try:
@@ -108,9 +199,9 @@ def cmd_service(args) -> int:
         return EXIT_OK
     except ServiceError as exc:
         logging.error("%s (blames: %s)", exc, exc.service)
-        return EXIT_FAIL
+        return EXIT_CODES.get(exc.code, EXIT_FAIL)
     except KeyboardInterrupt:
-        return 130
+        return 128 + got.get("signum", signal.SIGINT)
     finally:
         t.close()
 
@@ -121,7 +212,10 @@ def cmd_echo(args) -> int:
     from kinopush.protocol import DecodeError, decode
     from kinopush.transport import ZenohTransport
 
-    t = ZenohTransport(connect=[args.connect])
+    from kinopush.security import OBSERVER, client_config, secure_dir
+
+    secure = secure_dir(args.secure)
+    t = ZenohTransport(connect=[args.connect], extra=client_config(secure, OBSERVER) if secure else None)
     n = {"count": 0}
     done = threading.Event()
 
@@ -151,10 +245,14 @@ def cmd_echo(args) -> int:
 def cmd_router(args) -> int:
     import time
 
+    from kinopush.security import router_config, secure_dir
     from kinopush.transport import open_router
 
-    r = open_router(listen=args.listen)
-    print(f"zenoh router listening on {args.listen}", flush=True)
+    _warn_exposed(args.listen, "the router")
+    secure = secure_dir(args.secure)
+    r = open_router(listen=args.listen, extra=router_config(secure) if secure else None)
+    print(f"zenoh router listening on {args.listen}{' (secure: ' + str(secure) + ')' if secure else ''}",
+          flush=True)
     try:
         while True:
             time.sleep(3600)
@@ -162,6 +260,37 @@ def cmd_router(args) -> int:
         pass
     finally:
         r.close()
+    return EXIT_OK
+
+
+def cmd_recover(args) -> int:
+    from kinopush.recording import recover
+
+    p = Path(args.run)
+    if not p.exists() and not p.is_absolute() and (Path(args.out) / args.run).exists():
+        p = Path(args.out) / args.run
+    mcap = p / "run.mcap" if p.is_dir() else p
+    if not mcap.is_file():
+        raise CliError(f"kinopush recover: no recording at {mcap}", code=EXIT_INPUT)
+    try:
+        r = recover(mcap)
+    except OSError as exc:
+        raise CliError(f"kinopush recover: cannot rewrite {mcap}: {exc.strerror or exc}",
+                       code=EXIT_UNWRITABLE) from None
+    if r.was_complete:
+        print(f"{r.path}: complete, {r.messages} messages: nothing to recover")
+    else:
+        print(f"recovered {r.path}: {r.messages} messages, {r.unreadable} unreadable record(s) "
+              f"lost; the damaged file is kept as {r.damaged}")
+    return EXIT_OK
+
+
+def cmd_secure(args) -> int:
+    from kinopush.security import init
+
+    d = init(Path(args.dir))
+    print(f"credentials for {', '.join(sorted(p.stem for p in d.glob('*.key')))} and the router's "
+          f"settings (passwords.txt, zenohd.json5) in {d}; use: --secure {d} or KINOPUSH_SECURE={d}")
     return EXIT_OK
 
 
@@ -191,6 +320,10 @@ def cmd_bench(args, rest) -> int:
     return main_bench_run(rest)
 
 
+SECURE_HELP = ("authenticate with the credentials in DIR (kinopush secure init; or "
+               "KINOPUSH_SECURE=DIR): the router lets each service publish only its own keys")
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="kinopush", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -198,26 +331,36 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("scenario")
     r.add_argument("--runner", choices=("multiprocess", "inprocess"), default="multiprocess")
     r.add_argument("--out", default="runs", help="parent of the run directory (default: runs/)")
-    r.add_argument("--run", help="run id (default: the scenario's run.name)")
+    r.add_argument("--run", type=_run_id, help="run id: key prefix and directory name (default: "
+                   "the scenario's run.name + a timestamp, unique)")
+    r.add_argument("--force", action="store_true", help="replace the run directory of --run if it exists")
+    r.add_argument("--listen", help="the run's router endpoint (default: a free loopback port)")
+    r.add_argument("--secure", nargs="?", const="auto", metavar="DIR",
+                   help="authentication + access control; without DIR: fresh credentials for this run")
     r.add_argument("--duration", type=float, help="override run.duration, s")
     r.add_argument("--timing", choices=("lockstep", "realtime"), help="override run.timing")
     s = sub.add_parser("service", help="run one service process (joins a Zenoh router)")
     s.add_argument("name", choices=("plant", "planner", "controller", "mapper"))
     s.add_argument("--scenario", required=True)
     s.add_argument("--connect", default=DEFAULT_ENDPOINT, help=f"router endpoint (default {DEFAULT_ENDPOINT})")
-    s.add_argument("--run", help="run id (default: the scenario's run.name)")
+    s.add_argument("--run", type=_run_id, help="run id (default: the scenario's run.name)")
     s.add_argument("--duration", type=float)
     s.add_argument("--timing", choices=("lockstep", "realtime"))
     s.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
                    help="peer (default): direct links between services, discovered through the "
-                        "router; client: all traffic through the router (e.g. across containers)")
+                        "router; client: all traffic through the router (e.g. across containers; "
+                        "always with --secure)")
     s.add_argument("--listen", default="tcp/127.0.0.1:0",
                    help="peer mode: endpoint this service listens on (default: an ephemeral loopback port)")
+    s.add_argument("--secure", metavar="DIR", help=SECURE_HELP)
     su = sub.add_parser("supervise", help="publish the task and record a run of services started elsewhere")
     su.add_argument("scenario")
     su.add_argument("--connect", default=DEFAULT_ENDPOINT)
     su.add_argument("--out", default="runs")
-    su.add_argument("--run", help="run id (default: the scenario's run.name)")
+    su.add_argument("--run", type=_run_id, help="run id (default: the scenario's run.name; the "
+                    "directory then gets a timestamp)")
+    su.add_argument("--force", action="store_true", help="replace the run directory of --run if it exists")
+    su.add_argument("--secure", metavar="DIR", help=SECURE_HELP)
     su.add_argument("--duration", type=float)
     su.add_argument("--timing", choices=("lockstep", "realtime"))
     e = sub.add_parser("echo", help="print decoded messages of a key expression")
@@ -226,10 +369,22 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--count", type=int, default=0, help="stop after N messages")
     e.add_argument("--timeout", type=float, default=0.0, help="stop after T s")
     e.add_argument("--json", action="store_true")
+    e.add_argument("--secure", metavar="DIR", help="log in as 'observer' (read-only) with the "
+                   "credentials in DIR (or KINOPUSH_SECURE)")
     ro = sub.add_parser("router", help="run a Zenoh router (Python session in router mode)")
-    ro.add_argument("--listen", default="tcp/0.0.0.0:7447")
+    ro.add_argument("--listen", default=DEFAULT_ENDPOINT,
+                    help=f"default {DEFAULT_ENDPOINT} (this machine only; another address warns)")
+    ro.add_argument("--secure", metavar="DIR", help="authenticate sessions with the passwords in "
+                    "DIR and enforce the manifest's publishers (or KINOPUSH_SECURE)")
     v = sub.add_parser("validate", help="check a scenario file and print it with defaults")
     v.add_argument("scenario")
+    rc = sub.add_parser("recover", help="rewrite a damaged (cut short) run.mcap as a complete one")
+    rc.add_argument("run", help="run directory, run.mcap path, or run id under --out")
+    rc.add_argument("--out", default="runs")
+    se = sub.add_parser("secure", help="security: 'kinopush secure init DIR' writes credentials "
+                        "and the router's access control")
+    se.add_argument("action", choices=("init",))
+    se.add_argument("dir")
     sub.add_parser("plan", help="solve the pushing pose (see kinopush plan --help)", add_help=False)
     b = sub.add_parser("bench", help="benchmarks: run | plan | mpc | fmu", add_help=False)
     b.add_argument("what", choices=("run", "plan", "mpc", "fmu"))
@@ -241,10 +396,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    from kinopush.scenario import ScenarioError
-
-    argv = list(sys.argv[1:] if argv is None else argv)
+def _dispatch(argv: list[str]) -> int:
     if argv and argv[0] == "plan":
         from kinopush.planner.cli import main_plan
         return main_plan(argv[1:])
@@ -260,19 +412,53 @@ def main(argv: list[str] | None = None) -> int:
     p = build_parser()
     if argv and argv[0] == "bench":
         args, rest = p.parse_known_args(argv[:2])
-        rest = argv[2:]
-        try:
-            return cmd_bench(args, rest)
-        except ScenarioError as exc:
-            print(f"kinopush: {exc}", file=sys.stderr)
-            return EXIT_INPUT
+        return cmd_bench(args, argv[2:])
     args = p.parse_args(argv)
+    return {"run": cmd_run, "service": cmd_service, "echo": cmd_echo, "router": cmd_router,
+            "validate": cmd_validate, "supervise": cmd_supervise, "recover": cmd_recover,
+            "secure": cmd_secure}[args.cmd](args)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run a command; every expected failure is one line on stderr and its exit code."""
+    import os
+
+    from kinopush.recording import RunDirError
+    from kinopush.scenario import ScenarioError
+    from kinopush.security import SecurityError
+    from kinopush.transport import TransportError
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    cmd = argv[0] if argv else ""
     try:
-        return {"run": cmd_run, "service": cmd_service, "echo": cmd_echo, "router": cmd_router,
-                "validate": cmd_validate, "supervise": cmd_supervise}[args.cmd](args)
+        return _dispatch(argv)
     except ScenarioError as exc:
         print(f"kinopush: {exc}", file=sys.stderr)
         return EXIT_INPUT
+    except CliError as exc:
+        print(exc, file=sys.stderr)
+        return exc.code
+    except RunDirError as exc:
+        print(f"kinopush {cmd}: {exc}", file=sys.stderr)
+        return EXIT_UNWRITABLE if exc.kind == "unwritable" else EXIT_INPUT
+    except TransportError as exc:
+        print(f"kinopush {cmd}: {exc}", file=sys.stderr)
+        return EXIT_NETWORK
+    except SecurityError as exc:
+        print(f"kinopush {cmd}: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except BrokenPipeError:
+        # the reader went away (`kinopush plan --json | head`): no traceback, and none at exit
+        # when Python flushes stdout
+        try:
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except OSError:
+            pass
+        print(f"kinopush {cmd}: output closed early (broken pipe)", file=sys.stderr)
+        return EXIT_BROKEN_PIPE
+    except KeyboardInterrupt:
+        print(f"kinopush {cmd}: interrupted (Ctrl-C)", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ import threading
 import time
 from collections import deque
 
-from kinopush.protocol import DecodeError, decode, load_manifest, message_types, peek_tick
+from kinopush.protocol import DecodeError, decode, load_manifest, message_types
 
 STARTING, READY, RUNNING, DONE, ERROR = range(5)
 STATE_NAMES = ("starting", "ready", "running", "done", "error")
@@ -21,9 +21,26 @@ STATE_NAMES = ("starting", "ready", "running", "done", "error")
 class ServiceError(RuntimeError):
     """A service cannot go on; ``service`` names the culprit (may be another service)."""
 
+    code = "service_failed"
+
     def __init__(self, message: str, *, service: str):
         super().__init__(message)
         self.service = service
+
+
+class DidNotJoin(ServiceError):
+    """Services a service waits for did not join its run (the message names the run ids seen)."""
+
+    code = "did_not_join"
+
+
+def other_runs_text(seen: dict[str, set], run: str, wanted=None) -> str:
+    """'; seen on run 'X': a, b' for the liveliness tokens of other run ids (a run-id mismatch)."""
+    others = {r: sorted(s if wanted is None else set(s) & set(wanted)) for r, s in seen.items() if r != run}
+    others = {r: s for r, s in others.items() if s}
+    if not others:
+        return ""
+    return "; seen on other run ids: " + ", ".join(f"'{r}' ({', '.join(s)})" for r, s in sorted(others.items()))
 
 
 class Inbox:
@@ -31,7 +48,7 @@ class Inbox:
 
     def __init__(self, *, type_name: str, key: str, log: logging.Logger, maxlen: int = 4096,
                  tick_filter=None):
-        self.tick_filter = tick_filter  # skip (without decoding) frames whose tick fails it
+        self.tick_filter = tick_filter  # keep only (valid) frames whose tick passes it
         self.type_name = type_name
         self.key = key
         self.log = log
@@ -43,10 +60,6 @@ class Inbox:
         self._cv = threading.Condition()
 
     def on_payload(self, key: str, payload: bytes) -> None:
-        if self.tick_filter is not None:
-            tick = peek_tick(payload)
-            if tick is not None and not self.tick_filter(tick):
-                return
         try:
             msg = decode(payload, expected=self.type_name)
         except DecodeError as exc:
@@ -56,6 +69,8 @@ class Inbox:
             if n <= 10 or n % 1000 == 0:
                 self.log.warning("dropped malformed message #%d on %s: %s", n, key, exc)
             return
+        if self.tick_filter is not None and not self.tick_filter(msg.tick):
+            return  # checked (a bad frame is counted) but not needed
         with self._cv:
             self.received += 1
             self._latest = msg
@@ -133,6 +148,10 @@ class NodeContext:
         self._tick = 0
         self._status_thread = None
         self.t.watch_alive(self.man.liveliness.format(run=run, service="*"), self._on_alive)
+        #: run id -> services whose liveliness token was seen (all runs: names a run-id mismatch)
+        self.seen_runs: dict[str, set] = {}
+        self.t.watch_alive(self.man.liveliness.format(run="*", service="*"), self._on_any_alive)
+        self._status_dropped = 0
         self.t.subscribe(self.man.expr("plant", "status", run=run), self._on_plant_status)
 
     # -- keys / publishing ------------------------------------------------------------
@@ -192,15 +211,28 @@ class NodeContext:
                     return
                 left = deadline - time.monotonic()
                 if left <= 0 or self.stop.is_set():
-                    raise ServiceError(f"{self.service}: {', '.join(missing)} did not join within "
-                                       f"{timeout:.1f} s", service=missing[0])
+                    raise DidNotJoin(f"{self.service}: {', '.join(missing)} did not join run "
+                                     f"'{self.run}' within {timeout:.1f} s"
+                                     + other_runs_text(self.seen_runs, self.run, services),
+                                     service=missing[0])
                 self._alive_cv.wait(min(left, 0.1))
+
+    def _on_any_alive(self, key: str, up: bool) -> None:
+        parts = key.split("/")
+        if len(parts) < 4:
+            return
+        if up:  # ever seen while waiting: a token that came and went still names the mismatch
+            with self._alive_cv:
+                self.seen_runs.setdefault(parts[1], set()).add(parts[-1])
 
     # -- status --------------------------------------------------------------------------
     def _on_plant_status(self, key: str, payload: bytes) -> None:
         try:
             st = decode(payload, expected="ServiceStatus")
-        except DecodeError:
+        except DecodeError as exc:
+            self._status_dropped += 1
+            if self._status_dropped <= 10:
+                self.log.warning("dropped malformed message on %s: %s", key, exc)
             return
         self.plant_status = st
         if st.state in (DONE, ERROR) and self.service != "plant":
@@ -208,7 +240,7 @@ class NodeContext:
 
     @property
     def dropped(self) -> int:
-        return sum(ib.dropped for ib in self.inboxes)
+        return sum(ib.dropped for ib in self.inboxes) + self._status_dropped
 
     def status(self, state: int, message: str = "", *, tick: int | None = None) -> None:
         if state in (DONE, ERROR):

@@ -61,15 +61,20 @@ def _rt(msg):
 
 def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = True,
                   cores=None) -> RunResult:
-    """Run ``sc`` to its duration in this process; optionally record to ``run_dir``."""
-    from kinopush.recording import Recorder
+    """Run ``sc`` to its duration in this process; optionally record to ``run_dir`` (with the
+    judged summary). SIGINT/SIGTERM (main thread) end the run after the current tick, with the
+    recording finished and ``error`` = 'interrupted (...)'."""
+    from kinopush.recording import Recorder, StopSignals
+    from kinopush.tasks import uses_pose_plan
+    from kinopush.verdict import Reason, apply, judge
 
     man = load_manifest()
     run = sc.run.name
     keys = {n: man.expr(*n.split("/"), run=run) for n in (
         "supervisor/task", "planner/plan", "plant/state", "plant/diag", "controller/wrench",
         "mapper/joint_cmd")}
-    rec = Recorder.create(run_dir, scenario=sc) if run_dir is not None else None
+    rec = Recorder.create(run_dir, scenario=sc, metadata={"runner": "inprocess"}) \
+        if run_dir is not None else None
     planner, controller, mapper, plant = cores or make_cores(sc)
     res = RunResult(scenario=sc, wall_s=0.0, sim_s=0.0, ticks=0, plan=None, run_dir=run_dir)
     t_ctrl, t_map, t_plant = [], [], []
@@ -79,46 +84,52 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
         # receiver's decoded copy equals ``msg``; encode only to record. (A test checks that
         # this runner's trajectory equals the Zenoh run's to the bit.)
         if rec is not None:
-            rec.write(keys[name], msg.encode(), sim_time_s=tick * sc.plant.dt)
+            rec.write_message(keys[name], msg, sim_time_s=tick * sc.plant.dt)
         return msg
 
     t0 = time.perf_counter()
+    task = None
+    stop = StopSignals()
     try:
-        task = emit("supervisor/task", task_from_scenario(sc), 0)
-        plan = emit("planner/plan", planner.solve(task=task), 0)
-        res.plan = plan
-        r = plant.reset()
-        state, diag = emit("plant/state", r.state, 0), emit("plant/diag", r.diag, 0)
-        dec = sc.decimation
-        wrench = None
-        for k in range(sc.n_ticks):
+        with stop:
+            task = emit("supervisor/task", task_from_scenario(sc), 0)
+            plan = emit("planner/plan", planner.solve(task=task), 0)
+            res.plan = plan
+            r = plant.reset()
+            state, diag = emit("plant/state", r.state, 0), emit("plant/diag", r.diag, 0)
+            dec = sc.decimation
+            wrench = None
+            for k in range(sc.n_ticks):
+                if stop.signum is not None:
+                    res.error = stop.describe()
+                    break
+                if keep:
+                    res.states.append(state)
+                    if diag is not None:
+                        res.diags.append(diag)
+                if k % dec == 0:
+                    a = time.perf_counter()
+                    wrench = emit("controller/wrench", controller.step(state=state, plan=plan, task=task), k)
+                    t_ctrl.append(time.perf_counter() - a)
+                    while controller.task_problems:
+                        log.warning("%s", controller.task_problems.pop(0))
+                    if keep:
+                        res.wrenches.append(wrench)
+                a = time.perf_counter()
+                cmd = emit("mapper/joint_cmd", mapper.step(state=state, wrench=wrench, plan=plan), k)
+                b = time.perf_counter()
+                r = plant.step(tau=cmd.tau)
+                t_plant.append(time.perf_counter() - b)
+                t_map.append(b - a)
+                if keep:
+                    res.commands.append(cmd)
+                state = emit("plant/state", r.state, k + 1)
+                diag = emit("plant/diag", r.diag, k + 1) if r.diag is not None else None
+                res.ticks = k + 1
             if keep:
                 res.states.append(state)
                 if diag is not None:
                     res.diags.append(diag)
-            if k % dec == 0:
-                a = time.perf_counter()
-                wrench = emit("controller/wrench", controller.step(state=state, plan=plan, task=task), k)
-                t_ctrl.append(time.perf_counter() - a)
-                while controller.task_problems:
-                    log.warning("%s", controller.task_problems.pop(0))
-                if keep:
-                    res.wrenches.append(wrench)
-            a = time.perf_counter()
-            cmd = emit("mapper/joint_cmd", mapper.step(state=state, wrench=wrench, plan=plan), k)
-            b = time.perf_counter()
-            r = plant.step(tau=cmd.tau)
-            t_plant.append(time.perf_counter() - b)
-            t_map.append(b - a)
-            if keep:
-                res.commands.append(cmd)
-            state = emit("plant/state", r.state, k + 1)
-            diag = emit("plant/diag", r.diag, k + 1) if r.diag is not None else None
-            res.ticks = k + 1
-        if keep:
-            res.states.append(state)
-            if diag is not None:
-                res.diags.append(diag)
     except Exception as exc:
         res.error = f"{type(exc).__name__}: {exc}"
         raise
@@ -130,9 +141,20 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
         if rec is not None:
             from kinopush.summary import summarize_states
 
-            rec.close(summary=summarize_states(res.states, res.diags, scenario=sc, wall_s=res.wall_s,
-                                               extra={"runner": "inprocess", "error": res.error,
-                                                      "timings": res.timings}) if keep else None)
+            summary = None
+            if keep:
+                summary = summarize_states(res.states, res.diags, scenario=sc, wall_s=res.wall_s,
+                                           extra={"runner": "inprocess", "error": res.error,
+                                                  "timings": res.timings})
+                failure = []
+                if stop.signum is not None:
+                    failure = [Reason.of("interrupted", res.error, exit_code=128 + stop.signum)]
+                elif res.error is not None:
+                    failure = [Reason.of("service_failed", res.error)]
+                apply(summary, judge(summary, plan=res.plan,
+                                     plan_needed=task is not None and uses_pose_plan(task),
+                                     extra=failure))
+            rec.close(summary=summary)
     return res
 
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -28,14 +29,26 @@ class ScenarioError(ValueError):
         self.allowed = allowed
 
 
-def _f(default, *, lo=None, hi=None, lo_open=False, choices=None, length=None, doc=""):
+#: run ids (the Zenoh key chunk after ``kinopush/`` and the run directory's name): letters,
+#: digits, '_' and '-' (no '/', '*', '$', '.', '?', '#', spaces)
+RUN_ID_RE = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+RUN_ID_ALLOWED = "1-64 letters, digits, '_' or '-' (one key chunk: no '/', '*', '$', '.' or spaces)"
+
+
+def run_id_problem(run_id) -> str | None:
+    """What is wrong with ``run_id`` (the allowed form), or None if it is a valid run id."""
+    return None if isinstance(run_id, str) and RUN_ID_RE.match(run_id) else RUN_ID_ALLOWED
+
+
+def _f(default, *, lo=None, hi=None, lo_open=False, choices=None, length=None, doc="",
+       pattern=None):
     return field(default=default, metadata=dict(lo=lo, hi=hi, lo_open=lo_open, choices=choices,
-                                                 length=length, doc=doc))
+                                                 length=length, doc=doc, pattern=pattern))
 
 
 @dataclass(frozen=True, kw_only=True)
 class RunConfig:
-    name: str = _f("run", doc="run id used in the Zenoh keys")
+    name: str = _f("run", doc="run id used in the Zenoh keys", pattern=RUN_ID_RE)
     duration: float = _f(10.0, lo=0.0, hi=3600.0, lo_open=True, doc="simulated time, s")
     timing: str = _f("lockstep", choices=TIMINGS)
     seed: int = _f(0, lo=0, hi=2**31 - 1)
@@ -180,6 +193,8 @@ def _build(cls, data: Any, path: str):
         elif isinstance(default, str):
             if not isinstance(v, str):
                 raise ScenarioError(p, v, "a string")
+            if md.get("pattern") is not None and not md["pattern"].match(v):
+                raise ScenarioError(p, v, RUN_ID_ALLOWED)
         elif name in _WAYPOINTS:
             n, what = _WAYPOINTS[name]
             if not isinstance(v, list) or not all(
@@ -274,8 +289,9 @@ def load_scenario(path: str | Path) -> Scenario:
     except UnicodeDecodeError:
         raise ScenarioError("<file>", str(p), "a UTF-8 text file") from None
     sc = from_dict(data, source=str(p.resolve()))
-    if sc.run.name == "run":
-        sc = dataclasses.replace(sc, run=dataclasses.replace(sc.run, name=p.stem.replace(".", "_")))
+    if sc.run.name == "run":  # the file's name, made a valid run id
+        name = re.sub(r"[^A-Za-z0-9_-]", "_", p.stem)[:64] or "run"
+        sc = dataclasses.replace(sc, run=dataclasses.replace(sc.run, name=name))
     return sc
 
 

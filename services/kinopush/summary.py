@@ -8,6 +8,7 @@ import numpy as np
 from kinopush.models import TAU_MAX
 from kinopush.robot import R_from_quat_wxyz, rpy_from_R
 from kinopush.scenario import Scenario
+from kinopush.verdict import fell
 
 
 def trajectory_arrays(states, diags=None) -> dict[str, np.ndarray]:
@@ -49,6 +50,7 @@ def summarize_states(states, diags, *, scenario: Scenario, wall_s: float, extra:
         "trunk_height_start_m": float(z[0]),
         "trunk_height_final_m": float(z[-1]),
         "trunk_height_max_dev_m": float(np.max(np.abs(dz))),
+        "trunk_height_min_m": float(np.min(z)),
         "trunk_roll_max_deg": float(np.degrees(np.max(np.abs(a["rpy_WB"][:, 0])))),
         "trunk_pitch_max_deg": float(np.degrees(np.max(np.abs(a["rpy_WB"][:, 1])))),
         "robot_xy_final_m": a["p_WB"][-1, :2].tolist(),
@@ -58,7 +60,7 @@ def summarize_states(states, diags, *, scenario: Scenario, wall_s: float, extra:
         "box_yaw_final_deg": float(np.degrees(a["yaw_WO"][-1])),
         "tau_applied_max_ratio": float(np.max(np.abs(a["tau"]) / TAU_MAX)),
         "tau_cmd_max_ratio": float(np.max(a["tau_cmd_ratio"])) if "tau_cmd_ratio" in a else None,
-        "fell": bool(np.min(z) < 0.3 or np.max(np.abs(a["rpy_WB"][:, :2])) > math.radians(45)),
+        "fell": fell(a["p_WB"], a["rpy_WB"]),
     }
     out.update(extra or {})
     return out
@@ -83,6 +85,11 @@ def format_summary(s: dict) -> str:
     if s.get("transport_overhead_ms"):
         o = s["transport_overhead_ms"]
         lines.append(f"  per-tick transport overhead: median {o.get('median', 0):.3f} ms  p99 {o.get('p99', 0):.3f} ms")
+    if s.get("dropped"):
+        lines.append("  dropped bad frames: " + ", ".join(f"{k} {v}" for k, v in s["dropped"].items()))
     if s.get("error"):
         lines.append(f"  ERROR: {s['error']}")
+    if "ok" in s:
+        lines.append("  verdict: ok" if s["ok"] else "  verdict: NOT OK: " + "; ".join(
+            r["message"] for r in s.get("reasons", [])))
     return "\n".join(lines)

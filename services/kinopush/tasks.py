@@ -27,3 +27,10 @@ def mode_name(task) -> str:
 
 def approach_name(task) -> str:
     return APPROACHES[int(task.approach)]
+
+
+def uses_pose_plan(task) -> bool:
+    """Whether the controller tracks the planner's pushing pose for this task (a push of a box
+    with a "+pose" approach); otherwise an infeasible plan does not matter."""
+    return float(task.box_mass_kg) > 0 and MODES[int(task.mode)] == "push" and \
+        APPROACHES[int(task.approach)].endswith("+pose")

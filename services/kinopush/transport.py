@@ -28,8 +28,39 @@ class Transport:
     def close(self) -> None: ...
 
 
-def zenoh_config(*, mode: str, connect: list[str] | None = None, listen: list[str] | None = None):
-    """A Zenoh config with multicast scouting off and explicit endpoints (see FACTS)."""
+#: how long a session tries to reach its router before it gives up, ms (then the command
+#: fails naming the endpoint: "router unreachable", exit 7)
+CONNECT_TIMEOUT_MS = 3000
+
+
+class TransportError(RuntimeError):
+    """A session that cannot be opened. ``kind``: "listen" (e.g. the port is in use) or
+    "connect" (no router at the endpoint, or it refused the credentials); ``endpoint``."""
+
+    def __init__(self, message: str, *, kind: str, endpoint: str | None):
+        super().__init__(message)
+        self.kind = kind
+        self.endpoint = endpoint
+
+
+def is_loopback(endpoint: str) -> bool:
+    """Whether a Zenoh endpoint (``tcp/HOST:PORT``) is reachable from this machine only."""
+    import ipaddress
+
+    host = endpoint.split("/", 1)[-1].split("#", 1)[0].rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+def zenoh_config(*, mode: str, connect: list[str] | None = None, listen: list[str] | None = None,
+                 extra: dict | None = None):
+    """A Zenoh config with multicast scouting off and explicit endpoints (see FACTS). A session
+    that connects tries for CONNECT_TIMEOUT_MS, then fails. ``extra``: more settings, config
+    path -> value (e.g. the credentials of kinopush.security)."""
     import json
 
     import zenoh
@@ -39,9 +70,36 @@ def zenoh_config(*, mode: str, connect: list[str] | None = None, listen: list[st
     conf.insert_json5("scouting/multicast/enabled", "false")
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
+        conf.insert_json5("connect/timeout_ms", str(CONNECT_TIMEOUT_MS))
+        conf.insert_json5("connect/exit_on_failure", "true")
     if listen is not None:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
+    for path, value in (extra or {}).items():
+        conf.insert_json5(path, json.dumps(value))
     return conf
+
+
+def open_session(*, mode: str, connect: list[str] | None = None, listen: list[str] | None = None,
+                 extra: dict | None = None):
+    """``zenoh.open`` that fails with a :class:`TransportError` naming the endpoint."""
+    import zenoh
+
+    try:
+        return zenoh.open(zenoh_config(mode=mode, connect=connect, listen=listen, extra=extra))
+    except zenoh.ZError as exc:
+        text = str(exc)
+        if "already in use" in text or "listener" in text:
+            ep = ", ".join(listen or [])
+            why = "address already in use" if "already in use" in text else text.split(" at /")[0]
+            raise TransportError(f"cannot listen on {ep}: {why}", kind="listen", endpoint=ep) from None
+        if "connect" in text.lower():
+            ep = ", ".join(connect or [])
+            auth = " or it refused the credentials" if extra and any("auth" in k for k in extra) else ""
+            raise TransportError(f"cannot reach the Zenoh router at {ep} within "
+                                 f"{CONNECT_TIMEOUT_MS / 1000:g} s (is it running?{auth})",
+                                 kind="connect", endpoint=ep) from None
+        raise TransportError(f"cannot open a Zenoh session: {text.split(' at /')[0]}",
+                             kind="connect", endpoint=None) from None
 
 
 class ZenohTransport(Transport):
@@ -49,11 +107,11 @@ class ZenohTransport(Transport):
     blocking congestion control, so lockstep never loses a tick to batching or dropping."""
 
     def __init__(self, *, connect: list[str] | None = None, mode: str = "client",
-                 listen: list[str] | None = None):
+                 listen: list[str] | None = None, extra: dict | None = None):
         import zenoh
 
         self._z = zenoh
-        self.session = zenoh.open(zenoh_config(mode=mode, connect=connect, listen=listen))
+        self.session = open_session(mode=mode, connect=connect, listen=listen, extra=extra)
         self._pubs: dict[str, object] = {}
         self._keep: list[object] = []  # subscribers, tokens, queryables must stay referenced
         self._lock = threading.Lock()
@@ -118,11 +176,9 @@ class ZenohTransport(Transport):
             pass
 
 
-def open_router(*, listen: str):
+def open_router(*, listen: str, extra: dict | None = None):
     """A Zenoh router session in this process (no zenohd binary needed)."""
-    import zenoh
-
-    return zenoh.open(zenoh_config(mode="router", listen=[listen]))
+    return open_session(mode="router", listen=[listen], extra=extra)
 
 
 def _match(pattern: str, key: str) -> bool:

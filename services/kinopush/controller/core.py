@@ -50,6 +50,7 @@ from kinopush.models import TAU_MAX, home_qpos
 from kinopush.protocol import message_types
 from kinopush.robot import PinRobot, R_from_quat_wxyz, mj_to_pin_q, mj_to_pin_v, rpy_from_R
 from kinopush.scenario import Scenario
+from kinopush.tasks import uses_pose_plan
 
 from .gait import GAIT_PERIOD, clamp_foothold, foothold, gait_start_time, phase_at, stance_of_phase
 from .mpc import NU, NX, LocoManipMPC, MpcParams, Rz, S_inv, StageData
@@ -231,7 +232,7 @@ class ControllerCore:
         self.approach = int(task.approach)
         self.has_box = float(task.box_mass_kg) > 0 and self.mode == MODE_PUSH
         self.loco_manip = self.has_box and self.approach in (0, 1)
-        use_plan = self.has_box and self.approach in (0, 2)
+        use_plan = uses_pose_plan(task)
         self.pose = NominalPose(com_home=self.com_home, feet_home=self.feet_home, task=task if self.has_box else None,
                                 plan=plan, use_plan=use_plan)
         l, w, h = task.box_size_m

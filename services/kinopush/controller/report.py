@@ -93,12 +93,13 @@ def path_velocity(waypoints, t) -> np.ndarray:
 def outcome(name, r) -> dict:
     from kinopush.models import TAU_MAX
     from kinopush.summary import trajectory_arrays
+    from kinopush.verdict import fell as robot_fell
 
     sc = r.scenario
     a = trajectory_arrays(r.states, r.diags)
     z = a["p_WB"][:, 2]
     rp = np.degrees(np.max(np.abs(a["rpy_WB"][:, :2])))
-    fell = bool(np.min(z) < 0.3 or rp > 45)
+    fell = robot_fell(a["p_WB"], a["rpy_WB"])
     v_cmd = sc.command.velocity[0] if sc.command.mode in ("walk", "push") else 0.0
     m = a["t"] >= sc.command.start_time + 1.0
     if sc.command.mode == "push":
