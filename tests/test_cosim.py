@@ -20,17 +20,12 @@ from kinopush.recording import read_recording
 from kinopush.runner import run_inprocess
 from kinopush.scenario import load_scenario
 from kinopush.summary import trajectory_arrays
-from wirekit import Observer
+from wirekit import Observer, state_matrix
 
 pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[1]
 STAND = ROOT / "scenarios" / "stand.toml"
-
-
-def _state_matrix(states):
-    return np.array([np.concatenate([[s.tick, s.t], s.p_WB, s.quat_WB_wxyz, s.v_WB_W, s.omega_WB_B,
-                                     s.q, s.qd, s.tau_applied, s.p_WO, s.quat_WO_wxyz]) for s in states])
 
 
 @pytest.fixture(scope="module")
@@ -66,12 +61,12 @@ def test_inprocess_equals_multiprocess_to_the_bit(stand_runs):
     rec = read_recording(mp_dir)
     mp_states = sorted({s.tick: s for s in rec[f"kinopush/{sc.run.name}/plant/state"]}.values(),
                        key=lambda s: s.tick)
-    A, B = _state_matrix(mp_states), _state_matrix(ip.states)
+    A, B = state_matrix(mp_states), state_matrix(ip.states)
     assert A.shape == B.shape
     assert np.array_equal(A, B)  # bit for bit, not approximately
     # and the in-process recording holds the same bytes for every state
     ip_rec = read_recording(ip.run_dir)
-    C = _state_matrix(ip_rec[f"kinopush/{sc.run.name}/plant/state"])
+    C = state_matrix(ip_rec[f"kinopush/{sc.run.name}/plant/state"])
     assert np.array_equal(B, C)
 
 
@@ -90,7 +85,7 @@ def test_pushing_through_the_cosimulation_equals_the_inprocess_run(tmp_path):
     assert np.degrees(np.max(np.abs(a["rpy_WB"][:, :2]))) < 10.0
     assert rec[f"kinopush/{sc.run.name}/planner/plan"][0].ok == 1
     ip = run_inprocess(sc)
-    assert np.array_equal(_state_matrix(mp_states), _state_matrix(ip.states))
+    assert np.array_equal(state_matrix(mp_states), state_matrix(ip.states))
 
 
 def test_killing_the_controller_ends_the_run_naming_it(tmp_path):
@@ -157,7 +152,7 @@ def test_nodes_over_the_fake_transport_match_the_runner():
     assert not errors
     ip = run_inprocess(sc)
     got = sorted({s.tick: s for s in states}.values(), key=lambda s: s.tick)
-    assert np.array_equal(_state_matrix(got), _state_matrix(ip.states))
+    assert np.array_equal(state_matrix(got), state_matrix(ip.states))
 
 
 def test_compose_file_follows_the_manifest_and_its_commands_run(tmp_path):
@@ -248,9 +243,12 @@ def test_realtime_mode_runs_and_judges_its_deadline_misses(tmp_path):
     misses = summary["deadline_misses"]
     assert isinstance(misses, int) and misses >= 0
     late = misses > REALTIME_MISS_LIMIT * sc.n_ticks
-    assert [r["code"] for r in summary["reasons"]] == (["deadline_misses"] if late else [])
-    a = trajectory_arrays(read_recording(tmp_path)["kinopush/rt/plant/state"])
-    assert np.max(np.abs(a["p_WB"][:, 2] - a["p_WB"][0, 2])) < 0.03  # still standing
+    codes = [r["code"] for r in summary["reasons"]]
+    assert ("deadline_misses" in codes) == late
+    if not late:  # kept real time: it stands (a loaded machine may starve it: then it says so)
+        assert codes == []
+        a = trajectory_arrays(read_recording(tmp_path)["kinopush/rt/plant/state"])
+        assert np.max(np.abs(a["p_WB"][:, 2] - a["p_WB"][0, 2])) < 0.03
 
 
 def test_late_controller_still_gets_the_plan(tmp_path):

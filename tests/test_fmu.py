@@ -331,6 +331,7 @@ def test_fmu_friction_not_cosimulation(fmu_path, tmp_path):
 
 # --- build -------------------------------------------------------------------------------
 
+@pytest.mark.slow  # builds the FMU twice
 def test_stale_check_rebuilds(tmp_path):
     src = tmp_path / "src"
     shutil.copytree(fbuild.SRC_DIR, src, ignore=shutil.ignore_patterns("build", "reference"))

@@ -8,6 +8,8 @@ from kinopush.runner import run_inprocess
 from kinopush.scenario import load_scenario
 from kinopush.summary import trajectory_arrays
 
+pytestmark = pytest.mark.slow  # whole scenario runs (pytest -m 'not slow' skips them)
+
 PUSH = Path(__file__).resolve().parents[1] / "scenarios" / "push_10kg.toml"
 
 

@@ -20,7 +20,7 @@ from kinopush.protocol import load_manifest, message_types
 from kinopush.recording import Recorder, read_recording, recover
 from kinopush.scenario import load_scenario
 from kinopush.summary import trajectory_arrays
-from wirekit import Observer, bad_frames, manifest_keys, pids_of_run, wait_exited
+from wirekit import Observer, bad_frames, manifest_keys, pids_of_run, state_matrix, wait_exited
 
 ROOT = Path(__file__).resolve().parents[1]
 STAND = ROOT / "scenarios" / "stand.toml"
@@ -37,11 +37,6 @@ def _free_port() -> int:
 
 def _states(rec, run):
     return sorted({s.tick: s for s in rec[f"kinopush/{run}/plant/state"]}.values(), key=lambda s: s.tick)
-
-
-def _matrix(states):
-    return np.array([np.concatenate([[s.tick, s.t], s.p_WB, s.quat_WB_wxyz, s.v_WB_W, s.omega_WB_B,
-                                     s.q, s.qd, s.tau_applied, s.p_WO, s.quat_WO_wxyz]) for s in states])
 
 
 def _cli(*args, **kw):
@@ -454,7 +449,7 @@ def test_fault_injection_on_every_key_during_a_push(tmp_path):
     assert rec.complete and rec.unreadable == 0  # only valid frames were written
     got = _states(rec, run)
     ip = run_inprocess(sc)
-    assert np.array_equal(_matrix(got), _matrix(ip.states))  # the trajectory of a clean run
+    assert np.array_equal(state_matrix(got), state_matrix(ip.states))  # the trajectory of a clean run
     assert trajectory_arrays(got)["p_WB"][-1, 0] > 0.1  # it walked toward the box
 
 
@@ -529,7 +524,7 @@ def test_only_the_runs_own_services_can_command_the_robot(tmp_path):
     cmds = rec[f"kinopush/{run}/mapper/joint_cmd"]
     assert cmds and max(float(np.max(np.abs(c.tau))) for c in cmds) < 100  # none of the attacker's
     assert any(s.message == "probe" for s in rec[f"kinopush/{run}/controller/status"])  # it was connected
-    assert np.array_equal(_matrix(_states(rec, run)), _matrix(run_inprocess(sc).states))
+    assert np.array_equal(state_matrix(_states(rec, run)), state_matrix(run_inprocess(sc).states))
 
 
 # ------------------------------------------------------------------------- no wall clock
@@ -552,3 +547,26 @@ def test_no_test_reads_the_wall_clock():
                 text = ast.unparse(node.test)
                 bad += [f"{f.name}:{node.lineno}: asserts {w}" for w in _TIMING_WORDS if w in text]
     assert bad == []
+
+
+def test_compose_security_overlay_follows_the_credentials(tmp_path):
+    """docker-compose.secure.yml: each container mounts only its own key; the router gets the
+    passwords and the zenohd settings `kinopush secure init` writes (the manifest's ACL)."""
+    import yaml
+
+    from kinopush.security import ZENOHD_CONFIG, acl, identities, init
+
+    d = init(tmp_path / "secure")
+    assert {p.name for p in d.iterdir()} == {f"{w}.key" for w in identities()} | {"passwords.txt", ZENOHD_CONFIG}
+    assert all((p.stat().st_mode & 0o077) == 0 for p in d.glob("*.key"))
+    conf = json.loads("\n".join(l for l in (d / ZENOHD_CONFIG).read_text().splitlines()
+                                if not l.startswith("//")))
+    assert conf["access_control"] == acl() and conf["transport"]["auth"]["usrpwd"]["dictionary_file"] == "/secure/passwords.txt"
+    overlay = yaml.safe_load((ROOT / "docker-compose.secure.yml").read_text())["services"]
+    for name in (*load_manifest().services, "supervisor"):
+        svc = overlay[name]
+        assert svc["environment"] == {"KINOPUSH_SECURE": "/secure"}
+        assert svc["volumes"] == [f"./secure/{name}.key:/secure/{name}.key:ro"]
+    assert overlay["router"]["command"] == ["-c", f"/secure/{ZENOHD_CONFIG}"]
+    assert sorted(overlay["router"]["volumes"]) == [f"./secure/passwords.txt:/secure/passwords.txt:ro",
+                                                    f"./secure/{ZENOHD_CONFIG}:/secure/{ZENOHD_CONFIG}:ro"]

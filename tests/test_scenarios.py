@@ -10,6 +10,8 @@ from kinopush.runner import run_inprocess
 from kinopush.scenario import load_scenario
 from kinopush.summary import trajectory_arrays
 
+pytestmark = pytest.mark.slow  # whole scenario runs (pytest -m 'not slow' skips them)
+
 ROOT = Path(__file__).resolve().parents[1]
 
 

@@ -60,6 +60,7 @@ def test_cli_bad_args_exit_2(capsys, argv, needle):
     assert needle in err and ("allowed" in err or "not an integer" in err)
 
 
+@pytest.mark.slow
 def test_a_non_cubic_low_friction_setup_is_pushed():
     """Setup 1 of seed 2024: a 0.40 x 0.36 x 0.43 m, 7.8 kg box on mu_g 0.28 (none of the
     scenario files' cubes): pushed >= 2 m, yaw < 5 deg, upright, torques within limits."""
@@ -69,6 +70,7 @@ def test_a_non_cubic_low_friction_setup_is_pushed():
     assert r.box_dx_m >= 2.0 and r.box_yaw_max_deg < 5.0 and r.rp_max_deg < 10.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seed,index", [(2024, 22), (2024, 28), (7, 7)])
 def test_low_hand_setups_are_pushed(seed, index):
     """Short, grippy or short, heavy boxes the plan pushes low (hands < 0.3 m), with the robot

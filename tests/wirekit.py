@@ -51,6 +51,12 @@ def bad_frames(type_name: str, *, seed: int = 0) -> list[bytes]:
             wrong_version, bytes(rng.getrandbits(8) for _ in range(len(good)))]
 
 
+def state_matrix(states) -> np.ndarray:
+    """PlantStates as rows (tick, t and every field a trajectory holds): compare runs bit for bit."""
+    return np.array([np.concatenate([[s.tick, s.t], s.p_WB, s.quat_WB_wxyz, s.v_WB_W, s.omega_WB_B,
+                                     s.q, s.qd, s.tau_applied, s.p_WO, s.quat_WO_wxyz]) for s in states])
+
+
 def manifest_keys(run: str) -> dict[str, str]:
     """Every concrete key of a run -> its message type (status: the plant's)."""
     man = load_manifest()
