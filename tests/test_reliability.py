@@ -156,7 +156,7 @@ def test_verdict_reasons_and_their_exit_codes():
     plan = T["PosePlan"].make(ok=0, message="infeasible: too heavy")
     both = dict(late, fell=True)
     rs = judge(both, plan=plan, plan_needed=True, extra=[Reason.of("service_failed", "x")])
-    assert [r.code for r in rs] == ["service_failed", "infeasible_plan", "fell", "deadline_misses"]
+    assert [r.code for r in rs] == ["service_failed", "infeasible_plan", "deadline_misses", "fell"]
     assert exit_code(apply(both, rs)) == 1 and both["ok"] is False
     assert judge({"fell": False}, plan=plan, plan_needed=False) == []  # a stand ignores the plan
 
@@ -191,7 +191,7 @@ def test_bad_outcomes_exit_with_their_code(tmp_path):
 def test_bad_run_names_exit_2(tmp_path, name):
     r = _cli("run", STAND, "--runner", "inprocess", "--run", name, "--out", tmp_path)
     assert r.returncode == 2
-    assert "--run" in _one_line(r.stderr.splitlines()[-1]) and "letters, digits" in r.stderr
+    assert "argument --run" in _one_line(r.stderr) and "letters, digits" in r.stderr
     assert list(tmp_path.iterdir()) == []
 
 

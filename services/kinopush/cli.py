@@ -324,8 +324,14 @@ SECURE_HELP = ("authenticate with the credentials in DIR (kinopush secure init; 
                "KINOPUSH_SECURE=DIR): the router lets each service publish only its own keys")
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one line (no usage block), exit 2; --help shows the usage
+        print(f"{self.prog}: error: {message} (see {self.prog} --help)", file=sys.stderr)
+        raise SystemExit(EXIT_INPUT)
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="kinopush", description=__doc__.splitlines()[0])
+    p = _Parser(prog="kinopush", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("run", help="run a scenario (multi-process co-simulation by default)")
     r.add_argument("scenario")

@@ -451,6 +451,19 @@ def _scan(path: Path):
     yield "unreadable", bad
 
 
+def _decoded(r, channels: dict):
+    """The message of an MCAP message record, decoded by its channel's encoding; None if it
+    has no known channel or decoder, or the decoder rejects it."""
+    ch = channels.get(r.channel_id)
+    dec = DECODERS.get(ch.message_encoding) if ch is not None else None
+    if dec is None:
+        return None
+    try:
+        return dec.decode(r.data, ch.metadata.get("type"))
+    except DecodeError:
+        return None
+
+
 def read_recording(path: Path) -> Recording:
     """Decode every message of a run.mcap (or run directory): ``{key: [messages]}`` in file
     order (a :class:`Recording`: also ``unreadable``, ``complete``, ``metadata``,
@@ -465,17 +478,11 @@ def read_recording(path: Path) -> Recording:
         if kind == "channel":
             channels[r.id] = r
         elif kind == "message":
-            ch = channels.get(r.channel_id)
-            dec = DECODERS.get(ch.message_encoding) if ch is not None else None
-            if dec is None:
+            msg = _decoded(r, channels)
+            if msg is None:
                 out.unreadable += 1
                 continue
-            try:
-                msg = dec.decode(r.data, ch.metadata.get("type"))
-            except DecodeError:
-                out.unreadable += 1
-                continue
-            out.setdefault(ch.topic, []).append(msg)
+            out.setdefault(channels[r.channel_id].topic, []).append(msg)
         elif kind == "metadata":
             out.metadata[r.name] = dict(r.metadata)
         elif kind == "attachment":
@@ -529,16 +536,10 @@ def recover(path: Path, *, out: Path | None = None) -> RecoverResult:
         elif kind == "channel":
             channels[r.id] = r
         elif kind == "message":
-            ch = channels.get(r.channel_id)
-            dec = DECODERS.get(ch.message_encoding) if ch is not None else None
-            if dec is None:
+            if _decoded(r, channels) is None:
                 unreadable += 1
                 continue
-            try:
-                dec.decode(r.data, ch.metadata.get("type"))
-            except DecodeError:
-                unreadable += 1
-                continue
+            ch = channels[r.channel_id]
             if r.channel_id not in channel_ids:
                 sid = 0
                 if ch.schema_id in schemas:

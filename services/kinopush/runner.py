@@ -75,7 +75,6 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
         "mapper/joint_cmd")}
     rec = Recorder.create(run_dir, scenario=sc, metadata={"runner": "inprocess"}) \
         if run_dir is not None else None
-    planner, controller, mapper, plant = cores or make_cores(sc)
     res = RunResult(scenario=sc, wall_s=0.0, sim_s=0.0, ticks=0, plan=None, run_dir=run_dir)
     t_ctrl, t_map, t_plant = [], [], []
 
@@ -92,6 +91,7 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
     stop = StopSignals()
     try:
         with stop:
+            planner, controller, mapper, plant = cores or make_cores(sc)
             task = emit("supervisor/task", task_from_scenario(sc), 0)
             plan = emit("planner/plan", planner.solve(task=task), 0)
             res.plan = plan

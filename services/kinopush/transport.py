@@ -94,9 +94,10 @@ def open_session(*, mode: str, connect: list[str] | None = None, listen: list[st
             raise TransportError(f"cannot listen on {ep}: {why}", kind="listen", endpoint=ep) from None
         if "connect" in text.lower():
             ep = ", ".join(connect or [])
-            auth = " or it refused the credentials" if extra and any("auth" in k for k in extra) else ""
+            hint = ("is it running, and are the credentials right?" if extra and any("auth" in k for k in extra)
+                    else "is it running? a secure router also refuses sessions without --secure DIR")
             raise TransportError(f"cannot reach the Zenoh router at {ep} within "
-                                 f"{CONNECT_TIMEOUT_MS / 1000:g} s (is it running?{auth})",
+                                 f"{CONNECT_TIMEOUT_MS / 1000:g} s ({hint})",
                                  kind="connect", endpoint=ep) from None
         raise TransportError(f"cannot open a Zenoh session: {text.split(' at /')[0]}",
                              kind="connect", endpoint=None) from None

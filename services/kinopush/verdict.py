@@ -22,8 +22,9 @@ EXIT_CODES = {
     "did_not_join": 6,       # services did not join the run (the message names each side's run id)
     "service_failed": 1,     # a service stopped the run, exited or lost liveliness (named)
     "infeasible_plan": 3,    # the task needs the pushing pose and the planner found none
+    "deadline_misses": 5,    # real time: more than REALTIME_MISS_LIMIT of the ticks missed (a
+                             # robot that fell in such a run may have fallen for that reason)
     "fell": 4,               # the robot fell (see FELL_*)
-    "deadline_misses": 5,    # real time: more than REALTIME_MISS_LIMIT of the ticks missed
 }
 EXIT_INPUT = 2               # bad input: scenario, arguments, run name, existing run directory
 EXIT_BROKEN_PIPE = 141       # stdout closed early (e.g. `kinopush plan --json | head`): 128 + SIGPIPE
