@@ -35,6 +35,8 @@ def main_bench_run(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=None, help="override run.duration, s")
     ap.add_argument("--repeat", type=int, default=1)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--realtime", action="store_true",
+                    help="also run the scenario in real-time mode: its real-time factor and deadline misses")
     a = ap.parse_args(argv)
     sc = _scenario(a.scenario, a.duration)
     rows = {"inprocess": [], "multiprocess": []}
@@ -49,6 +51,11 @@ def main_bench_run(argv=None) -> int:
                 overhead.append(s["transport_overhead_ms"])
                 waits.append(s.get("plant_cmd_wait_ms"))
             timings = ip.timings
+        rt = None
+        if a.realtime:  # the figures a real-time test must not assert (kinopush.verdict judges the misses)
+            s = run_multiprocess(sc.with_overrides(run={"timing": "realtime"}), run_dir=Path(tmp) / "rt")
+            rt = {"rtf": s["real_time_factor"], "deadline_misses": s.get("deadline_misses"),
+                  "ticks": s.get("ticks"), "ok": s["ok"]}
     out = {
         "scenario": sc.run.name, "sim_time_s": sc.run.duration, "repeat": a.repeat,
         "rtf_inprocess": float(np.median(rows["inprocess"])),
@@ -59,6 +66,7 @@ def main_bench_run(argv=None) -> int:
         "plant_cmd_wait_ms": waits[-1] if waits else None,
         "inprocess_core_ms": timings,
         "targets": {"rtf_multiprocess_lockstep": 2.0, "rtf_inprocess": 10.0},
+        "realtime": rt,
     }
     if a.json:
         print(json.dumps(out, indent=2))
@@ -66,6 +74,9 @@ def main_bench_run(argv=None) -> int:
     print(f"benchmark: {sc.run.name}, {sc.run.duration:.1f} s simulated, {a.repeat} run(s) per runner")
     print(f"  in-process runner        real-time factor {out['rtf_inprocess']:6.2f}x   (target >= 10x)")
     print(f"  multi-process lockstep   real-time factor {out['rtf_multiprocess_lockstep']:6.2f}x   (target >= 2x)")
+    if rt is not None:
+        print(f"  multi-process real time  real-time factor {rt['rtf']:6.2f}x   deadline misses "
+              f"{rt['deadline_misses']} of {rt['ticks']} ticks (verdict: {'ok' if rt['ok'] else 'not ok'})")
     o = out["per_tick_transport_overhead_ms"]
     if o["median"] is not None:
         print(f"  per-tick transport overhead (plant's wait for joint_cmd minus mapper compute): "

@@ -35,7 +35,8 @@ class DidNotJoin(ServiceError):
 
 
 def other_runs_text(seen: dict[str, set], run: str, wanted=None) -> str:
-    """'; seen on run 'X': a, b' for the liveliness tokens of other run ids (a run-id mismatch)."""
+    """The text ``; seen on other run ids: 'X' (a, b)`` for tokens of the ``wanted`` services
+    seen on run ids other than ``run``: it names a run-id mismatch between two sides."""
     others = {r: sorted(s if wanted is None else set(s) & set(wanted)) for r, s in seen.items() if r != run}
     others = {r: s for r, s in others.items() if s}
     if not others:
