@@ -43,6 +43,15 @@ def _cli(*args, **kw):
     return subprocess.run([*PY, *map(str, args)], capture_output=True, text=True, env=ENV, timeout=300, **kw)
 
 
+def _main(capsys, *args):
+    """`kinopush ARGS` in this process (fast): (exit code, stdout, stderr)."""
+    from kinopush.cli import main
+
+    rc = main([str(a) for a in args])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
 def _one_line(err: str) -> str:
     lines = [l for l in err.splitlines() if l.strip()]
     assert len(lines) == 1 and "Traceback" not in err, err
@@ -170,39 +179,41 @@ def _scenario_file(tmp_path, src, name, **sections):
     return p
 
 
-def test_bad_outcomes_exit_with_their_code(tmp_path):
+def test_bad_outcomes_exit_with_their_code(tmp_path, capsys):
     """In process (fast): an infeasible plan exits 3, a fall 4; the summary says why."""
     heavy = _scenario_file(tmp_path, PUSH, "heavy", box={"mass": 150.0, "mu_ground": 1.0})
-    r = _cli("run", heavy, "--runner", "inprocess", "--duration", "0.05", "--out", tmp_path / "runs")
-    assert r.returncode == 3, r.stderr
-    assert r.stderr.strip().splitlines()[-1].startswith("kinopush run: no feasible pushing pose")
+    rc, _, err = _main(capsys, "run", heavy, "--runner", "inprocess", "--duration", "0.05", "--out", tmp_path / "runs")
+    assert rc == 3, err
+    assert err.strip().splitlines()[-1].startswith("kinopush run: no feasible pushing pose")
     s = json.loads(next((tmp_path / "runs").glob("heavy-*/summary.json")).read_text())
     assert s["ok"] is False and [x["code"] for x in s["reasons"]] == ["infeasible_plan"]
     # a 20 kg box thrown at the standing robot (a force on the box; contact does the rest)
     fall = _scenario_file(tmp_path, STAND, "fall", box={"mass": 20.0, "position": [0.8, 0.0]},
                           disturbance=[{"force": [-2000.0, 0.0, 0.0], "start": 0.05, "duration": 0.3}])
-    r = _cli("run", fall, "--runner", "inprocess", "--duration", "1.5", "--out", tmp_path / "runs")
-    assert r.returncode == 4, r.stderr
-    assert "the robot fell" in r.stderr.strip().splitlines()[-1]
+    rc, _, err = _main(capsys, "run", fall, "--runner", "inprocess", "--duration", "1.5", "--out", tmp_path / "runs")
+    assert rc == 4, err
+    assert "the robot fell" in err.strip().splitlines()[-1]
 
 
 # ------------------------------------------------------------------------- run ids and dirs
 @pytest.mark.parametrize("name", ["../escape/x", "a*b", "a$b", "a/b", "..", "a b", ""])
-def test_bad_run_names_exit_2(tmp_path, name):
-    r = _cli("run", STAND, "--runner", "inprocess", "--run", name, "--out", tmp_path)
-    assert r.returncode == 2
-    assert "argument --run" in _one_line(r.stderr) and "letters, digits" in r.stderr
+def test_bad_run_names_exit_2(tmp_path, capsys, name):
+    with pytest.raises(SystemExit) as ei:
+        _main(capsys, "run", STAND, "--runner", "inprocess", "--run", name, "--out", tmp_path)
+    err = capsys.readouterr().err
+    assert ei.value.code == 2
+    assert "argument --run" in _one_line(err) and "letters, digits" in err
     assert list(tmp_path.iterdir()) == []
 
 
-def test_a_bad_run_name_in_the_scenario_exits_2(tmp_path):
+def test_a_bad_run_name_in_the_scenario_exits_2(tmp_path, capsys):
     p = tmp_path / "s.toml"
     p.write_text(STAND.read_text().replace('name = "stand"', 'name = "../escape"'))
-    r = _cli("validate", p)
-    assert r.returncode == 2 and "run.name" in _one_line(r.stderr)
+    rc, _, err = _main(capsys, "validate", p)
+    assert rc == 2 and "run.name" in _one_line(err)
 
 
-def test_runs_never_collide(tmp_path):
+def test_runs_never_collide(tmp_path, capsys):
     from kinopush.recording import RunDirError, claim_run_dir
 
     a = claim_run_dir(tmp_path, name="stand")
@@ -214,14 +225,13 @@ def test_runs_never_collide(tmp_path):
     a.release()
     b.release()
     out = tmp_path / "runs"
-    r = _cli("run", STAND, "--runner", "inprocess", "--duration", "0.01", "--run", "same", "--out", out)
-    assert r.returncode == 0, r.stderr
-    r = _cli("run", STAND, "--runner", "inprocess", "--duration", "0.01", "--run", "same", "--out", out)
-    assert r.returncode == 2 and "exists" in _one_line(r.stderr) and "--force" in r.stderr
-    r = _cli("run", STAND, "--runner", "inprocess", "--duration", "0.02", "--run", "same", "--out", out, "--force")
-    assert r.returncode == 0 and json.loads((out / "same" / "summary.json").read_text())["ticks"] == 20
-    r = _cli("run", STAND, "--runner", "inprocess", "--duration", "0.01", "--out", out)
-    assert r.returncode == 0
+    run = ("run", STAND, "--runner", "inprocess", "--out", out)
+    assert _main(capsys, *run, "--duration", "0.01", "--run", "same")[0] == 0
+    rc, _, err = _main(capsys, *run, "--duration", "0.01", "--run", "same")
+    assert rc == 2 and "exists" in _one_line(err) and "--force" in err
+    assert _main(capsys, *run, "--duration", "0.02", "--run", "same", "--force")[0] == 0
+    assert json.loads((out / "same" / "summary.json").read_text())["ticks"] == 20
+    assert _main(capsys, *run, "--duration", "0.01")[0] == 0
     ids = sorted(p.name for p in out.iterdir())
     assert len(ids) == 2 and ids[1] == "stand-" + ids[1].split("-", 1)[1]
 

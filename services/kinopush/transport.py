@@ -58,8 +58,9 @@ def is_loopback(endpoint: str) -> bool:
 
 def zenoh_config(*, mode: str, connect: list[str] | None = None, listen: list[str] | None = None,
                  extra: dict | None = None):
-    """A Zenoh config with multicast scouting off and explicit endpoints (see FACTS). A session
-    that connects tries for CONNECT_TIMEOUT_MS, then fails. ``extra``: more settings, config
+    """A Zenoh config with multicast scouting off and explicit endpoints (see FACTS); a peer or
+    router listens on loopback unless told otherwise. A session that connects tries for
+    CONNECT_TIMEOUT_MS, then fails. ``extra``: more settings, config
     path -> value (e.g. the credentials of kinopush.security)."""
     import json
 
@@ -72,6 +73,8 @@ def zenoh_config(*, mode: str, connect: list[str] | None = None, listen: list[st
         conf.insert_json5("connect/endpoints", json.dumps(connect))
         conf.insert_json5("connect/timeout_ms", str(CONNECT_TIMEOUT_MS))
         conf.insert_json5("connect/exit_on_failure", "true")
+    if listen is None and mode != "client":
+        listen = ["tcp/127.0.0.1:0"]  # Zenoh's own default is every interface (tcp/[::]:0)
     if listen is not None:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
     for path, value in (extra or {}).items():
