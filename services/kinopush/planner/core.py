@@ -29,12 +29,12 @@ class PlannerCore:
         ``request``'s: a PlanRequest); an infeasible task gives ``ok=0`` + the reason."""
         seq = int(request.seq) if request is not None else 0
         p_box = tuple(request.p_box_W) if request is not None else tuple(task.p_box0_W)
-        # the NLP plans for the box at yaw 0 (its face normal along W x): the pose in the box frame
-        where = dict(request_seq=seq, p_box_W=p_box, yaw_box=0.0)
+        yaw_box = float(request.yaw_box) if request is not None else float(task.yaw_box0)
+        where = dict(request_seq=seq, p_box_W=p_box, yaw_box=yaw_box)
         try:
             pt = PoseTask(size_m=tuple(task.box_size_m), mass_kg=float(task.box_mass_kg),
                           mu_ground=float(task.mu_ground), mu_hand=float(task.mu_hand),
-                          mu_foot=float(task.mu_foot), p_box_W=p_box)
+                          mu_foot=float(task.mu_foot), p_box_W=p_box, yaw_rad=yaw_box)
             sol = self.planner.solve(pt)
         except (PlanInfeasible, TaskError) as exc:
             log.error("plan infeasible: %s", exc)
