@@ -74,11 +74,18 @@ def test_inprocess_equals_multiprocess_to_the_bit(stand_runs):
 
 
 def test_pushing_through_the_cosimulation_equals_the_inprocess_run(tmp_path):
-    """The 10 kg push (planner plan, hand contact, box friction) through the four processes:
-    the box is pushed, and the trajectory equals the in-process runner's bit for bit. 6 s:
-    approach, contact at ~2.8 s, ~3 s of pushing (the full 13 s run: kinopush run)."""
+    """The 10 kg push (planner plan, hand contact, box friction) through the four processes,
+    each started without a scenario file (`kinopush service NAME --connect EP --run ID`: built
+    from the run description on the wire): the box is pushed, and the trajectory equals the
+    in-process runner's bit for bit. 6 s: approach, contact at ~2.8 s, ~3 s of pushing (the
+    full 13 s run: kinopush run)."""
     sc = load_scenario(ROOT / "scenarios" / "push_10kg.toml").with_overrides(run={"duration": 6.0})
-    summary = run_multiprocess(sc, run_dir=tmp_path / "mp")
+    cmds = []
+
+    def on_start(procs):
+        cmds.extend(p.args for p in procs.values())
+    summary = run_multiprocess(sc, run_dir=tmp_path / "mp", on_start=on_start)
+    assert len(cmds) == 4 and not any("--scenario" in c for c in cmds)
     assert summary["error"] is None and summary["ticks"] == sc.n_ticks
     rec = read_recording(tmp_path / "mp")
     mp_states = sorted({s.tick: s for s in rec[f"kinopush/{sc.run.name}/plant/state"]}.values(),
@@ -128,7 +135,7 @@ def test_nodes_over_the_fake_transport_match_the_runner():
     from kinopush.mapper.node import run_mapper
     from kinopush.planner.node import run_planner
     from kinopush.plant.node import run_plant
-    from kinopush.tasks import task_from_scenario
+    from kinopush.runspec import wire_messages
     from kinopush.transport import InMemoryBus, InMemoryTransport
 
     sc = load_scenario(STAND).with_overrides(run={"duration": 0.5, "name": "fake"})
@@ -138,14 +145,15 @@ def test_nodes_over_the_fake_transport_match_the_runner():
     man = load_manifest()
     T = message_types()
     sup.subscribe("kinopush/fake/plant/state", lambda k, p: states.append(T["PlantState"].decode(p)))
-    task = task_from_scenario(sc).encode()
+    task, spec = (m.encode() for m in wire_messages(sc, session=1))
     sup.serve_latched("kinopush/fake/supervisor/task", lambda: task)
+    sup.serve_latched("kinopush/fake/supervisor/run", lambda: spec)
     errors = []
 
     def wrap(fn):
         def run():
             try:
-                fn(scenario=sc, transport=InMemoryTransport(bus))
+                fn(run="fake", transport=InMemoryTransport(bus))
             except Exception as exc:  # surfaced below
                 errors.append(exc)
         return threading.Thread(target=run, daemon=True)
@@ -153,7 +161,7 @@ def test_nodes_over_the_fake_transport_match_the_runner():
     for t in threads:
         t.start()
     sup.declare_alive(man.alive_expr("supervisor", run="fake"))
-    run_plant(scenario=sc, transport=InMemoryTransport(bus))
+    run_plant(run="fake", transport=InMemoryTransport(bus))
     for t in threads:
         t.join(timeout=10)
     assert not errors
@@ -162,43 +170,32 @@ def test_nodes_over_the_fake_transport_match_the_runner():
     assert np.array_equal(_state_matrix(got), _state_matrix(ip.states))
 
 
-def test_compose_file_follows_the_manifest_and_its_commands_run(tmp_path):
-    """No Docker engine here: parse docker-compose.yml, then run its service commands by hand
-    against a router on loopback and check that they join and finish a short run."""
+def test_compose_file_follows_the_manifest():
+    """docker-compose.yml: one service per manifest service, each started as a user would (no
+    scenario file, no run id: they serve any run, from the wire), a router healthcheck the
+    services wait for, init, no host port by default. (Its commands run in test_services.py;
+    the compose file itself runs in tests/compose/run.sh.)"""
     compose = yaml.safe_load((ROOT / "docker-compose.yml").read_text())
     svcs = compose["services"]
     man = load_manifest()
     assert set(man.services) <= set(svcs)
-    assert svcs["router"]["image"].startswith("eclipse/zenoh:")
-    port = __import__("kinopush.launcher", fromlist=["free_port"]).free_port()
-    ep = f"tcp/127.0.0.1:{port}"
-    router = subprocess.Popen([sys.executable, "-m", "kinopush.cli", "router", "--listen", ep],
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    procs = []
-    try:
-        time.sleep(1.0)
-        for name in man.services:
-            cmd = [c.replace("${KINOPUSH_SCENARIO:-scenarios/stand.toml}", str(STAND))
-                   .replace("tcp/router:7447", ep) for c in svcs[name]["command"]]
-            assert cmd[:2] == ["service", name]
-            procs.append(subprocess.Popen([sys.executable, "-m", "kinopush.cli", *cmd,
-                                           "--duration", "0.5", "--run", "compose"],
-                                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT))
-        sup_cmd = [c.replace("${KINOPUSH_SCENARIO:-scenarios/stand.toml}", str(STAND))
-                   .replace("tcp/router:7447", ep) for c in svcs["supervisor"]["command"]]
-        sup_cmd = [c if c != "runs" else str(tmp_path) for c in sup_cmd]
-        r = subprocess.run([sys.executable, "-m", "kinopush.cli", *sup_cmd, "--duration", "0.5",
-                            "--run", "compose"], capture_output=True, text=True, timeout=120)
-        assert r.returncode == 0, r.stdout + r.stderr
-        assert "real-time factor" in r.stdout
-        for p in procs:
-            assert p.wait(timeout=20) == 0
-        rec = read_recording(tmp_path / "compose")
-        assert len(rec["kinopush/compose/plant/state"]) >= 500
-    finally:
-        for p in procs + [router]:
-            if p.poll() is None:
-                p.kill()
+    router = svcs["router"]
+    assert router["image"].startswith("eclipse/zenoh:") and "healthcheck" in router
+    assert "ports" not in router  # opt-in only (commented)
+    for name in (*man.services, "supervisor"):
+        svc = svcs[name]
+        assert svc["init"] is True
+        assert svc["depends_on"]["router"]["condition"] == "service_healthy"
+        assert "ports" not in svc
+    for name in man.services:
+        cmd = svcs[name]["command"]
+        assert cmd[:2] == ["service", name] and "--scenario" not in cmd and "--run" not in cmd
+        assert "volumes" not in svcs[name]  # nothing but the wire
+    fallback = yaml.safe_load((ROOT / "docker-compose.router-kinopush.yml").read_text())
+    assert fallback["services"]["router"]["image"] == svcs["plant"]["image"]
+    assert "healthcheck" in fallback["services"]["router"]
+    ignored = (ROOT / ".dockerignore").read_text().split()
+    assert ".git" in ignored and ".venv" in ignored and "runs" in ignored
 
 
 def test_echo_and_malformed_messages_during_a_run(tmp_path):
@@ -260,15 +257,17 @@ def test_realtime_mode_paces_to_the_wall_clock(tmp_path):
 def test_late_controller_still_gets_the_plan(tmp_path):
     """The plan is latched: a process that joins after it was published fetches it."""
     from kinopush.protocol import decode
-    from kinopush.tasks import task_from_scenario
+    from kinopush.runspec import wire_messages
     from kinopush.transport import ZenohTransport
 
     sc = load_scenario(STAND).with_overrides(run={"name": "late"})
     port = __import__("kinopush.launcher", fromlist=["free_port"]).free_port()
     ep = f"tcp/127.0.0.1:{port}"
     sup = ZenohTransport(mode="router", listen=[ep])
-    task = task_from_scenario(sc).encode()
+    task, spec = (m.encode() for m in wire_messages(sc, session=3))
     sup.serve_latched("kinopush/late/supervisor/task", lambda: task)
+    sup.serve_latched("kinopush/late/supervisor/run", lambda: spec)
+    sup.declare_alive("kinopush/late/alive/supervisor")
     planner = subprocess.Popen([sys.executable, "-m", "kinopush.cli", "service", "planner", "--scenario",
                                 str(STAND), "--connect", ep, "--run", "late"],
                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT)

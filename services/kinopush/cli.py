@@ -35,6 +35,13 @@ def _overrides(args) -> dict:
     return o
 
 
+def _announce(what: str, run: str):
+    def say(endpoint: str) -> None:
+        print(f"kinopush {what}: run '{run}' via the Zenoh router at {endpoint} "
+              f"(see its keys: kinopush keys --connect {endpoint})", flush=True)
+    return say
+
+
 def cmd_run(args) -> int:
     from kinopush.summary import format_summary
 
@@ -49,7 +56,9 @@ def cmd_run(args) -> int:
         from kinopush.launcher import RunFailed, run_multiprocess
 
         try:
-            summary = run_multiprocess(sc, run_dir=out)
+            summary = run_multiprocess(sc, run_dir=out, endpoint=args.listen or DEFAULT_ENDPOINT,
+                                       endpoint_fallback=args.listen is None,
+                                       on_router=_announce("run", sc.run.name))
         except RunFailed as exc:
             print(f"kinopush run: FAILED: {exc}", file=sys.stderr)
             s = out / "summary.json"
@@ -69,82 +78,157 @@ def cmd_supervise(args) -> int:
     sc = _load(args.scenario, _overrides(args))
     out = Path(args.out) / sc.run.name
     try:
-        summary = run_multiprocess(sc, run_dir=out, spawn=False, connect=args.connect)
+        summary = run_multiprocess(sc, run_dir=out, spawn=False, connect=args.connect,
+                                   on_router=_announce("supervise", sc.run.name))
     except RunFailed as exc:
         print(f"kinopush supervise: FAILED: {exc}", file=sys.stderr)
-        return EXIT_FAIL
+        return 130 if "Ctrl-C" in str(exc) else EXIT_FAIL
     print(format_summary(summary))
     print(f"run directory: {out}")
     return EXIT_OK
 
 
 def cmd_service(args) -> int:
-    from kinopush.node import ServiceError
-    from kinopush.transport import ZenohTransport
-
-    sc = _load(args.scenario, _overrides(args))
-    logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {args.name} %(levelname)s %(message)s")
-    t = ZenohTransport(connect=[args.connect], mode=args.zenoh_mode,
-                       listen=[args.listen] if args.zenoh_mode == "peer" else None)
     import signal
+
+    from kinopush.service import open_retrying, serve
+
+    expect = _load(args.scenario) if args.scenario else None
+    logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {args.name} %(levelname)s %(message)s")
 
     def _term(*_):
         raise KeyboardInterrupt
     signal.signal(signal.SIGTERM, _term)
+
+    def open_transport():
+        return open_retrying(connect=args.connect, mode=args.zenoh_mode,
+                             listen=[args.listen] if args.zenoh_mode == "peer" else None)
     try:
-        if args.name == "plant":
-            from kinopush.plant.node import run_plant
-            stats = run_plant(scenario=sc, transport=t)
-            logging.info("plant done: %s", stats)
-        elif args.name == "mapper":
-            from kinopush.mapper.node import run_mapper
-            run_mapper(scenario=sc, transport=t)
-        elif args.name == "controller":
-            from kinopush.controller.node import run_controller
-            run_controller(scenario=sc, transport=t)
-        elif args.name == "planner":
-            from kinopush.planner.node import run_planner
-            run_planner(scenario=sc, transport=t)
-        return EXIT_OK
-    except ServiceError as exc:
-        logging.error("%s (blames: %s)", exc, exc.service)
-        return EXIT_FAIL
+        return serve(args.name, open_transport=open_transport, run=args.run, once=args.once,
+                     expect=expect)
     except KeyboardInterrupt:
         return 130
-    finally:
-        t.close()
+
+
+def _client(connect: str, what: str):
+    """A Zenoh client session of the router at ``connect`` (None after a one-line error)."""
+    from kinopush.transport import ZenohTransport
+
+    try:
+        return ZenohTransport(connect=[connect])
+    except Exception as exc:  # zenoh.ZError
+        print(f"kinopush {what}: no Zenoh router at {connect} ({str(exc).split(' at ')[0]}); "
+              "give the endpoint `kinopush run` printed with --connect", file=sys.stderr)
+        return None
+
+
+def _show(key: str, payload: bytes, *, as_json: bool, latched: bool = False) -> str:
+    """One message for echo: decoded, enum fields by name."""
+    from kinopush.protocol import DecodeError, decode
+
+    try:
+        msg = decode(payload)
+    except DecodeError as exc:
+        return f"--- {key}: undecodable ({exc})"
+    body = msg.TYPE.to_dict(msg, enum_names=True)
+    if as_json:
+        return json.dumps({"key": key, "type": msg.TYPE.name, **body})
+    tag = ", latched" if latched else ""
+    return f"--- {key} ({msg.TYPE.name}{tag})\n" + "\n".join(f"{k}: {v}" for k, v in body.items())
 
 
 def cmd_echo(args) -> int:
     import threading
 
-    from kinopush.protocol import DecodeError, decode
-    from kinopush.transport import ZenohTransport
-
-    t = ZenohTransport(connect=[args.connect])
+    t = _client(args.connect, "echo")
+    if t is None:
+        return EXIT_FAIL
     n = {"count": 0}
+    lock = threading.Lock()
     done = threading.Event()
 
-    def on(key, payload):
-        if done.is_set():
-            return
-        try:
-            msg = decode(payload)
-            body = msg.TYPE.to_dict(msg)
-            print(json.dumps({"key": key, "type": msg.TYPE.name, **body}) if args.json else
-                  f"--- {key} ({msg.TYPE.name})\n" + "\n".join(f"{k}: {v}" for k, v in body.items()),
-                  flush=True)
-        except DecodeError as exc:
-            print(f"--- {key}: undecodable ({exc})", flush=True)
-        n["count"] += 1
-        if args.count and n["count"] >= args.count:
-            done.set()
+    def on(key, payload, latched=False):
+        with lock:
+            if done.is_set():
+                return
+            print(_show(key, payload, as_json=args.json, latched=latched), flush=True)
+            n["count"] += 1
+            if args.count and n["count"] >= args.count:
+                done.set()
     t.subscribe(args.key, on)
+    # latched keys (task, run description, plan) were published once: ask their queryables
+    for key, payload in t.fetch_all(args.key, timeout=1.0):
+        on(key, payload, latched=True)
     try:
         done.wait(args.timeout if args.timeout else None)
     except KeyboardInterrupt:
         pass
     t.close()
+    return EXIT_OK
+
+
+def cmd_keys(args) -> int:
+    import threading
+    import time
+
+    from kinopush.protocol import DecodeError, load_manifest, peek_schema
+
+    t = _client(args.connect, "keys")
+    if t is None:
+        return EXIT_FAIL
+    man = load_manifest()
+    seen: dict[str, dict] = {}
+    lock = threading.Lock()
+
+    def on(key, payload):
+        now = time.monotonic()
+        with lock:
+            e = seen.setdefault(key, {"n": 0, "t0": now, "bytes": 0, "type": "?"})
+            e["n"] += 1
+            e["t1"] = now
+            e["bytes"] += len(payload)
+            if e["type"] == "?":
+                try:
+                    e["type"] = peek_schema(payload)[0].removeprefix("kinopush.")
+                except DecodeError:
+                    e["type"] = "undecodable"
+    t.subscribe(args.key, on)
+    try:
+        time.sleep(args.window)  # the measuring window (a CLI tool: rates need wall time)
+    except KeyboardInterrupt:
+        pass
+    latched = {}
+    for key, payload in t.fetch_all(args.key, timeout=1.0):
+        try:
+            latched[key] = peek_schema(payload)[0].removeprefix("kinopush.")
+        except DecodeError:
+            latched[key] = "undecodable"
+    tokens = t.alive_tokens(man.liveliness.format(run="*", service="*"), timeout=1.0)
+    t.close()
+    rows = []
+    with lock:
+        for key in sorted(set(seen) | set(latched)):
+            e = seen.get(key, {"n": 0})
+            n = e["n"]
+            rate = (n - 1) / (e["t1"] - e["t0"]) if n > 1 and e["t1"] > e["t0"] else None
+            spec = next((k for k in man.keys if man.type_for_expr(key) == k.type
+                         and k.signal == key.split("/")[-1]), None)
+            nominal = ("latched" if spec.latched else f"{spec.rate_hz:g} Hz") if spec else "-"
+            rows.append({"key": key, "type": e.get("type") if n else latched[key],
+                         "count": n, "rate_hz": rate, "latched": key in latched, "nominal": nominal})
+    if args.json:
+        print(json.dumps({"endpoint": args.connect, "window_s": args.window, "keys": rows,
+                          "alive": tokens}, indent=2))
+        return EXIT_OK
+    print(f"keys on {args.connect} ({args.window:g} s window; rates from the messages seen)")
+    w = max([len(r["key"]) for r in rows] + [20])
+    print(f"{'key':<{w}}  {'type':<14} {'rate':>12} {'count':>7}  nominal")
+    for r in rows:
+        rate = f"{r['rate_hz']:.1f} Hz" if r["rate_hz"] is not None else ("latched" if r["latched"] else "-")
+        print(f"{r['key']:<{w}}  {r['type']:<14} {rate:>12} {r['count']:>7}  {r['nominal']}")
+    if not rows:
+        print("(no messages)")
+    print("alive: " + (", ".join(tokens) if tokens else "(no liveliness tokens)"))
     return EXIT_OK
 
 
@@ -201,13 +285,16 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--run", help="run id (default: the scenario's run.name)")
     r.add_argument("--duration", type=float, help="override run.duration, s")
     r.add_argument("--timing", choices=("lockstep", "realtime"), help="override run.timing")
-    s = sub.add_parser("service", help="run one service process (joins a Zenoh router)")
+    r.add_argument("--listen", help=f"endpoint of the run's Zenoh router (default {DEFAULT_ENDPOINT}, "
+                   "or a free port if that is taken; the run prints it)")
+    s = sub.add_parser("service", help="run one service process: it serves run after run, each "
+                       "built from the run description on the wire")
     s.add_argument("name", choices=("plant", "planner", "controller", "mapper"))
-    s.add_argument("--scenario", required=True)
     s.add_argument("--connect", default=DEFAULT_ENDPOINT, help=f"router endpoint (default {DEFAULT_ENDPOINT})")
-    s.add_argument("--run", help="run id (default: the scenario's run.name)")
-    s.add_argument("--duration", type=float)
-    s.add_argument("--timing", choices=("lockstep", "realtime"))
+    s.add_argument("--run", help="serve only runs with this id (default: any run)")
+    s.add_argument("--once", action="store_true", help="exit after one run")
+    s.add_argument("--scenario", help="optional: check every run against this file and fail it, "
+                   "naming the fields, where they differ")
     s.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
                    help="peer (default): direct links between services, discovered through the "
                         "router; client: all traffic through the router (e.g. across containers)")
@@ -220,12 +307,19 @@ def build_parser() -> argparse.ArgumentParser:
     su.add_argument("--run", help="run id (default: the scenario's run.name)")
     su.add_argument("--duration", type=float)
     su.add_argument("--timing", choices=("lockstep", "realtime"))
-    e = sub.add_parser("echo", help="print decoded messages of a key expression")
+    e = sub.add_parser("echo", help="print decoded messages of a key expression (latched ones "
+                       "fetched too; enum fields by name)")
     e.add_argument("key", help="e.g. 'kinopush/stand/plant/state' or 'kinopush/**'")
     e.add_argument("--connect", default=DEFAULT_ENDPOINT)
     e.add_argument("--count", type=int, default=0, help="stop after N messages")
     e.add_argument("--timeout", type=float, default=0.0, help="stop after T s")
     e.add_argument("--json", action="store_true")
+    k = sub.add_parser("keys", help="list the live keys with their message types and rates, and "
+                       "the liveliness tokens (like ros2 topic list / hz)")
+    k.add_argument("key", nargs="?", default="kinopush/**", help="key expression (default kinopush/**)")
+    k.add_argument("--connect", default=DEFAULT_ENDPOINT)
+    k.add_argument("--window", type=float, default=2.0, help="measuring window, s (default 2)")
+    k.add_argument("--json", action="store_true")
     ro = sub.add_parser("router", help="run a Zenoh router (Python session in router mode)")
     ro.add_argument("--listen", default="tcp/0.0.0.0:7447")
     v = sub.add_parser("validate", help="check a scenario file and print it with defaults")
@@ -268,7 +362,8 @@ def main(argv: list[str] | None = None) -> int:
             return EXIT_INPUT
     args = p.parse_args(argv)
     try:
-        return {"run": cmd_run, "service": cmd_service, "echo": cmd_echo, "router": cmd_router,
+        return {"run": cmd_run, "service": cmd_service, "echo": cmd_echo, "keys": cmd_keys,
+                "router": cmd_router,
                 "validate": cmd_validate, "supervise": cmd_supervise}[args.cmd](args)
     except ScenarioError as exc:
         print(f"kinopush: {exc}", file=sys.stderr)

@@ -6,7 +6,6 @@ in-memory in tests). Keys come from the manifest only.
 """
 from __future__ import annotations
 
-import json
 import logging
 import threading
 import time
@@ -15,7 +14,7 @@ from collections import deque
 from kinopush.protocol import DecodeError, decode, load_manifest, message_types, peek_tick
 
 STARTING, READY, RUNNING, DONE, ERROR = range(5)
-STATE_NAMES = ("starting", "ready", "running", "done", "error")
+STATE_NAMES = message_types()["ServiceStatus"].enums["state"]
 
 
 class ServiceError(RuntimeError):
@@ -114,7 +113,11 @@ class Inbox:
 
 
 class NodeContext:
-    """Keys, publishing, inboxes, status and liveliness of one service of one run."""
+    """Keys, publishing, inboxes, status and liveliness of one service of one run.
+
+    ``stop`` is set when the run ends for this service: the plant's or the supervisor's final
+    status (done/error), or - for every service but the plant, which fails the run itself - the
+    plant's or the supervisor's liveliness token disappearing."""
 
     def __init__(self, *, service: str, run: str, transport):
         self.service = service
@@ -129,11 +132,15 @@ class NodeContext:
         self.lost: list[str] = []
         self._alive_cv = threading.Condition()
         self.plant_status = None
+        self.supervisor_status = None
         self._state = STARTING
         self._tick = 0
         self._status_thread = None
+        #: typed health fields of ServiceStatus (deadline_misses, steps, compute_*, wait_*)
+        self.stats: dict[str, float] = {}
         self.t.watch_alive(self.man.liveliness.format(run=run, service="*"), self._on_alive)
         self.t.subscribe(self.man.expr("plant", "status", run=run), self._on_plant_status)
+        self.t.subscribe(self.man.expr("supervisor", "status", run=run), self._on_supervisor_status)
 
     # -- keys / publishing ------------------------------------------------------------
     def key(self, service: str, signal: str) -> str:
@@ -170,6 +177,31 @@ class NodeContext:
                                    service=service)
         return None
 
+    def join_run(self, *, expect=None, timeout: float = 30.0):
+        """The run description from the wire: ``(scenario, run_spec, task)``, or None if the
+        run ended first. ``expect`` (a Scenario from a file): any field where it and the wire
+        differ is a ServiceError naming this service and the fields."""
+        from kinopush.runspec import scenario_from_wire, scenario_mismatch
+        from kinopush.scenario import ScenarioError
+
+        run_in, task_in = self.inbox("supervisor", "run"), self.inbox("supervisor", "task")
+        spec = self.fetch_latched("supervisor", "run", run_in, timeout=timeout)
+        task = self.fetch_latched("supervisor", "task", task_in, timeout=timeout) if spec else None
+        if spec is None or task is None:
+            return None
+        try:
+            sc = scenario_from_wire(run=self.run, spec=spec, task=task)
+        except ScenarioError as exc:
+            raise ServiceError(f"the run description on the wire is invalid: {exc}",
+                               service="supervisor") from None
+        if expect is not None:
+            diff = scenario_mismatch(expect, sc)
+            if diff:
+                src = expect.source or "the scenario file"
+                raise ServiceError(f"{src} does not match the run on the wire: " + "; ".join(diff),
+                                   service=self.service)
+        return sc, spec, task
+
     # -- liveliness ----------------------------------------------------------------------
     def declare_alive(self) -> None:
         self.t.declare_alive(self.man.alive_expr(self.service, run=self.run))
@@ -181,6 +213,8 @@ class NodeContext:
             self.alive[svc] = up
             if was and not up:
                 self.lost.append(svc)
+                if self.service != "plant" and svc in ("plant", "supervisor"):
+                    self.stop.set()  # the run is over for us: nothing will come any more
             self._alive_cv.notify_all()
 
     def wait_alive(self, services, *, timeout: float) -> None:
@@ -206,6 +240,15 @@ class NodeContext:
         if st.state in (DONE, ERROR) and self.service != "plant":
             self.stop.set()
 
+    def _on_supervisor_status(self, key: str, payload: bytes) -> None:
+        try:
+            st = decode(payload, expected="ServiceStatus")
+        except DecodeError:
+            return
+        if st.state in (DONE, ERROR):
+            self.supervisor_status = st
+            self.stop.set()
+
     @property
     def dropped(self) -> int:
         return sum(ib.dropped for ib in self.inboxes)
@@ -219,7 +262,7 @@ class NodeContext:
         if tick is not None:
             self._tick = tick
         msg = self.types["ServiceStatus"].make(service=self.service, state=state, tick=self._tick,
-                                                dropped=self.dropped, message=message)
+                                                dropped=self.dropped, message=message, **self.stats)
         try:
             self.publish("status", msg)
         except Exception:  # status is best effort; never take the service down
@@ -242,11 +285,11 @@ class NodeContext:
         self._tick = tick
 
 
-def stats_json(values_s) -> str:
+def timing_stats(values_s, prefix: str) -> dict:
+    """ServiceStatus fields ``{prefix}_median_s``, ``{prefix}_p99_s`` of durations (s)."""
     import numpy as np
 
     if not len(values_s):
-        return "{}"
-    a = np.asarray(values_s) * 1e3
-    return json.dumps({"median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)),
-                       "n": int(a.size)})
+        return {}
+    a = np.asarray(values_s)
+    return {f"{prefix}_median_s": float(np.median(a)), f"{prefix}_p99_s": float(np.percentile(a, 99))}

@@ -16,7 +16,7 @@ import numpy as np
 
 from kinopush.protocol import decode, load_manifest, message_types
 from kinopush.scenario import Scenario
-from kinopush.tasks import task_from_scenario
+from kinopush.runspec import new_session, wire_messages
 
 log = logging.getLogger("kinopush.runner")
 _T = message_types()
@@ -67,7 +67,7 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
     man = load_manifest()
     run = sc.run.name
     keys = {n: man.expr(*n.split("/"), run=run) for n in (
-        "supervisor/task", "planner/plan", "plant/state", "plant/diag", "controller/wrench",
+        "supervisor/task", "supervisor/run", "planner/plan", "plant/state", "plant/diag", "controller/wrench",
         "mapper/joint_cmd")}
     rec = Recorder.create(run_dir, scenario=sc) if run_dir is not None else None
     planner, controller, mapper, plant = cores or make_cores(sc)
@@ -84,7 +84,9 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
 
     t0 = time.perf_counter()
     try:
-        task = emit("supervisor/task", task_from_scenario(sc), 0)
+        task, spec = wire_messages(sc, session=new_session())
+        emit("supervisor/run", spec, 0)
+        task = emit("supervisor/task", task, 0)
         plan = emit("planner/plan", planner.solve(task=task), 0)
         res.plan = plan
         r = plant.reset()

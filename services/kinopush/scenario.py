@@ -263,10 +263,31 @@ def _cross_checks(sc: Scenario) -> None:
         raise ScenarioError("controller.rate_hz", sc.controller.rate_hz, f"<= 1/plant.dt ({1 / sc.plant.dt:g} Hz)")
 
 
-def load_scenario(path: str | Path) -> Scenario:
+def shipped_scenarios() -> list[str]:
+    """Names of the scenarios that ship with the package (``kinopush run NAME``)."""
+    from kinopush import SHARE_DIR
+
+    return sorted(p.stem for p in (SHARE_DIR / "scenarios").glob("*.toml"))
+
+
+def find_scenario(path: str | Path) -> Path:
+    """A scenario file: ``path`` if it exists, else the shipped scenario of that name
+    (``push_10kg`` or ``push_10kg.toml``, from any directory)."""
+    from kinopush import SHARE_DIR
+
     p = Path(path)
-    if not p.is_file():
-        raise ScenarioError("<file>", str(p), "an existing scenario file (not found)")
+    if p.is_file():
+        return p
+    if p.name == str(path):  # a bare name, not a path
+        shipped = SHARE_DIR / "scenarios" / (p.name if p.suffix == ".toml" else p.name + ".toml")
+        if shipped.is_file():
+            return shipped
+    raise ScenarioError("<file>", str(p), "an existing scenario file or the name of a shipped "
+                        f"scenario ({', '.join(shipped_scenarios())}); not found")
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    p = find_scenario(path)
     try:
         data = tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as exc:

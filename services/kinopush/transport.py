@@ -25,6 +25,8 @@ class Transport:
     def watch_alive(self, pattern: str, callback: AliveCallback) -> None: ...
     def serve_latched(self, key: str, get: Callable[[], bytes | None]) -> None: ...
     def fetch_latched(self, key: str, *, timeout: float) -> bytes | None: ...
+    def fetch_all(self, selector: str, *, timeout: float) -> list[tuple[str, bytes]]: ...
+    def alive_tokens(self, pattern: str, *, timeout: float) -> list[str]: ...
     def close(self) -> None: ...
 
 
@@ -98,6 +100,16 @@ class ZenohTransport(Transport):
             if reply.ok is not None:
                 return reply.ok.payload.to_bytes()
         return None
+
+    def fetch_all(self, selector: str, *, timeout: float) -> list[tuple[str, bytes]]:
+        """Every latched message matching ``selector`` (one reply per queryable)."""
+        return [(str(r.ok.key_expr), r.ok.payload.to_bytes())
+                for r in self.session.get(selector, timeout=timeout) if r.ok is not None]
+
+    def alive_tokens(self, pattern: str, *, timeout: float) -> list[str]:
+        """Keys of the liveliness tokens alive now that match ``pattern``."""
+        return sorted(str(r.ok.key_expr) for r in self.session.liveliness().get(pattern, timeout=timeout)
+                      if r.ok is not None)
 
     def close(self) -> None:
         for obj in self._keep:
@@ -190,6 +202,15 @@ class InMemoryTransport(Transport):
         with self.bus.lock:
             get = self.bus.latched.get(key)
         return get() if get else None
+
+    def fetch_all(self, selector: str, *, timeout: float) -> list[tuple[str, bytes]]:
+        with self.bus.lock:
+            gets = [(k, g) for k, g in self.bus.latched.items() if _match(selector, k)]
+        return [(k, p) for k, g in gets for p in [g()] if p is not None]
+
+    def alive_tokens(self, pattern: str, *, timeout: float) -> list[str]:
+        with self.bus.lock:
+            return sorted(k for k in self.bus.alive if _match(pattern, k))
 
     def close(self) -> None:
         with self.bus.lock:

@@ -1,28 +1,31 @@
 """Controller service wiring: plant/state (+ planner/plan, supervisor/task) -> controller/wrench.
 
-Computes a wrench for every state whose tick is a multiple of the decimation (25 Hz at 1 kHz).
+Built from the run description on the wire. Computes a wrench for every state whose tick is a
+multiple of the decimation (25 Hz at 1 kHz).
 """
 from __future__ import annotations
 
 import time
 
 from kinopush.controller.core import ControllerCore
-from kinopush.node import DONE, RUNNING, NodeContext, stats_json
+from kinopush.node import DONE, RUNNING, NodeContext, timing_stats
 from kinopush.scenario import Scenario
 
 
-def run_controller(*, scenario: Scenario, transport, core: ControllerCore | None = None) -> None:
-    sc = scenario
-    ctx = NodeContext(service="controller", run=sc.run.name, transport=transport)
+def run_controller(*, transport, run: str, expect: Scenario | None = None,
+                   core: ControllerCore | None = None) -> None:
+    ctx = NodeContext(service="controller", run=run, transport=transport)
+    joined = ctx.join_run(expect=expect)
+    if joined is None:
+        return
+    sc, _spec, task = joined
     dec = sc.decimation
     lockstep = sc.run.timing == "lockstep"
     # lockstep: only every dec-th state is used; skip the others before decoding them
     state_in = ctx.inbox("plant", "state", tick_filter=(lambda t: t % dec == 0) if lockstep else None)
     plan_in = ctx.inbox("planner", "plan")
-    task_in = ctx.inbox("supervisor", "task")
     core = core or ControllerCore(scenario=sc)
     ctx.announce_ready()
-    task = ctx.fetch_latched("supervisor", "task", task_in, timeout=sc.run.startup_timeout)
     plan = ctx.fetch_latched("planner", "plan", plan_in, timeout=sc.run.startup_timeout)
     ctx.status(RUNNING)
     last_tick, last_payload, compute = -1, None, []
@@ -48,4 +51,5 @@ def run_controller(*, scenario: Scenario, transport, core: ControllerCore | None
             ctx.log.warning("%s", core.task_problems.pop(0))
         last_payload = ctx.publish("wrench", w)
         ctx.set_tick(k)
-    ctx.status(DONE, stats_json(compute))
+    ctx.stats.update(steps=len(compute), **timing_stats(compute, "compute"))
+    ctx.status(DONE, "done")

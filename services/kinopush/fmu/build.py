@@ -1,9 +1,11 @@
 """Build the BoxFriction FMU (FMI 2.0 Co-Simulation) from its C source.
 
-The archive is built into ``fmu/box_friction/build/BoxFriction.fmu`` (git-ignored via
-``fmu/**/build/``) so a fresh clone builds it on demand: :func:`ensure_fmu` builds when the
-archive is missing or older than any of its inputs (C sources, modelDescription.xml, this
-file) and otherwise returns the existing path untouched.
+The archive is built into the user cache, never into the package (which may be installed
+read-only): ``$KINOPUSH_CACHE_DIR`` or ``$XDG_CACHE_HOME/kinopush`` or ``~/.cache/kinopush``,
+under ``fmu/<hash of the build inputs>/BoxFriction.fmu``, so checkouts with different sources
+never share an archive. :func:`ensure_fmu` builds when the archive is missing or older than any
+of its inputs (C sources, modelDescription.xml, this file) and otherwise returns the existing
+path untouched.
 
 CLI (hooked by the lead as ``kinopush fmu build``)::
 
@@ -14,6 +16,7 @@ CLI (hooked by the lead as ``kinopush fmu build``)::
 from __future__ import annotations
 
 import argparse
+import hashlib
 import os
 import shutil
 import subprocess
@@ -26,7 +29,6 @@ from kinopush import SHARE_DIR
 
 MODEL_IDENTIFIER = "BoxFriction"
 SRC_DIR = SHARE_DIR / "fmu" / "box_friction"
-DEFAULT_OUT_DIR = SRC_DIR / "build"
 PLATFORM = "linux64"  # FMI 2.0 platform folder name (this project targets Linux x86_64)
 CFLAGS = ["-O2", "-std=c99", "-fPIC", "-shared", "-fvisibility=default",
           "-Wall", "-Wextra", "-Werror=implicit-function-declaration"]
@@ -52,8 +54,25 @@ def _inputs(src_dir: Path) -> list[Path]:
     return files
 
 
+def cache_dir() -> Path:
+    """kinopush's user cache directory (built artefacts)."""
+    if os.environ.get("KINOPUSH_CACHE_DIR"):
+        return Path(os.environ["KINOPUSH_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "kinopush"
+
+
+def default_out_dir(src_dir: Path = SRC_DIR) -> Path:
+    """Where the FMU of ``src_dir`` is built by default: the cache, keyed by the inputs' content."""
+    h = hashlib.sha256()
+    for f in _inputs(Path(src_dir)):
+        h.update(f.name.encode() + b"\0" + f.read_bytes())
+    h.update(" ".join(CFLAGS).encode())
+    return cache_dir() / "fmu" / h.hexdigest()[:16]
+
+
 def fmu_path(out_dir: Path | None = None) -> Path:
-    return Path(out_dir or DEFAULT_OUT_DIR) / f"{MODEL_IDENTIFIER}.fmu"
+    return Path(out_dir or default_out_dir()) / f"{MODEL_IDENTIFIER}.fmu"
 
 
 def is_stale(archive: Path, src_dir: Path = SRC_DIR) -> bool:
@@ -74,7 +93,7 @@ def build_fmu(*, out_dir: Path | None = None, force: bool = False,
     temporary file and atomically renamed into place.
     """
     src_dir = Path(src_dir or SRC_DIR)
-    archive = fmu_path(out_dir)
+    archive = fmu_path(out_dir or default_out_dir(src_dir))
     if not force and not is_stale(archive, src_dir):
         return archive
     sources = sorted((src_dir / "sources").glob("*.c"))
@@ -118,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("action", nargs="?", default="build", choices=["build", "reference"])
     ap.add_argument("--force", action="store_true", help="rebuild even if up to date")
     ap.add_argument("--out-dir", type=Path, default=None,
-                    help=f"output directory (default {DEFAULT_OUT_DIR})")
+                    help="output directory (default: the user cache, e.g. ~/.cache/kinopush/fmu/...)")
     args = ap.parse_args(argv)
     try:
         if args.action == "reference":

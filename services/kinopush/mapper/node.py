@@ -1,23 +1,28 @@
 """Mapper service wiring: plant/state + controller/wrench (+ planner/plan) -> mapper/joint_cmd.
 
-Lockstep: for state k, wait for the wrench computed at tick k - k % decimation, answer with
-joint_cmd k. A repeated state k is answered again with the same command (idempotent).
+Built from the run description on the wire. Lockstep: for state k, wait for the wrench computed
+at tick k - k % decimation, answer with joint_cmd k. A repeated state k is answered again with
+the same command (idempotent).
 """
 from __future__ import annotations
 
 import time
 
 from kinopush.mapper.core import MapperCore
-from kinopush.node import DONE, RUNNING, NodeContext, ServiceError, stats_json
+from kinopush.node import DONE, RUNNING, NodeContext, ServiceError, timing_stats
 from kinopush.scenario import Scenario
 
 
-def run_mapper(*, scenario: Scenario, transport, core: MapperCore | None = None) -> None:
-    sc = scenario
-    ctx = NodeContext(service="mapper", run=sc.run.name, transport=transport)
+def run_mapper(*, transport, run: str, expect: Scenario | None = None,
+               core: MapperCore | None = None) -> None:
+    ctx = NodeContext(service="mapper", run=run, transport=transport)
     state_in = ctx.inbox("plant", "state")
     wrench_in = ctx.inbox("controller", "wrench")
     plan_in = ctx.inbox("planner", "plan")
+    joined = ctx.join_run(expect=expect)
+    if joined is None:
+        return
+    sc = joined[0]
     core = core or MapperCore(scenario=sc)
     ctx.announce_ready()
     lockstep = sc.run.timing == "lockstep"
@@ -63,4 +68,5 @@ def run_mapper(*, scenario: Scenario, transport, core: MapperCore | None = None)
         state_in.discard_upto(k + 1)
         if k % 1000 == 0:
             ctx.set_tick(k)
-    ctx.status(DONE, stats_json(compute))
+    ctx.stats.update(steps=len(compute), **timing_stats(compute, "compute"))
+    ctx.status(DONE, "done")

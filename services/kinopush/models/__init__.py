@@ -50,6 +50,32 @@ def home_qpos() -> np.ndarray:
     return np.array(_home_qpos())
 
 
+#: the four sole points: the robot starts with the lowest of them on the floor (z = 0)
+SOLE_SITES = tuple(f"{s}_{p}" for s in SIDES for p in ("toe", "heel"))
+
+
+@lru_cache(maxsize=1)
+def _initial_qpos() -> tuple:
+    import mujoco
+
+    m = mujoco.MjModel.from_xml_path(str(HECTOR_XML))
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+    mujoco.mj_kinematics(m, d)
+    q = d.qpos[:7 + NJ].copy()
+    q[2] -= min(d.site_xpos[m.site(s).id][2] for s in SOLE_SITES)
+    return tuple(q)
+
+
+def initial_qpos() -> np.ndarray:
+    """Robot qpos the plant starts from: the ``home`` keyframe with the trunk lowered until the
+    lowest sole point (toe/heel site) is on the floor. The keyframe's trunk height 0.5485 m
+    leaves the soles 0.373 mm above it (the exact touching height with the home angles is
+    0.197 + 0.04 + 0.44 cos 45 deg = 0.548127 m); starting there would drop the robot at t = 0.
+    Units and order as :func:`home_qpos`. A fresh copy each call."""
+    return np.array(_initial_qpos())
+
+
 @dataclass(frozen=True, kw_only=True)
 class BoxGeometry:
     """A rigid box resting on the floor.

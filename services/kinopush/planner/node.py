@@ -1,24 +1,34 @@
-"""Planner service wiring: supervisor/task -> planner/plan (latched: served to late joiners)."""
+"""Planner service wiring: supervisor/task -> planner/plan (latched: served to late joiners).
+
+An infeasible task is not a service error: the plan says so (ok = 0, message) and the planner
+stays in the run.
+"""
 from __future__ import annotations
 
-from kinopush.node import DONE, ERROR, RUNNING, NodeContext
+import time
+
+from kinopush.node import DONE, RUNNING, NodeContext
 from kinopush.scenario import Scenario
 
 
-def run_planner(*, scenario: Scenario, transport, core=None) -> None:
+def run_planner(*, transport, run: str, expect: Scenario | None = None, core=None) -> None:
+    """Serve run ``run``. ``core``: a PlannerCore to reuse (its NLP is built once per process)."""
     from kinopush.planner.core import PlannerCore
 
-    ctx = NodeContext(service="planner", run=scenario.run.name, transport=transport)
-    task_in = ctx.inbox("supervisor", "task")
-    core = core or PlannerCore()
+    ctx = NodeContext(service="planner", run=run, transport=transport)
     latest = {"payload": None}
     ctx.t.serve_latched(ctx.key("planner", "plan"), lambda: latest["payload"])
-    ctx.announce_ready()
-    task = ctx.fetch_latched("supervisor", "task", task_in, timeout=scenario.run.startup_timeout)
-    if task is None:
+    joined = ctx.join_run(expect=expect)
+    if joined is None:
         return
+    task = joined[2]
+    core = core or PlannerCore()
+    ctx.announce_ready()
+    t0 = time.perf_counter()
     plan = core.solve(task=task)
+    solve_s = time.perf_counter() - t0
+    ctx.stats.update(steps=1, compute_median_s=solve_s, compute_p99_s=solve_s)
     latest["payload"] = ctx.publish("plan", plan)
-    ctx.status(RUNNING if plan.ok else ERROR, plan.message)
+    ctx.status(RUNNING, "plan ok" if plan.ok else f"plan not ok: {plan.message}")
     ctx.stop.wait()
-    ctx.status(DONE)
+    ctx.status(DONE, "done")

@@ -18,6 +18,7 @@ import numpy as np
 
 from kinopush.models import (BOX_BODY, BOX_GEOM, FLOOR_GEOM, JOINT_NAMES, TAU_MAX, BoxGeometry,
                              build_scene)
+from kinopush.models import initial_qpos as models_initial_qpos
 from kinopush.protocol import message_types
 from kinopush.scenario import Scenario
 
@@ -65,8 +66,14 @@ class PlantCore:
     #: over those ticks, so no over-limit command is missed.
     DIAG_EVERY = 10
 
-    def __init__(self, *, scenario: Scenario, friction_model=None):
+    def __init__(self, *, scenario: Scenario, friction_model=None, initial_qpos=None):
+        """``initial_qpos``: robot qpos at tick 0 (trunk position, w-x-y-z quaternion, 16 joints;
+        default :func:`kinopush.models.initial_qpos`, the state the wire's RunSpec documents)."""
         self.sc = scenario
+        self.qpos0 = np.array(initial_qpos if initial_qpos is not None else models_initial_qpos(),
+                              dtype=np.float64)
+        if self.qpos0.shape != (7 + len(JOINT_NAMES),) or not np.isfinite(self.qpos0).all():
+            raise ValueError(f"initial_qpos must be {7 + len(JOINT_NAMES)} finite values")
         self._ratio_max = 0.0
         self._body_box_max = 0.0
         self.model = build_scene(box=_box_geometry(scenario))
@@ -115,10 +122,7 @@ class PlantCore:
         mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
         if self.has_box:  # keyframe stores the box at its qpos0 (scenario pose)
             d.qpos[self.box_qadr:self.box_qadr + 7] = m.qpos0[self.box_qadr:self.box_qadr + 7]
-        # Drop the robot onto the ground: put the lowest foot point on z=0.
-        mujoco.mj_kinematics(m, d)
-        zmin = min(d.site_xpos[m.site(f"{s}_{p}").id][2] for s in ("left", "right") for p in ("toe", "heel"))
-        d.qpos[2] -= zmin
+        d.qpos[:self.qpos0.size] = self.qpos0  # the robot: feet on the floor (models.initial_qpos)
         d.ctrl[:] = 0
         mujoco.mj_forward(m, d)
         self.tick = 0

@@ -1,34 +1,45 @@
 """Plant service wiring: PlantCore <-> Zenoh keys (plant/state, plant/diag <- mapper/joint_cmd).
 
+The plant is built from the run description on the wire (supervisor/run + supervisor/task).
 Lockstep (default): publish state k, wait for joint_cmd k, step. Reproducible to the bit.
 Real-time: step on the wall clock with the latest command; count deadline misses.
 """
 from __future__ import annotations
 
-import json
 import time
 
 import numpy as np
 
-from kinopush.node import DONE, ERROR, READY, RUNNING, NodeContext, ServiceError
+from kinopush.node import DONE, ERROR, READY, RUNNING, NodeContext, ServiceError, timing_stats
 from kinopush.plant.core import PlantCore
 from kinopush.plant.friction import friction_model_for
-from kinopush.scenario import Scenario
+from kinopush.runspec import initial_qpos_from_wire
+from kinopush.scenario import Scenario, ScenarioError
 
 #: The plant starts ticking when these are alive (the supervisor publishes the task and records).
 REQUIRED = ("mapper", "controller", "planner", "supervisor")
 
 
-def run_plant(*, scenario: Scenario, transport, core: PlantCore | None = None) -> dict:
-    """Run the plant to the scenario's duration. Returns its statistics; raises ServiceError."""
-    sc = scenario
-    ctx = NodeContext(service="plant", run=sc.run.name, transport=transport)
+def run_plant(*, transport, run: str, expect: Scenario | None = None,
+              core: PlantCore | None = None) -> dict:
+    """Serve run ``run`` to its last tick. Returns the plant's statistics ({} if the run ended
+    before it began); raises ServiceError. ``expect``: a scenario file to check the wire against."""
+    ctx = NodeContext(service="plant", run=run, transport=transport)
     cmd_in = ctx.inbox("mapper", "joint_cmd")
-    core = core or PlantCore(scenario=sc, friction_model=friction_model_for(sc))
-    ctx.declare_alive()
-    ctx.status(READY, "waiting for services")
-    stats = {"deadline_misses": 0, "wait_s": []}
+    stats = {"deadline_misses": 0, "wait_s": [], "step_s": []}
     try:
+        joined = ctx.join_run(expect=expect)
+        if joined is None:
+            return {}
+        sc, spec, _task = joined
+        if core is None:
+            try:
+                core = PlantCore(scenario=sc, friction_model=friction_model_for(sc),
+                                 initial_qpos=initial_qpos_from_wire(spec))
+            except (ScenarioError, ValueError) as exc:
+                raise ServiceError(f"cannot build the plant for this run: {exc}", service="plant") from None
+        ctx.declare_alive()
+        ctx.status(READY, "waiting for services")
         ctx.wait_alive(REQUIRED, timeout=sc.run.startup_timeout)
         r = core.reset()
         ctx.publish("state", r.state)
@@ -47,11 +58,11 @@ def run_plant(*, scenario: Scenario, transport, core: PlantCore | None = None) -
         ctx.status(ERROR, f"plant: {type(exc).__name__}: {exc}")
         ctx.stop.set()
         raise
-    wait = np.asarray(stats.pop("wait_s")) * 1e3
-    if wait.size:
-        stats["cmd_wait_ms"] = {"median": float(np.median(wait)), "p99": float(np.percentile(wait, 99))}
+    ctx.stats.update(deadline_misses=stats["deadline_misses"], steps=len(stats["step_s"]),
+                     **timing_stats(stats.pop("wait_s"), "wait"),
+                     **timing_stats(stats.pop("step_s"), "compute"))
     stats["dropped"] = ctx.dropped
-    ctx.status(DONE, json.dumps(stats), tick=core.tick)
+    ctx.status(DONE, "done", tick=core.tick)
     ctx.stop.set()
     return stats
 
@@ -60,6 +71,9 @@ def _check_lost(ctx: NodeContext) -> None:
     if ctx.lost:
         svc = ctx.lost[0]
         raise ServiceError(f"{svc} lost liveliness (process died or disconnected)", service=svc)
+    st = ctx.supervisor_status
+    if st is not None:  # the supervisor ended the run (another service failed)
+        raise ServiceError(f"the supervisor ended the run: {st.message}", service="supervisor")
 
 
 def _lockstep(ctx, core, sc, r, cmd_in, stats) -> None:
@@ -83,7 +97,9 @@ def _lockstep(ctx, core, sc, r, cmd_in, stats) -> None:
                 ctx.publish("state", r.state)
         stats["wait_s"].append(time.perf_counter() - t_pub)
         cmd_in.discard_upto(k)
+        t_step = time.perf_counter()
         r = core.step(tau=cmd.tau)
+        stats["step_s"].append(time.perf_counter() - t_step)
         ctx.publish("state", r.state)
         if r.diag is not None:
             ctx.publish("diag", r.diag)
@@ -98,7 +114,9 @@ def _realtime(ctx, core, sc, cmd_in, stats) -> None:
         target = t0 + (k + 1) * dt
         cmd = cmd_in.latest
         tau = cmd.tau if cmd is not None else np.zeros(16)
+        t_step = time.perf_counter()
         r = core.step(tau=tau)
+        stats["step_s"].append(time.perf_counter() - t_step)
         ctx.publish("state", r.state)
         if r.diag is not None:
             ctx.publish("diag", r.diag)

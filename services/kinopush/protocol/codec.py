@@ -69,6 +69,11 @@ class MessageType:
         self.wire_version = wire_version
         self.fields: list[_Field] = []
         self.rows = spec["fields"]
+        #: names of the values of enum fields: {field: (name of 0, name of 1, ...)}
+        self.enums: dict[str, tuple[str, ...]] = {k: tuple(v) for k, v in spec.get("enums", {}).items()}
+        for fname in self.enums:
+            if fname not in [r[0] for r in self.rows]:
+                raise ValueError(f"manifest: enum for unknown field {name}.{fname}")
         for fname, ftype, _unit, _desc in spec["fields"]:
             if ftype == "str":
                 self.fields.append(_Field(fname, "str", "", 1, False))
@@ -266,14 +271,38 @@ class MessageType:
                               schema=schema)
         raise DecodeError("bad_header", "malformed header", schema=schema)  # not reached
 
-    def to_dict(self, msg: Message) -> dict:
-        return {f.name: (getattr(msg, f.name).tolist() if f.kind == "array" else getattr(msg, f.name))
-                for f in self.fields}
+    def enum_value(self, field: str, name: str) -> int:
+        """The wire value of enum ``field``'s value ``name`` (ValueError if it has none)."""
+        try:
+            return self.enums[field].index(name)
+        except (KeyError, ValueError):
+            raise ValueError(f"{self.name}.{field}: no enum value {name!r}") from None
+
+    def enum_name(self, field: str, value: int) -> str:
+        """The name of enum ``field``'s wire value (``'?N'`` for a value without a name)."""
+        names = self.enums[field]
+        return names[value] if 0 <= value < len(names) else f"?{value}"
+
+    def to_dict(self, msg: Message, *, enum_names: bool = False) -> dict:
+        """Fields as plain Python values (arrays as lists); enum fields as their names when
+        ``enum_names``."""
+        out = {f.name: (getattr(msg, f.name).tolist() if f.kind == "array" else getattr(msg, f.name))
+               for f in self.fields}
+        if enum_names:
+            for name in self.enums:
+                out[name] = self.enum_name(name, out[name])
+        return out
+
+    def describe(self, field: str, desc: str) -> str:
+        """A field's meaning for the docs: enum fields list their values."""
+        if field not in self.enums:
+            return desc
+        return f"{desc}: " + ", ".join(f"{i} {n}" for i, n in enumerate(self.enums[field]))
 
     def json_schema(self) -> dict:
         props = {}
         for (fname, ftype, unit, desc), f in zip(self.rows, self.fields):
-            d = {"description": f"{desc} [{unit}]"}
+            d = {"description": f"{self.describe(fname, desc)} [{unit}]"}
             if f.kind == "array":
                 d.update(type="array", items={"type": "number"}, minItems=f.count, maxItems=f.count)
             elif f.kind == "str":

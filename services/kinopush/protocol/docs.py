@@ -39,7 +39,7 @@ def message_tables() -> str:
         out.append(f"### {name} (schema `{mt.schema}`, version {mt.version})\n\n{mt.doc}\n")
         out.append("| # | field | type | unit / frame | meaning |\n| --- | --- | --- | --- | --- |")
         for i, (f, t, u, d) in enumerate(mt.rows):
-            out.append(f"| {i} | `{f}` | `{t}` | {u} | {d} |")
+            out.append(f"| {i} | `{f}` | `{t}` | {u} | {mt.describe(f, d)} |")
         out.append(f"\nBody size: {size}.\n")
     return "\n".join(out)
 
