@@ -32,7 +32,7 @@ def main_bench_mpc(argv=None) -> int:
     from kinopush.scenario import load_scenario
 
     ap = argparse.ArgumentParser(prog="kinopush bench mpc")
-    ap.add_argument("scenario", nargs="?", default="scenarios/walk_forward.toml")
+    ap.add_argument("scenario", nargs="?", default="walk_forward", help="file or shipped name")
     ap.add_argument("--duration", type=float, default=4.0)
     ap.add_argument("--tol-n", type=float, default=1.0, help="u_0 agreement, absolute (N, N m)")
     ap.add_argument("--tol-rel", type=float, default=0.02, help="u_0 agreement, relative to max|u_0|")
