@@ -219,7 +219,7 @@ def test_echo_and_malformed_messages_during_a_run(tmp_path):
         def go():
             started()
             echo = subprocess.run([sys.executable, "-m", "kinopush.cli", "echo",
-                                   "kinopush/echo/plant/state", "--connect", ep, "--count", "50",
+                                   "kinopush/echo/plant/state", "--connect", ep, "--count", "60",
                                    "--timeout", "20", "--json"], capture_output=True, text=True)
             out["echo"] = echo.stdout
         threading.Thread(target=go, daemon=True).start()
@@ -238,6 +238,7 @@ def test_echo_and_malformed_messages_during_a_run(tmp_path):
     assert summary["dropped_messages"] >= 20  # the plant dropped (and counted) the garbage
     assert summary["ticks"] == sc.n_ticks
     # echo decodes the live key; the garbage spammed on the same key shows as "undecodable"
+    # (at most 20 of the 60 lines: the spam)
     lines = out.get("echo", "").splitlines()
     good = [l for l in lines if l.startswith("{")]
     assert len(good) >= 40 and all('"type": "PlantState"' in l for l in good)

@@ -90,13 +90,16 @@ def cmd_supervise(args) -> int:
 
 def cmd_service(args) -> int:
     import signal
+    import threading
 
     from kinopush.service import open_retrying, serve
 
     expect = _load(args.scenario) if args.scenario else None
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {args.name} %(levelname)s %(message)s")
+    stop = threading.Event()
 
     def _term(*_):
+        stop.set()  # (the KeyboardInterrupt may surface as another exception, e.g. mid-import)
         raise KeyboardInterrupt
     signal.signal(signal.SIGTERM, _term)
 
@@ -105,9 +108,13 @@ def cmd_service(args) -> int:
                              listen=[args.listen] if args.zenoh_mode == "peer" else None)
     try:
         return serve(args.name, open_transport=open_transport, run=args.run, once=args.once,
-                     expect=expect)
+                     expect=expect, stop=stop)
     except KeyboardInterrupt:
         return 130
+    except Exception:
+        if stop.is_set():  # SIGTERM while importing/building: already logged by serve
+            return 130
+        raise
 
 
 def _client(connect: str, what: str):

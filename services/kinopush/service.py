@@ -101,7 +101,7 @@ def serve(name: str, *, open_transport, run: str | None = None, once: bool = Fal
                 rc = 1
                 log.exception("%s: run %s failed", name, run_id)
                 _report_error(t, name=name, run=run_id, message=f"{name}: {type(exc).__name__}: {exc}")
-                if once:
+                if once or stop.is_set():  # stopping: do not wait for the next run
                     raise
         finally:
             t.close()
