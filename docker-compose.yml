@@ -28,16 +28,16 @@ services:
   router:
     image: eclipse/zenoh:1.10.2
     init: true
-    # REST plugin on 8000 (inside the compose network only): the healthcheck asks it
-    command: ["--no-multicast-scouting", "--listen", "tcp/0.0.0.0:7447", "--rest-http-port", "8000"]
+    # REST plugin on the container's loopback only (it does not authenticate): the healthcheck asks it
+    command: ["--no-multicast-scouting", "--listen", "tcp/0.0.0.0:7447", "--rest-http-port", "127.0.0.1:8000"]
     healthcheck:
       test: ["CMD-SHELL", "wget -q -O /dev/null 'http://127.0.0.1:8000/@/*/router' || exit 1"]
       interval: 2s
       timeout: 2s
       retries: 30
-    # No host port by default: the services reach the router on the compose network. To reach it
-    # from the host (kinopush echo / keys, your own service outside Docker), publish it on
-    # loopback only:
+    # It listens on the compose network (the containers reach it as tcp/router:7447). No host
+    # port by default; to reach it from the host (kinopush echo / keys, your own service outside
+    # Docker), publish it on loopback only (README, "Security"):
     # ports:
     #   - "127.0.0.1:7447:7447"
 

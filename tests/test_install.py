@@ -77,7 +77,8 @@ def test_a_regular_install_works_from_any_directory(tmp_path):
         return r.stdout
 
     out = ok("run", "push_10kg", "--runner", "inprocess")
-    assert "box moved" in out and (work / "runs" / "push_10kg" / "run.mcap").is_file()
+    (run_dir,) = (work / "runs").glob("push_10kg-*")  # a unique run id
+    assert "box moved" in out and (run_dir / "run.mcap").is_file()
     out = ok("sweep", "--n", "2")
     assert "push sweep: 2 setups" in out
     out = ok("bench", "run", "--duration", "1")

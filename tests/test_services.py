@@ -91,7 +91,7 @@ def long_lived(router):
     yield procs
     _stop(procs.values())
     for name, p in procs.items():
-        assert p.returncode in (0, 130), name  # they were alive to the end
+        assert p.returncode in (0, 143), name  # they were alive to the end (143: SIGTERM)
 
 
 def _supervise(sc, router, tmp_path, **kw):
@@ -121,10 +121,13 @@ def test_long_lived_services_serve_run_after_run(router, long_lived, tmp_path):
                                 router, "--out", str(out), "--duration", str(duration)],
                                capture_output=True, text=True, timeout=180, env=ENV)
             assert r.returncode == 0, r.stdout + r.stderr
-            rec = read_recording(out / name)
-            states = rec[f"kinopush/{name}/plant/state"]
+            (run_dir,) = out.iterdir()  # a unique run id: the services joined it from the wire
+            run = run_dir.name
+            assert run.startswith(f"{name}-") and f"run '{run}' via the Zenoh router at {router}" in r.stdout
+            rec = read_recording(run_dir)
+            states = rec[f"kinopush/{run}/plant/state"]
             assert sorted({s.tick for s in states}) == list(range(sc.n_ticks + 1))
-            task = rec[f"kinopush/{name}/supervisor/task"][0]
+            task = rec[f"kinopush/{run}/supervisor/task"][0]
             assert task.box_present == int(sc.box.enabled)
             # the plant built its scene from the wire: no box, no box state
             if not sc.box.enabled:
@@ -225,8 +228,9 @@ def test_the_readme_echo_example_works_during_a_live_run(tmp_path):
     ep = f"tcp/127.0.0.1:{free_port()}"
     run = _start([*CLI, *run_cmd.split()[1:], "--listen", ep, "--out", str(tmp_path)], cwd=tmp_path)
     try:
-        m = _wait_line(run, r"via the Zenoh router at (\S+)")
-        assert m.group(1) == ep
+        m = _wait_line(run, r"run '(\S+)' via the Zenoh router at (\S+)")
+        run_id = m.group(1)
+        assert m.group(2) == ep and run_id.startswith("stand-")
         outs = {}
         for cmd in rest:
             argv = [a.strip("'") for a in cmd.split()[1:]]
@@ -242,9 +246,9 @@ def test_the_readme_echo_example_works_during_a_live_run(tmp_path):
     task = next(o for c, o in outs.items() if "supervisor/task" in c)
     assert "(Task, latched)" in task and "mode: stand" in task and "approach: loco_manip+pose" in task
     keys = next(o for c, o in outs.items() if c.startswith("kinopush keys"))
-    row = next(line for line in keys.splitlines() if line.startswith("kinopush/stand/plant/state"))
+    row = next(line for line in keys.splitlines() if line.startswith(f"kinopush/{run_id}/plant/state"))
     assert re.search(r"PlantState\s+[\d.]+ Hz\s+\d+\s+1000 Hz", row), keys
-    assert re.search(r"kinopush/stand/supervisor/run\s+RunSpec\s+latched", keys), keys
+    assert re.search(rf"kinopush/{run_id}/supervisor/run\s+RunSpec\s+latched", keys), keys
     alive = next(line for line in keys.splitlines() if line.startswith("alive:"))
     for svc in load_manifest().services + ("supervisor",):
-        assert f"kinopush/stand/alive/{svc}" in alive
+        assert f"kinopush/{run_id}/alive/{svc}" in alive

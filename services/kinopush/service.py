@@ -33,17 +33,28 @@ def _run_of(key: str) -> str:
     return key.split("/")[i]
 
 
-def next_run(transport, *, run: str | None, served: set, stop: threading.Event):
+def next_run(transport, *, run: str | None, served: set, stop: threading.Event, name: str = ""):
     """Block until a supervisor of a run not served yet is alive; returns (run id, session)
-    or None when ``stop`` is set. ``run``: only that run id (default: any)."""
+    or None when ``stop`` is set. ``run``: only that run id (default: any); the service then
+    declares its waiting token (so a supervisor of another run id can name the mismatch) and
+    logs, once per run id, a supervisor it sees on another run id."""
     man = load_manifest()
     found: queue.Queue = queue.Queue()
-    transport.watch_alive(man.alive_expr("supervisor", run=run or "*"),
+    transport.watch_alive(man.alive_expr("supervisor", run="*"),
                           lambda key, up: found.put(_run_of(key)) if up else None)
+    if run is not None and name:
+        transport.declare_alive(man.waiting_expr(name, run=run))
+    others: set = set()
     while not stop.is_set():
         try:
             r = found.get(timeout=0.25)
         except queue.Empty:
+            continue
+        if run is not None and r != run:
+            if r not in others:
+                others.add(r)
+                log.warning("%s: a supervisor is up on run '%s', but this service serves only run "
+                            "'%s' (--run): it did not join run '%s'", name or "service", r, run, r)
             continue
         payload = transport.fetch_latched(man.expr("supervisor", "run", run=r), timeout=5.0)
         if payload is None:
@@ -70,7 +81,10 @@ def _report_error(transport, *, name: str, run: str, message: str) -> None:
 def serve(name: str, *, open_transport, run: str | None = None, once: bool = False,
           expect=None, stop: threading.Event | None = None) -> int:
     """Serve runs until ``stop`` (or after one run with ``once``). ``open_transport()`` returns
-    a new Transport (one per run). Returns 0, or 1 if a served run failed in this service."""
+    a new Transport (one per run). Returns 0, or the exit code of the last run that failed in
+    this service (kinopush.verdict.EXIT_CODES: 6 if the others did not join, else 1)."""
+    from kinopush.verdict import EXIT_CODES
+
     module, fn_name = NODES[name]
     serve_one = getattr(importlib.import_module(module), fn_name)
     stop = stop or threading.Event()
@@ -83,8 +97,10 @@ def serve(name: str, *, open_transport, run: str | None = None, once: bool = Fal
     log.info("%s: waiting for a run%s", name, f" '{run}'" if run else "")
     while not stop.is_set():
         t = open_transport()
+        if t is None:  # stopped while reconnecting
+            break
         try:
-            got = next_run(t, run=run, served=served, stop=stop)
+            got = next_run(t, run=run, served=served, stop=stop, name=name)
             if got is None:
                 break
             served.add(got)
@@ -94,11 +110,11 @@ def serve(name: str, *, open_transport, run: str | None = None, once: bool = Fal
                 serve_one(transport=t, run=run_id, expect=expect, **keep)
                 log.info("%s: run %s over", name, run_id)
             except ServiceError as exc:
-                rc = 1
+                rc = EXIT_CODES.get(exc.code, EXIT_CODES["service_failed"])
                 log.error("%s: run %s failed: %s (blames: %s)", name, run_id, exc, exc.service)
                 _report_error(t, name=name, run=run_id, message=f"{exc.service}: {exc}")
             except Exception as exc:
-                rc = 1
+                rc = EXIT_CODES["service_failed"]
                 log.exception("%s: run %s failed", name, run_id)
                 _report_error(t, name=name, run=run_id, message=f"{name}: {type(exc).__name__}: {exc}")
                 if once or stop.is_set():  # stopping: do not wait for the next run
@@ -110,18 +126,23 @@ def serve(name: str, *, open_transport, run: str | None = None, once: bool = Fal
     return rc
 
 
-def open_retrying(*, connect: str, mode: str, listen: list[str] | None):
+def open_retrying(*, connect: str, mode: str, listen: list[str] | None, extra: dict | None = None,
+                  stop: threading.Event | None = None):
     """A ZenohTransport to the router at ``connect``, retrying every second until it answers
-    (a service may start before its router: docker compose, a reboot)."""
-    from kinopush.transport import ZenohTransport
+    (the router went away between two runs: a restart, a reboot); None once ``stop`` is set.
+    (The first session of a service does not retry: a wrong endpoint is a one-line error.)"""
+    from kinopush.transport import TransportError, ZenohTransport
 
     n = 0
-    while True:
+    while stop is None or not stop.is_set():
         try:
-            return ZenohTransport(connect=[connect], mode=mode, listen=listen)
-        except Exception as exc:  # zenoh.ZError: no router there (yet)
+            return ZenohTransport(connect=[connect], mode=mode, listen=listen, extra=extra)
+        except TransportError as exc:
             if n % 30 == 0:
-                log.warning("no Zenoh router at %s yet (%s); retrying every 1 s", connect,
-                            str(exc).split(" at ")[0])
+                log.warning("%s; retrying every 1 s", exc)
             n += 1
-            time.sleep(1.0)
+            if stop is None:
+                time.sleep(1.0)
+            else:
+                stop.wait(1.0)
+    return None

@@ -29,3 +29,10 @@ def mode_name(task) -> str:
 
 def approach_name(task) -> str:
     return message_types()["Task"].enum_name("approach", int(task.approach))
+
+
+def uses_pose_plan(task) -> bool:
+    """Whether the controller tracks the planner's pushing pose for this task (a push of a box
+    with a "+pose" approach); otherwise an infeasible plan does not matter."""
+    return float(task.box_mass_kg) > 0 and mode_name(task) == "push" and \
+        approach_name(task).endswith("+pose")

@@ -77,7 +77,6 @@ dc() { "${COMPOSE[@]}" -p "$PROJECT" "${files[@]}" "$@"; }
 cleanup() { [ "${KINOPUSH_KEEP:-0}" = 1 ] || dc down -t 5 >/dev/null 2>&1 || true; }
 trap cleanup EXIT
 mkdir -p runs
-rm -rf runs/push_10kg runs/stand
 dc up -d --no-build
 log "services up"
 
@@ -85,12 +84,16 @@ log "services up"
 t_push=$SECONDS
 KINOPUSH_SCENARIO=scenarios/push_10kg.toml dc run -T --rm supervisor | tee runs/compose-push_10kg.txt
 t_push=$((SECONDS - t_push))
+# each run gets a unique id (push_10kg-YYYYmmdd-HHMMSS): its directory, as the supervisor printed it
+push_dir=$(grep -oP '^run directory: \K\S+' runs/compose-push_10kg.txt | tail -1)
+[ -n "$push_dir" ] && [ -f "$push_dir/summary.json" ] || { echo "no run directory of the push"; exit 1; }
 dc run -T --rm supervisor supervise scenarios/stand.toml --connect tcp/router:7447 --out runs --duration 2 \
     | tee runs/compose-stand.txt
 
 # -- 6. the outcome, from the recording -------------------------------------------------------
-docker run --rm -i --entrypoint python3 -v "$PWD/runs:/opt/kinopush/runs" kinopush:latest - <<'EOF'
+docker run --rm -i --entrypoint python3 -v "$PWD/runs:/opt/kinopush/runs" kinopush:latest - "$push_dir" <<'EOF'
 import json
+import os
 import sys
 
 import numpy as np
@@ -100,23 +103,25 @@ from kinopush.runner import run_inprocess
 from kinopush.scenario import load_scenario
 from kinopush.summary import trajectory_arrays
 
-run = "runs/push_10kg"
+run = sys.argv[1]
+run_id = os.path.basename(run.rstrip("/"))  # the run id is the directory's name
 rec = read_recording(run)
-states = sorted({s.tick: s for s in rec["kinopush/push_10kg/plant/state"]}.values(), key=lambda s: s.tick)
+states = sorted({s.tick: s for s in rec[f"kinopush/{run_id}/plant/state"]}.values(), key=lambda s: s.tick)
 a = trajectory_arrays(states)
 summary = json.load(open(run + "/summary.json"))
 dx = float(a["p_WO"][-1, 0] - a["p_WO"][0, 0])
 tilt = float(np.degrees(np.abs(a["rpy_WB"][:, :2]).max()))
-print(f"push_10kg through compose: {len(states) - 1} ticks, box pushed {dx:.3f} m, roll/pitch <= {tilt:.1f} deg, "
-      f"error {summary.get('error')}, real-time factor {summary['real_time_factor']:.2f}x")
+print(f"{run_id} through compose: {len(states) - 1} ticks, box pushed {dx:.3f} m, roll/pitch <= {tilt:.1f} deg, "
+      f"error {summary.get('error')}, verdict ok {summary.get('ok')}, dropped {summary.get('dropped')}, "
+      f"real-time factor {summary['real_time_factor']:.2f}x")
 # lockstep is deterministic: the same trajectory as the in-process runner, bit for bit
 ip = run_inprocess(load_scenario(run + "/scenario.toml"))
 b = trajectory_arrays(ip.states)
 same = all(np.array_equal(a[k], b[k]) for k in ("p_WB", "rpy_WB", "v_WB_W", "q", "tau", "p_WO", "yaw_WO", "v_WO_W"))
 print(f"equal to the in-process run bit for bit: {same}; in-process real-time factor {ip.rtf:.2f}x "
       f"(same image, just after): compose / in-process = {summary['real_time_factor'] / ip.rtf:.2f}")
-ok = (summary.get("error") is None and len(states) - 1 == summary["ticks"] == 13000 and dx > 1.5
-      and tilt < 15 and not summary["fell"] and same)
+ok = (summary.get("error") is None and summary.get("ok") is True and rec.complete and rec.unreadable == 0
+      and len(states) - 1 == summary["ticks"] == 13000 and dx > 1.5 and tilt < 15 and not summary["fell"] and same)
 sys.exit(0 if ok else 1)
 EOF
 grep -q "real-time factor" runs/compose-stand.txt

@@ -29,6 +29,7 @@ def key_table() -> str:
             rate = "1 Hz and on change"
         rows.append(f"| `{k.key}` | `{k.type}` | {k.publisher} | {rate} |")
     rows.append(f"| `{man.liveliness}` | liveliness token | each service and the supervisor | while alive |")
+    rows.append(f"| `{man.waiting}` | liveliness token | a service started for one run id (`--run`) | from its start until it has served that run |")
     return "\n".join(rows)
 
 
