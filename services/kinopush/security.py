@@ -71,7 +71,8 @@ def acl(man=None) -> dict:
                       "permission": "allow", "key_exprs": puts})
         rules.append({"id": f"{who}-alive", "messages": ["liveliness_token"], "flows": ["ingress"],
                       "permission": "allow",
-                      "key_exprs": [man.liveliness.format(run="*", service=who)]})
+                      "key_exprs": [man.liveliness.format(run="*", service=who),
+                                    man.waiting.format(run="*", service=who)]})
         mine = [f"{who}-put", f"{who}-alive"]
         if latched:
             rules.append({"id": f"{who}-latched", "messages": ["declare_queryable", "reply"],
