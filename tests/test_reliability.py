@@ -303,6 +303,9 @@ def test_listeners_bind_to_loopback_by_default_and_others_warn(capsys):
 
 @pytest.mark.slow
 def test_did_not_join_names_the_run_id_of_each_side(tmp_path):
+    """A service started for run 'aaa' (`--run aaa`), a supervisor on 'bbb': the supervisor's
+    one line names both run ids and the service; the service names both in its log (it stays
+    up: it serves run 'aaa' whenever that comes)."""
     quick = _scenario_file(tmp_path, STAND, "quick", run={"startup_timeout": 2.0})
     ep = f"tcp/127.0.0.1:{_free_port()}"
     router = subprocess.Popen([*PY, "router", "--listen", ep], stdout=subprocess.PIPE, env=ENV)
@@ -310,25 +313,19 @@ def test_did_not_join_names_the_run_id_of_each_side(tmp_path):
     try:
         assert router.stdout.readline().startswith(b"zenoh router listening")
         obs = Observer(ep, "*")
-        # supervisor side: a plant waits on run 'aaa'; the supervisor uses 'bbb'
-        slow = _scenario_file(tmp_path, STAND, "slow", run={"startup_timeout": 60.0})
-        plant = subprocess.Popen([*PY, "service", "plant", "--scenario", slow, "--connect", ep, "--run", "aaa"],
-                                 stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
+        plant = subprocess.Popen([*PY, "service", "plant", "--connect", ep, "--run", "aaa"],
+                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, env=ENV)
         procs.append(plant)
-        assert obs.wait(lambda o: o.alive.get("kinopush/aaa/alive/plant"))
+        assert obs.wait(lambda o: o.alive.get("kinopush/aaa/waiting/plant"))
         r = _cli("supervise", quick, "--connect", ep, "--run", "bbb", "--out", tmp_path / "runs")
         assert r.returncode == 6
         line = _one_line(r.stderr)
         assert "did not join run 'bbb'" in line and "'aaa' (plant)" in line
-        plant.kill()
-        # service side: a supervisor waits on 'bbb'; a plant uses 'aaa'
-        sup = subprocess.Popen([*PY, "supervise", slow, "--connect", ep, "--run", "bbb", "--out", tmp_path / "runs2"],
-                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=ENV)
-        procs.append(sup)
-        assert obs.wait(lambda o: o.alive.get("kinopush/bbb/alive/supervisor"))
-        r = _cli("service", "plant", "--scenario", quick, "--connect", ep, "--run", "aaa")
-        assert r.returncode == 6
-        assert "did not join run 'aaa'" in r.stderr and "'bbb' (supervisor)" in r.stderr
+        assert plant.poll() is None  # still waiting for its own run
+        plant.terminate()
+        _, err = plant.communicate(timeout=60)
+        assert plant.returncode == 143
+        assert "a supervisor is up on run 'bbb', but this service serves only run 'aaa'" in err
         obs.close()
     finally:
         for p in procs:
@@ -415,11 +412,13 @@ def test_sigkill_of_the_supervisor_loses_under_1_percent(tmp_path):
 
 
 # ------------------------------------------------------------------------- fault injection
-# who subscribes to what (services/*/node.py): every subscriber must count every bad frame
-SUBSCRIBED = {"plant": ("mapper/joint_cmd", "plant/status"),
-              "planner": ("supervisor/task", "plant/status"),
-              "controller": ("plant/state", "planner/plan", "supervisor/task", "plant/status"),
-              "mapper": ("plant/state", "controller/wrench", "planner/plan", "plant/status")}
+# who subscribes to what (services/*/node.py; every service joins through supervisor/run and
+# supervisor/task, kinopush.node.NodeContext.join_run): every subscriber must count every bad frame
+_JOIN = ("supervisor/run", "supervisor/task", "plant/status")
+SUBSCRIBED = {"plant": ("mapper/joint_cmd", *_JOIN),
+              "planner": _JOIN,
+              "controller": ("plant/state", "planner/plan", *_JOIN),
+              "mapper": ("plant/state", "controller/wrench", "planner/plan", *_JOIN)}
 
 
 @pytest.mark.slow
@@ -577,6 +576,9 @@ def test_compose_security_overlay_follows_the_credentials(tmp_path):
         svc = overlay[name]
         assert svc["environment"] == {"KINOPUSH_SECURE": "/secure"}
         assert svc["volumes"] == [f"./secure/{name}.key:/secure/{name}.key:ro"]
-    assert overlay["router"]["command"] == ["-c", f"/secure/{ZENOHD_CONFIG}"]
+    assert overlay["router"]["command"][:2] == ["-c", f"/secure/{ZENOHD_CONFIG}"]
+    # the healthcheck's REST plugin stays on the router container's loopback
+    assert overlay["router"]["command"][2:] == ["--rest-http-port", "127.0.0.1:8000"]
+    assert overlay["router"]["environment"] == {"KINOPUSH_SECURE": "/secure"}  # the fallback router
     assert sorted(overlay["router"]["volumes"]) == [f"./secure/passwords.txt:/secure/passwords.txt:ro",
                                                     f"./secure/{ZENOHD_CONFIG}:/secure/{ZENOHD_CONFIG}:ro"]

@@ -84,10 +84,11 @@ class Observer:
         self.tick = -1
         self._cv = threading.Condition()
         self._state_key = self.man.expr("plant", "state", run=run)
-        #: liveliness token key -> up (every run)
+        #: liveliness token key (alive and waiting tokens, every run) -> up
         self.alive: dict[str, bool] = {}
         self.t.subscribe(f"kinopush/{run}/**", self._on)
-        self.t.watch_alive("kinopush/*/alive/*", self._on_alive)
+        self.t.watch_alive(self.man.liveliness.format(run="*", service="*"), self._on_alive)
+        self.t.watch_alive(self.man.waiting_expr("*", run="*"), self._on_alive)
 
     def _on_alive(self, key: str, up: bool) -> None:
         with self._cv:

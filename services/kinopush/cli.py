@@ -69,12 +69,13 @@ def _overrides(args, *, with_name: bool = True) -> dict:
     return o
 
 
-def _claim(args, sc, *, key_prefix_from_run: bool = True):
-    """Claim the run directory: (scenario with the run id as its key prefix, RunDir)."""
+def _claim(args, sc):
+    """Claim the run directory: (scenario with the run id as its key prefix, RunDir). Without
+    --run the id is unique (NAME-YYYYmmdd-HHMMSS): the wire-only services join any run id."""
     from kinopush.recording import claim_run_dir
 
     rd = claim_run_dir(Path(args.out), name=sc.run.name, run_id=args.run, force=args.force)
-    if key_prefix_from_run and rd.run_id != sc.run.name:
+    if rd.run_id != sc.run.name:
         sc = sc.with_overrides(run={"name": rd.run_id})
     return sc, rd
 
@@ -84,6 +85,16 @@ def _secure_arg(args):
     from kinopush.security import secure_dir
 
     return getattr(args, "secure", None) or (str(secure_dir(None)) if secure_dir(None) else None)
+
+
+def _announce(what: str, run: str, out: Path, *, secure: bool = False):
+    """on_router of run_multiprocess: the line that names the run id, the router endpoint (for
+    echo / keys / your own service) and the run directory."""
+    def say(endpoint: str) -> None:
+        print(f"kinopush {what}: run '{run}' via the Zenoh router at {endpoint}"
+              f"{' (secure)' if secure else ''} into {out} "
+              f"(see its keys: kinopush keys --connect {endpoint})", flush=True)
+    return say
 
 
 def _finish(cmd: str, summary: dict, out: Path) -> int:
@@ -113,19 +124,21 @@ def cmd_run(args) -> int:
             print(f"run {rd.run_id} (in process): {out}", flush=True)
             run_inprocess(sc, run_dir=out)
             return _finish("run", json.loads((out / "summary.json").read_text()), out)
-        from kinopush.launcher import RunFailed, free_port, run_multiprocess
+        from kinopush.launcher import RunFailed, run_multiprocess
         from kinopush.security import init
 
-        endpoint = args.listen or f"tcp/127.0.0.1:{free_port()}"
-        _warn_exposed(endpoint, "the run's router")
+        if args.listen:
+            _warn_exposed(args.listen, "the run's router")
         secure, tmp = _secure_arg(args), None
         if secure == "auto":  # fresh credentials for this run only, removed after it
             tmp = tempfile.mkdtemp(prefix="kinopush-secure-")
             secure = init(Path(tmp))
-        print(f"run {rd.run_id}: router {endpoint}{' (secure)' if secure else ''}, directory {out}",
-              flush=True)
         try:
-            summary = run_multiprocess(sc, run_dir=out, endpoint=endpoint,
+            # DEFAULT_ENDPOINT (so `kinopush echo` / `keys` reach the run without --connect),
+            # a free loopback port if that is taken; --listen: exactly there (taken: exit 7)
+            summary = run_multiprocess(sc, run_dir=out, endpoint=args.listen or DEFAULT_ENDPOINT,
+                                       endpoint_fallback=args.listen is None,
+                                       on_router=_announce("run", rd.run_id, out, secure=bool(secure)),
                                        secure=Path(secure) if secure else None)
         except RunFailed as exc:
             summary = exc.summary or {"reasons": [{"message": str(exc), "exit_code": EXIT_FAIL}]}
@@ -141,16 +154,15 @@ def cmd_supervise(args) -> int:
     from kinopush.launcher import RunFailed, run_multiprocess
 
     sc = _load(args.scenario, _overrides(args, with_name=False))
-    if args.run:
-        sc = sc.with_overrides(run={"name": args.run})
-    # the services started elsewhere use the scenario's run id: the key prefix stays; only
-    # the directory is made unique (without --run)
-    sc, rd = _claim(args, sc, key_prefix_from_run=False)
+    # the services join any run id from the wire (unless started with --run ID: then give the
+    # same --run here); without --run the id is unique, as for `kinopush run`
+    sc, rd = _claim(args, sc)
     secure = _secure_arg(args)
-    print(f"supervising run {sc.run.name} at {args.connect}: {rd.path}", flush=True)
     try:
         summary = run_multiprocess(sc, run_dir=rd.path, spawn=False, connect=args.connect,
-                                   secure=Path(secure) if secure else None)
+                                   secure=Path(secure) if secure else None,
+                                   on_router=_announce("supervise", sc.run.name, rd.path,
+                                                       secure=bool(secure)))
     except RunFailed as exc:
         summary = exc.summary or {"reasons": [{"message": str(exc), "exit_code": EXIT_FAIL}]}
     finally:
@@ -160,12 +172,13 @@ def cmd_supervise(args) -> int:
 
 def cmd_service(args) -> int:
     import signal
+    import threading
 
-    from kinopush.node import ServiceError
     from kinopush.security import client_config, secure_dir
+    from kinopush.service import open_retrying, serve
     from kinopush.transport import ZenohTransport
 
-    sc = _load(args.scenario, _overrides(args))
+    expect = _load(args.scenario) if args.scenario else None
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {args.name} %(levelname)s %(message)s")
     secure = secure_dir(args.secure)
     mode = args.zenoh_mode
@@ -173,72 +186,148 @@ def cmd_service(args) -> int:
         mode = "client"  # through the router only: peer links would bypass its access control
     if mode == "peer":
         _warn_exposed(args.listen, f"service {args.name}")
-    t = ZenohTransport(connect=[args.connect], mode=mode,
-                       listen=[args.listen] if mode == "peer" else None,
-                       extra=client_config(secure, args.name) if secure else None)
+    conn = dict(connect=args.connect, mode=mode, listen=[args.listen] if mode == "peer" else None,
+                extra=client_config(secure, args.name) if secure else None)
+    stop = threading.Event()
     got = {}
 
     def _term(signum, _frame):
         got["signum"] = signum
+        stop.set()  # (the KeyboardInterrupt may surface as another exception, e.g. mid-import)
         raise KeyboardInterrupt
     signal.signal(signal.SIGTERM, _term)
+
+    first: list = []
+
+    def open_transport():
+        return first.pop() if first else open_retrying(**conn, stop=stop)
     try:
-        if args.name == "plant":
-            from kinopush.plant.node import run_plant
-            stats = run_plant(scenario=sc, transport=t)
-            logging.info("plant done: %s", stats)
-        elif args.name == "mapper":
-            from kinopush.mapper.node import run_mapper
-            run_mapper(scenario=sc, transport=t)
-        elif args.name == "controller":
-            from kinopush.controller.node import run_controller
-            run_controller(scenario=sc, transport=t)
-        elif args.name == "planner":
-            from kinopush.planner.node import run_planner
-            run_planner(scenario=sc, transport=t)
-        return EXIT_OK
-    except ServiceError as exc:
-        logging.error("%s (blames: %s)", exc, exc.service)
-        return EXIT_CODES.get(exc.code, EXIT_FAIL)
+        # the first session fails in one line (exit 7) if no router answers within 3 s; the
+        # sessions of later runs retry (a router restarted between runs)
+        first.append(ZenohTransport(**{**conn, "connect": [args.connect]}))
+        return serve(args.name, open_transport=open_transport, run=args.run, once=args.once,
+                     expect=expect, stop=stop)
     except KeyboardInterrupt:
         return 128 + got.get("signum", signal.SIGINT)
-    finally:
-        t.close()
+    except Exception:
+        if stop.is_set():  # SIGTERM while importing/building: already logged by serve
+            return 128 + got.get("signum", signal.SIGTERM)
+        raise
+
+
+def _client(args):
+    """A Zenoh client session of the router at ``args.connect`` (as 'observer' with --secure /
+    KINOPUSH_SECURE); no router there: a one-line TransportError naming it (exit 7)."""
+    from kinopush.security import OBSERVER, client_config, secure_dir
+    from kinopush.transport import ZenohTransport
+
+    secure = secure_dir(args.secure)
+    return ZenohTransport(connect=[args.connect], extra=client_config(secure, OBSERVER) if secure else None)
+
+
+def _show(key: str, payload: bytes, *, as_json: bool, latched: bool = False) -> str:
+    """One message for echo: decoded, enum fields by name."""
+    from kinopush.protocol import DecodeError, decode
+
+    try:
+        msg = decode(payload)
+    except DecodeError as exc:
+        return f"--- {key}: undecodable ({exc})"
+    body = msg.TYPE.to_dict(msg, enum_names=True)
+    if as_json:
+        return json.dumps({"key": key, "type": msg.TYPE.name, **body})
+    tag = ", latched" if latched else ""
+    return f"--- {key} ({msg.TYPE.name}{tag})\n" + "\n".join(f"{k}: {v}" for k, v in body.items())
 
 
 def cmd_echo(args) -> int:
     import threading
 
-    from kinopush.protocol import DecodeError, decode
-    from kinopush.transport import ZenohTransport
-
-    from kinopush.security import OBSERVER, client_config, secure_dir
-
-    secure = secure_dir(args.secure)
-    t = ZenohTransport(connect=[args.connect], extra=client_config(secure, OBSERVER) if secure else None)
+    t = _client(args)
     n = {"count": 0}
+    lock = threading.Lock()
     done = threading.Event()
 
-    def on(key, payload):
-        if done.is_set():
-            return
-        try:
-            msg = decode(payload)
-            body = msg.TYPE.to_dict(msg)
-            print(json.dumps({"key": key, "type": msg.TYPE.name, **body}) if args.json else
-                  f"--- {key} ({msg.TYPE.name})\n" + "\n".join(f"{k}: {v}" for k, v in body.items()),
-                  flush=True)
-        except DecodeError as exc:
-            print(f"--- {key}: undecodable ({exc})", flush=True)
-        n["count"] += 1
-        if args.count and n["count"] >= args.count:
-            done.set()
+    def on(key, payload, latched=False):
+        with lock:
+            if done.is_set():
+                return
+            print(_show(key, payload, as_json=args.json, latched=latched), flush=True)
+            n["count"] += 1
+            if args.count and n["count"] >= args.count:
+                done.set()
     t.subscribe(args.key, on)
+    # latched keys (task, run description, plan) were published once: ask their queryables
+    for key, payload in t.fetch_all(args.key, timeout=1.0):
+        on(key, payload, latched=True)
     try:
         done.wait(args.timeout if args.timeout else None)
     except KeyboardInterrupt:
         pass
     t.close()
+    return EXIT_OK
+
+
+def cmd_keys(args) -> int:
+    import threading
+    import time
+
+    from kinopush.protocol import DecodeError, load_manifest, peek_schema
+
+    t = _client(args)
+    man = load_manifest()
+    seen: dict[str, dict] = {}
+    lock = threading.Lock()
+
+    def on(key, payload):
+        now = time.monotonic()
+        with lock:
+            e = seen.setdefault(key, {"n": 0, "t0": now, "bytes": 0, "type": "?"})
+            e["n"] += 1
+            e["t1"] = now
+            e["bytes"] += len(payload)
+            if e["type"] == "?":
+                try:
+                    e["type"] = peek_schema(payload)[0].removeprefix("kinopush.")
+                except DecodeError:
+                    e["type"] = "undecodable"
+    t.subscribe(args.key, on)
+    try:
+        time.sleep(args.window)  # the measuring window (a CLI tool: rates need wall time)
+    except KeyboardInterrupt:
+        pass
+    latched = {}
+    for key, payload in t.fetch_all(args.key, timeout=1.0):
+        try:
+            latched[key] = peek_schema(payload)[0].removeprefix("kinopush.")
+        except DecodeError:
+            latched[key] = "undecodable"
+    tokens = t.alive_tokens(man.liveliness.format(run="*", service="*"), timeout=1.0)
+    t.close()
+    rows = []
+    with lock:
+        for key in sorted(set(seen) | set(latched)):
+            e = seen.get(key, {"n": 0})
+            n = e["n"]
+            rate = (n - 1) / (e["t1"] - e["t0"]) if n > 1 and e["t1"] > e["t0"] else None
+            spec = next((k for k in man.keys if man.type_for_expr(key) == k.type
+                         and k.signal == key.split("/")[-1]), None)
+            nominal = ("latched" if spec.latched else f"{spec.rate_hz:g} Hz") if spec else "-"
+            rows.append({"key": key, "type": e.get("type") if n else latched[key],
+                         "count": n, "rate_hz": rate, "latched": key in latched, "nominal": nominal})
+    if args.json:
+        print(json.dumps({"endpoint": args.connect, "window_s": args.window, "keys": rows,
+                          "alive": tokens}, indent=2))
+        return EXIT_OK
+    print(f"keys on {args.connect} ({args.window:g} s window; rates from the messages seen)")
+    w = max([len(r["key"]) for r in rows] + [20])
+    print(f"{'key':<{w}}  {'type':<14} {'rate':>12} {'count':>7}  nominal")
+    for r in rows:
+        rate = f"{r['rate_hz']:.1f} Hz" if r["rate_hz"] is not None else ("latched" if r["latched"] else "-")
+        print(f"{r['key']:<{w}}  {r['type']:<14} {rate:>12} {r['count']:>7}  {r['nominal']}")
+    if not rows:
+        print("(no messages)")
+    print("alive: " + (", ".join(tokens) if tokens else "(no liveliness tokens)"))
     return EXIT_OK
 
 
@@ -340,18 +429,20 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--run", type=_run_id, help="run id: key prefix and directory name (default: "
                    "the scenario's run.name + a timestamp, unique)")
     r.add_argument("--force", action="store_true", help="replace the run directory of --run if it exists")
-    r.add_argument("--listen", help="the run's router endpoint (default: a free loopback port)")
     r.add_argument("--secure", nargs="?", const="auto", metavar="DIR",
                    help="authentication + access control; without DIR: fresh credentials for this run")
     r.add_argument("--duration", type=float, help="override run.duration, s")
     r.add_argument("--timing", choices=("lockstep", "realtime"), help="override run.timing")
-    s = sub.add_parser("service", help="run one service process (joins a Zenoh router)")
+    r.add_argument("--listen", help=f"endpoint of the run's Zenoh router (default {DEFAULT_ENDPOINT}, "
+                   "or a free loopback port if that is taken; the run prints it)")
+    s = sub.add_parser("service", help="run one service process: it serves run after run, each "
+                       "built from the run description on the wire")
     s.add_argument("name", choices=("plant", "planner", "controller", "mapper"))
-    s.add_argument("--scenario", required=True)
     s.add_argument("--connect", default=DEFAULT_ENDPOINT, help=f"router endpoint (default {DEFAULT_ENDPOINT})")
-    s.add_argument("--run", type=_run_id, help="run id (default: the scenario's run.name)")
-    s.add_argument("--duration", type=float)
-    s.add_argument("--timing", choices=("lockstep", "realtime"))
+    s.add_argument("--run", type=_run_id, help="serve only runs with this id (default: any run)")
+    s.add_argument("--once", action="store_true", help="exit after one run")
+    s.add_argument("--scenario", help="optional: check every run against this file and fail it, "
+                   "naming the fields, where they differ")
     s.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
                    help="peer (default): direct links between services, discovered through the "
                         "router; client: all traffic through the router (e.g. across containers; "
@@ -369,13 +460,22 @@ def build_parser() -> argparse.ArgumentParser:
     su.add_argument("--secure", metavar="DIR", help=SECURE_HELP)
     su.add_argument("--duration", type=float)
     su.add_argument("--timing", choices=("lockstep", "realtime"))
-    e = sub.add_parser("echo", help="print decoded messages of a key expression")
+    e = sub.add_parser("echo", help="print decoded messages of a key expression (latched ones "
+                       "fetched too; enum fields by name)")
     e.add_argument("key", help="e.g. 'kinopush/stand/plant/state' or 'kinopush/**'")
     e.add_argument("--connect", default=DEFAULT_ENDPOINT)
     e.add_argument("--count", type=int, default=0, help="stop after N messages")
     e.add_argument("--timeout", type=float, default=0.0, help="stop after T s")
     e.add_argument("--json", action="store_true")
     e.add_argument("--secure", metavar="DIR", help="log in as 'observer' (read-only) with the "
+                   "credentials in DIR (or KINOPUSH_SECURE)")
+    k = sub.add_parser("keys", help="list the live keys with their message types and rates, and "
+                       "the liveliness tokens (like ros2 topic list / hz)")
+    k.add_argument("key", nargs="?", default="kinopush/**", help="key expression (default kinopush/**)")
+    k.add_argument("--connect", default=DEFAULT_ENDPOINT)
+    k.add_argument("--window", type=float, default=2.0, help="measuring window, s (default 2)")
+    k.add_argument("--json", action="store_true")
+    k.add_argument("--secure", metavar="DIR", help="log in as 'observer' (read-only) with the "
                    "credentials in DIR (or KINOPUSH_SECURE)")
     ro = sub.add_parser("router", help="run a Zenoh router (Python session in router mode)")
     ro.add_argument("--listen", default=DEFAULT_ENDPOINT,
@@ -425,7 +525,7 @@ def _dispatch(argv: list[str]) -> int:
         args, rest = p.parse_known_args(argv[:2])
         return cmd_bench(args, argv[2:])
     args = p.parse_args(argv)
-    return {"run": cmd_run, "service": cmd_service, "echo": cmd_echo, "router": cmd_router,
+    return {"run": cmd_run, "service": cmd_service, "echo": cmd_echo, "keys": cmd_keys, "router": cmd_router,
             "validate": cmd_validate, "supervise": cmd_supervise, "recover": cmd_recover,
             "secure": cmd_secure}[args.cmd](args)
 

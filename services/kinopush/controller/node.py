@@ -1,10 +1,11 @@
 """Controller service wiring: plant/state (+ planner/plan, supervisor/task) -> controller/wrench.
 
-Computes a wrench for every state whose tick is a multiple of the decimation (25 Hz at 1 kHz).
-When the core wants a new plan (``ControllerCore.plan_request``: the box got away) the node
-publishes a PlanRequest on controller/plan_request; in lockstep it waits for the planner's answer
-(planner/plan with that request_seq) before its next update, so the run stays deterministic (the
-in-process runner does the same); in real time the answer is used when it arrives.
+Built from the run description on the wire. Computes a wrench for every state whose tick is a
+multiple of the decimation (25 Hz at 1 kHz). When the core wants a new plan
+(``ControllerCore.plan_request``: the box got away) the node publishes a PlanRequest on
+controller/plan_request; in lockstep it waits for the planner's answer (planner/plan with that
+request_seq) before its next update, so the run stays deterministic (the in-process runner does
+the same); in real time the answer is used when it arrives.
 """
 from __future__ import annotations
 
@@ -12,23 +13,25 @@ import time
 
 from kinopush.controller.core import ControllerCore
 from kinopush.controller.params import ControllerParams
-from kinopush.node import DONE, RUNNING, NodeContext, ServiceError, stats_json
+from kinopush.node import DONE, RUNNING, NodeContext, ServiceError, timing_stats
 from kinopush.runner import plan_request_message
 from kinopush.scenario import Scenario
 
 
-def run_controller(*, scenario: Scenario, transport, core: ControllerCore | None = None) -> None:
-    sc = scenario
-    ctx = NodeContext(service="controller", run=sc.run.name, transport=transport)
+def run_controller(*, transport, run: str, expect: Scenario | None = None,
+                   core: ControllerCore | None = None) -> None:
+    ctx = NodeContext(service="controller", run=run, transport=transport)
+    joined = ctx.join_run(expect=expect)
+    if joined is None:
+        return
+    sc, _spec, task = joined
     dec = sc.decimation
     lockstep = sc.run.timing == "lockstep"
     # lockstep: only every dec-th state is used; skip the others before decoding them
     state_in = ctx.inbox("plant", "state", tick_filter=(lambda t: t % dec == 0) if lockstep else None)
     plan_in = ctx.inbox("planner", "plan")
-    task_in = ctx.inbox("supervisor", "task")
     core = core or ControllerCore(params=ControllerParams.from_scenario(sc))
     ctx.announce_ready()
-    task = ctx.fetch_latched("supervisor", "task", task_in, timeout=sc.run.startup_timeout)
     plan = ctx.fetch_latched("planner", "plan", plan_in, timeout=sc.run.startup_timeout)
     ctx.status(RUNNING)
     last_tick, last_payload, compute = -1, None, []
@@ -48,7 +51,7 @@ def run_controller(*, scenario: Scenario, transport, core: ControllerCore | None
             continue
         if not lockstep and last_payload is not None and k % dec != 0:
             continue
-        if n_req and int(getattr(plan, "request_seq", 0)) != n_req:
+        if n_req and int(plan.request_seq) != n_req:
             answered = lambda m: int(m.request_seq) == n_req   # noqa: E731
             newer = plan_in.wait_for(answered, sc.run.startup_timeout if lockstep else 0.0, stop=ctx.stop)
             if newer is not None:
@@ -66,5 +69,5 @@ def run_controller(*, scenario: Scenario, transport, core: ControllerCore | None
             n_req += 1
             ctx.publish("plan_request", plan_request_message(seq=n_req, tick=k, request=asked))
         ctx.set_tick(k)
-    ctx.status(DONE, stats_json(compute))
-
+    ctx.stats.update(steps=len(compute), **timing_stats(compute, "compute"))
+    ctx.status(DONE, "done")

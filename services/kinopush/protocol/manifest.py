@@ -16,8 +16,9 @@ class KeySpec:
     key: str          #: key expression template with ``{run}``
     type: str         #: message type name
     publisher: str    #: service name, "supervisor" (the launcher) or "any"
-    rate_hz: float    #: nominal rate; 0 for latched one-shot messages
+    rate_hz: float    #: nominal rate; 0 for latched one-shot messages and event keys
     latched: bool     #: also served by a queryable so late joiners can fetch it
+    event: bool = False   #: published on an event (no rate), not latched
 
     @property
     def service(self) -> str:
@@ -36,6 +37,7 @@ class Manifest:
     wire_version: int
     key_prefix: str
     liveliness: str
+    waiting: str
     services: tuple[str, ...]
     messages: dict
     keys: tuple[KeySpec, ...]
@@ -56,6 +58,10 @@ class Manifest:
     def alive_expr(self, service: str, *, run: str) -> str:
         return self.liveliness.format(run=run, service=service)
 
+    def waiting_expr(self, service: str, *, run: str) -> str:
+        """The token of a service waiting for run ``run``'s supervisor (it serves only that run)."""
+        return self.waiting.format(run=run, service=service)
+
     def type_for_expr(self, expr: str) -> str | None:
         """Message type of a concrete key expression (``kinopush/<run>/<service>/<signal>``)."""
         parts = expr.split("/")
@@ -72,8 +78,9 @@ class Manifest:
 def load_manifest(path: Path = MANIFEST_PATH) -> Manifest:
     data = tomllib.loads(Path(path).read_text())
     keys = tuple(KeySpec(key=k["key"], type=k["type"], publisher=k["publisher"],
-                         rate_hz=float(k["rate_hz"]), latched=bool(k.get("latched", False)))
+                         rate_hz=float(k["rate_hz"]), latched=bool(k.get("latched", False)),
+                         event=bool(k.get("event", False)))
                  for k in data["keys"])
     return Manifest(wire_version=int(data["wire_version"]), key_prefix=data["key_prefix"],
-                    liveliness=data["liveliness"], services=tuple(data["services"]),
+                    liveliness=data["liveliness"], waiting=data["waiting"], services=tuple(data["services"]),
                     messages=data["messages"], keys=keys)
