@@ -133,7 +133,7 @@ def _documented_box_xml(*, l, w, h, mass, x, y, yaw, mu_ground, mu_hand, fmu):
     <body name="box" pos="{x!r} {y!r} {h / 2!r}" quat="{math.cos(yaw / 2)!r} 0 0 {math.sin(yaw / 2)!r}">
       <freejoint name="box_free"/>
       <geom name="box" type="box" size="{l / 2!r} {w / 2!r} {h / 2!r}" mass="{mass!r}"
-            friction="{mu_hand!r} 0.005 0.0001" contype="1" conaffinity="1"/>
+            friction="{mu_hand!r} 0.005 0.0001" contype="1" conaffinity="5"/>
     </body>
   </worldbody>
   <contact>
