@@ -13,7 +13,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from kinopush.controller.model import NU, NX, VEL_ROWS, MpcModel, free_response
+from kinopush.controller.model import NU, NX, VEL_ROWS, MpcModel, free_response, stage_acc
 
 BIG = 1e20
 
@@ -101,7 +101,7 @@ class SparseQP:
         nus = len(ic)
         A = mdl.A(sd)
         Bv = mdl.B_vel(sd, np.linalg.inv(I_c_world))[:, :, ic]
-        c = np.zeros(NX) if sd.c_acc is None else np.asarray(sd.c_acc, float)
+        c = stage_acc(sd.c_acc, N)
         nx_all, nu_all = N * NX, N * nus
         nz = nx_all + nu_all
         Aeq = np.zeros((nx_all, nz))
@@ -111,10 +111,10 @@ class SparseQP:
             Aeq[r, i * NX:(i + 1) * NX] = np.eye(NX)
             Ad = np.eye(NX) + dt * A[i]
             if i == 0:
-                beq[r] = Ad @ x0 + dt * c
+                beq[r] = Ad @ x0 + dt * c[i]
             else:
                 Aeq[r, (i - 1) * NX:i * NX] = -Ad
-                beq[r] = dt * c
+                beq[r] = dt * c[i]
             B = np.zeros((NX, nus))
             B[VEL_ROWS] = Bv[i]
             Aeq[r, nx_all + i * nus:nx_all + (i + 1) * nus] = -dt * B

@@ -144,7 +144,7 @@ class StageData:
     F_h_ref: np.ndarray    # (N, 6)
     J_pt: np.ndarray       # (2, 2, 3, 5) toe/heel point Jacobians (leg joint columns), W
     J_arm: np.ndarray      # (2, 3, 3) hand point Jacobians (arm joint columns), W
-    c_acc: np.ndarray | None = None   # (27,) constant accelerations (offset-free estimate)
+    c_acc: np.ndarray | None = None   # (27,) or (N, 27) accelerations (offset-free estimate)
 
 
 def S_inv(theta):
@@ -387,13 +387,21 @@ def tip_row(sd: StageData, model: MpcModel):
     return coef, a * model.m_o * GRAVITY
 
 
+def stage_acc(c_acc, N: int) -> np.ndarray:
+    """The offset accelerations per stage (N, 27): c given for all stages, per stage, or none."""
+    if c_acc is None:
+        return np.zeros((N, NX))
+    c = np.asarray(c_acc, float)
+    return np.broadcast_to(c, (N, NX)) if c.ndim == 1 else c
+
+
 def free_response(x0, A, dt: float, c_acc=None) -> np.ndarray:
-    """Predicted states x_1..x_N (N, 27) with zero inputs (plus the constant accelerations c)."""
+    """Predicted states x_1..x_N (N, 27) with zero inputs (plus the accelerations c)."""
     xf = np.empty((len(A), NX))
     x = np.asarray(x0, float)
-    c = np.zeros(NX) if c_acc is None else np.asarray(c_acc, float)
+    c = stage_acc(c_acc, len(A))
     for i in range(len(A)):
-        x = x + dt * (A[i] @ x + c)
+        x = x + dt * (A[i] @ x + c[i])
         xf[i] = x
     return xf
 
@@ -402,9 +410,9 @@ def rollout(x0, A, Bv, U, dt: float, c_acc=None) -> np.ndarray:
     """Predicted states x_1..x_N (N, 27) for inputs U (N, NU): the model's recursion."""
     X = np.empty((len(A), NX))
     x = np.asarray(x0, float)
-    c = np.zeros(NX) if c_acc is None else np.asarray(c_acc, float)
+    c = stage_acc(c_acc, len(A))
     for i in range(len(A)):
-        dx = A[i] @ x + c
+        dx = A[i] @ x + c[i]
         dx[VEL_ROWS] += Bv[i] @ U[i]
         x = x + dt * dx
         X[i] = x

@@ -42,9 +42,16 @@ class ControllerParams:
     v_slip: float = 0.3           # m/s, box faster than commanded along the push by more: let go
     v_slip_lat: float = 0.25      # m/s, box sliding across the push faster than this: let go
     box_lead: float = 0.05        # m, max lead of the box reference over the measured box
+    #: pushing, the CoM reference is the pose's offset from this blend of the measured box (1)
+    #: and the box reference (0)
+    com_follows_box: float = 0.0
     com_lead: float = 0.05        # m, max lead of the CoM reference over the measured CoM
     #: m, least gap the footholds keep between the toe tip and the box face before the push
     foot_clearance: float = 0.03
+    #: the MPC's hand friction cone: mu_hand times this. The hands hold no sustained tangential
+    #: force: walking, the trunk bobs and a force-controlled hand slides up and down the face,
+    #: its friction alternating in sign (measured: -8 N commanded, +1 N delivered on average)
+    hand_cone_scale: float = 1.0
     # --- footholds (Raibert + CoM position feedback)
     k_pos_foot: float = 4.0       # 1/s, along the heading
     k_pos_foot_lat: float = 12.0  # 1/s, across it
@@ -52,9 +59,10 @@ class ControllerParams:
     # --- gait initiation (lateral CoM sway before the first step)
     t_weight_shift: float = 0.4   # s
     # --- offset-free MPC: disturbance observer (kinopush.controller.observer)
-    observer_gain: float = 0.05   # per update, (0, 1]; 0 = off
+    observer_gain: float = 0.05   # per update, [0, 1]: the common part; 0 = off
+    observer_phase_gain: float = 0.1  # per visit of a gait-phase bin, [0, 1]: the repeating part
     observer_acc_max: float = 3.0     # m/s^2, bound of each linear acceleration estimate
-    observer_ang_max: float = 10.0    # rad/s^2, bound of each angular acceleration estimate
+    observer_ang_max: float = 20.0    # rad/s^2, bound of each angular acceleration estimate
 
     def __post_init__(self):
         checks = [
@@ -63,6 +71,7 @@ class ControllerParams:
             ("horizon", isinstance(self.horizon, int) and 2 <= self.horizon <= 50, "an integer in [2, 50]"),
             ("mpc_dt", 0 < self.mpc_dt <= 0.2, "in (0, 0.2] s"),
             ("observer_gain", 0 <= self.observer_gain <= 1, "in [0, 1]"),
+            ("observer_phase_gain", 0 <= self.observer_phase_gain <= 1, "in [0, 1]"),
         ]
         for name, ok, allowed in checks:
             if not ok:

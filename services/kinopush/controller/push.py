@@ -213,7 +213,11 @@ class PushMachine:
                 refs.p_o_des[:2] = p_path
             refs.p_o_des[:2] = p_o[:2] + np.clip(refs.p_o_des[:2] - p_o[:2], -P.box_lead, P.box_lead)
             if loco_manip:
-                refs.p_c_des[:2] = (refs.p_o_des + R_rel @ pose.com_rel_box)[:2]
+                # the pose is a relation to the box where it is: the CoM reference is the pose's
+                # offset from the measured box, led by a share (1 - com_follows_box) of the box's
+                # own tracking error
+                p_box = P.com_follows_box * p_o + (1 - P.com_follows_box) * refs.p_o_des
+                refs.p_c_des[:2] = (p_box + R_rel @ pose.com_rel_box)[:2]
             else:
                 refs.p_c_des[:2] += v_des[:2] * dtc
                 hands = hands_rel_com

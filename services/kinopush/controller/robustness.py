@@ -17,7 +17,8 @@ Grids (each row one deterministic in-process run, scored from its recorded traje
   fall, the commanded displacement reached within 0.15 m (in place: within 0.15 m of the start).
 
 "No fall" everywhere: trunk roll and pitch < 15 deg and the trunk height within 0.1 m of its
-start. "Torque at the limit": ticks where some joint's applied torque is at its motor limit (the
+start (pushing with a plan: of the plan's trunk height, from 1 s after the command starts: the
+robot crouches to it before the gait starts). "Torque at the limit": ticks where some joint's applied torque is at its motor limit (the
 mapper clips the demand to the limit, so a demand over it shows as a tick at it).
 """
 from __future__ import annotations
@@ -54,13 +55,14 @@ class GridRow:
     profile: str = ""
 
 
-def trajectory_checks(a) -> dict:
-    """Fall and torque metrics of a trajectory (kinopush.summary.trajectory_arrays)."""
+def trajectory_checks(a, *, z_ref=None) -> dict:
+    """Fall and torque metrics of a trajectory (kinopush.summary.trajectory_arrays). ``z_ref``
+    (m, per tick): the trunk height to stay near (default: the start height)."""
     from kinopush.models import TAU_MAX
 
     z = a["p_WB"][:, 2]
     rp = float(np.degrees(np.max(np.abs(a["rpy_WB"][:, :2]))))
-    dz = float(np.max(np.abs(z - z[0])))
+    dz = float(np.nanmax(np.abs(z - (z[0] if z_ref is None else z_ref))))
     at_lim = int(np.count_nonzero(np.any(np.abs(a["tau"]) >= (1 - TAU_AT_LIMIT_TOL) * TAU_MAX, axis=1)))
     return dict(rp_max_deg=rp, dz_max_m=dz, fell=bool(rp >= FALL_RP_DEG or dz >= FALL_DZ),
                 tau_at_limit_ticks=at_lim, tau_max_ratio=float(np.max(np.abs(a["tau"]) / TAU_MAX)))
@@ -88,6 +90,16 @@ def first_hold(t, on, *, t_from: float, t_to: float, hold: float) -> float | Non
         else:
             start = None
     return None
+
+
+def height_reference(sc, plan, t) -> np.ndarray | None:
+    """Trunk height (m) to judge a fall by, per time t (s): the start height, and pushing with an
+    ok plan the plan's trunk height from 1 s after the command start (NaN while crouching)."""
+    if sc.command.mode != "push" or plan is None or not plan.ok or not sc.command.approach.endswith("+pose"):
+        return None
+    z = np.full(len(t), float(plan.p_WB[2]))
+    z[t < sc.command.start_time + 1.0] = np.nan
+    return z
 
 
 # ---------------------------------------------------------------------------------- grids
@@ -152,7 +164,7 @@ def _score(grid, name, sc, r) -> GridRow:
     from kinopush.summary import trajectory_arrays
 
     a = trajectory_arrays(r.states, r.diags)
-    m = trajectory_checks(a)
+    m = trajectory_checks(a, z_ref=height_reference(sc, r.plan, a["t"]))
     failed = []
     if m["fell"]:
         failed.append("fell")

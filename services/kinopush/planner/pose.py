@@ -253,6 +253,11 @@ class PlannerOptions:
     slide_margin: float = 0.0
     #: static joint torques within this fraction of the motor limits (TAU_MAX)
     torque_limit_fraction: float = 1.0
+    #: joint angles this far inside their ranges, rad (each range shrinks by it at both ends,
+    #: to at most half its width): a joint at its limit cannot comply. A pose with the elbows at
+    #: their -10 deg stop (the low-hand pushes reach down with straight arms) leaves the hand
+    #: force to the joint stop, not the motor; walking, the hands then slide up and down the face
+    joint_margin: float = 0.15
     tol: float = 1e-8
     #: initial barrier parameter of the warm-started solves (IPOPT mu_init; cold: 0.1)
     warm_mu_init: float = 1e-4
@@ -520,7 +525,9 @@ class PosePlanner:
     def _var_bounds(self):
         lbx, ubx = -np.inf * np.ones(NX), np.inf * np.ones(NX)
         lbx[_I_TH], ubx[_I_TH] = -1.4, 1.4  # keep ZYX Euler away from its singularity
-        lbx[_I_Q], ubx[_I_Q] = self.kin.q_range[:, 0], self.kin.q_range[:, 1]
+        lo, hi = self.kin.q_range[:, 0], self.kin.q_range[:, 1]
+        m = np.minimum(self.opts.joint_margin, 0.5 * (hi - lo))
+        lbx[_I_Q], ubx[_I_Q] = lo + m, hi - m
         u0 = _I_U.start
         for n in range(2):
             lbx[u0 + 3 * n] = 0.0  # hand pushes (F_x >= 0)
