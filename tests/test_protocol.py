@@ -17,6 +17,8 @@ def _random_message(mt, rng):
     for f in mt.fields:
         if f.kind == "array":
             kw[f.name] = rng.normal(size=f.count) * 10
+        elif f.kind == "varray":
+            kw[f.name] = rng.normal(size=int(rng.integers(0, 40))) * 10
         elif f.kind == "str":
             kw[f.name] = "hé/" + str(rng.integers(1e6))
         elif f.is_float:
@@ -37,7 +39,7 @@ def test_round_trip_every_type(name):
         assert type(back) is mt.cls
         for f in mt.fields:
             a, b = getattr(msg, f.name), getattr(back, f.name)
-            if f.kind == "array":
+            if f.kind in ("array", "varray"):
                 np.testing.assert_array_equal(a, b)  # bit exact
             else:
                 assert a == b

@@ -236,6 +236,10 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("report", help="run the scenarios and print the outcome table", add_help=False)
     sub.add_parser("sweep", help="seeded sweep of pushing setups over the paper's object ranges, "
                    "success table (see kinopush sweep --help)", add_help=False)
+    sub.add_parser("plot", help="the paper's figures of recorded runs as PNGs (see kinopush plot --help)",
+                   add_help=False)
+    sub.add_parser("replay", help="video of a recorded run: --mp4 / --gif (see kinopush replay --help)",
+                   add_help=False)
     f = sub.add_parser("fmu", help="friction FMU tools", add_help=False)
     f.add_argument("fmu_args", nargs=argparse.REMAINDER)
     return p
@@ -254,6 +258,12 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] == "sweep":
         from kinopush.sweep import main_sweep
         return main_sweep(argv[1:])
+    if argv and argv[0] == "plot":
+        from kinopush.viz.plots import main_plot
+        return main_plot(argv[1:])
+    if argv and argv[0] == "replay":
+        from kinopush.viz.video import main_replay
+        return main_replay(argv[1:])
     if argv and argv[0] == "fmu":
         from kinopush.fmu.build import main as fmu_main
         return fmu_main(argv[1:])

@@ -62,13 +62,14 @@ def _rt(msg):
 def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = True,
                   cores=None) -> RunResult:
     """Run ``sc`` to its duration in this process; optionally record to ``run_dir``."""
+    from kinopush.controller.preview import preview_message
     from kinopush.recording import Recorder
 
     man = load_manifest()
     run = sc.run.name
     keys = {n: man.expr(*n.split("/"), run=run) for n in (
         "supervisor/task", "planner/plan", "plant/state", "plant/diag", "controller/wrench",
-        "mapper/joint_cmd")}
+        "controller/preview", "mapper/joint_cmd")}
     rec = Recorder.create(run_dir, scenario=sc) if run_dir is not None else None
     planner, controller, mapper, plant = cores or make_cores(sc)
     res = RunResult(scenario=sc, wall_s=0.0, sim_s=0.0, ticks=0, plan=None, run_dir=run_dir)
@@ -100,6 +101,10 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
                 a = time.perf_counter()
                 wrench = emit("controller/wrench", controller.step(state=state, plan=plan, task=task), k)
                 t_ctrl.append(time.perf_counter() - a)
+                if rec is not None:
+                    pv = preview_message(controller, wrench)
+                    if pv is not None:
+                        emit("controller/preview", pv, k)
                 while controller.task_problems:
                     log.warning("%s", controller.task_problems.pop(0))
                 if keep:

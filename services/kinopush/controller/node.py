@@ -1,4 +1,5 @@
-"""Controller service wiring: plant/state (+ planner/plan, supervisor/task) -> controller/wrench.
+"""Controller service wiring: plant/state (+ planner/plan, supervisor/task) -> controller/wrench
+(+ controller/preview, what the MPC planned: for viewers).
 
 Computes a wrench for every state whose tick is a multiple of the decimation (25 Hz at 1 kHz).
 """
@@ -7,6 +8,7 @@ from __future__ import annotations
 import time
 
 from kinopush.controller.core import ControllerCore
+from kinopush.controller.preview import preview_message
 from kinopush.node import DONE, RUNNING, NodeContext, stats_json
 from kinopush.scenario import Scenario
 
@@ -47,5 +49,8 @@ def run_controller(*, scenario: Scenario, transport, core: ControllerCore | None
         while core.task_problems:
             ctx.log.warning("%s", core.task_problems.pop(0))
         last_payload = ctx.publish("wrench", w)
+        pv = preview_message(core, w)
+        if pv is not None:
+            ctx.publish("preview", pv)
         ctx.set_tick(k)
     ctx.status(DONE, stats_json(compute))

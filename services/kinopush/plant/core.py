@@ -35,7 +35,8 @@ def _as_slice(idx):
     return idx
 
 
-def _box_geometry(sc: Scenario) -> BoxGeometry | None:
+def box_geometry(sc: Scenario) -> BoxGeometry | None:
+    """The scenario's box as the plant builds it (None without a box)."""
     if not sc.box.enabled:
         return None
     return BoxGeometry(size_m=sc.box.size, mass_kg=sc.box.mass, mu_ground=sc.box.mu_ground,
@@ -69,7 +70,7 @@ class PlantCore:
         self.sc = scenario
         self._ratio_max = 0.0
         self._body_box_max = 0.0
-        self.model = build_scene(box=_box_geometry(scenario))
+        self.model = build_scene(box=box_geometry(scenario))
         self.model.opt.timestep = scenario.plant.dt / scenario.plant.substeps
         # Floor friction = foot-ground coefficient of the scenario.
         self.model.geom_friction[self.model.geom(FLOOR_GEOM).id, 0] = scenario.robot.mu_foot

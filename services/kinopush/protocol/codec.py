@@ -10,6 +10,10 @@ Frame layout, little-endian, no padding::
     body_len   u32      number of body bytes that follow
     body       fields in manifest order
 
+Field kinds: fixed-size scalars and ``f64[N]`` arrays, ``str`` (u32 byte count + UTF-8) and
+``f64[]`` (u32 element count + that many f64: a variable-length array, e.g. a preview over a
+horizon the scenario sets).
+
 A frame is rejected (``DecodeError``) when truncated or longer than declared, when the magic,
 wire version, schema name or schema version is not the expected one, or when any f64 is not
 finite (NaN/inf). Receivers count and log rejected frames and carry on.
@@ -43,7 +47,7 @@ class DecodeError(ValueError):
 @dataclass(frozen=True)
 class _Field:
     name: str
-    kind: str        # "scalar", "array", "str"
+    kind: str        # "scalar", "array", "str", "varray" (f64[]: u32 count + f64s)
     fmt: str         # struct code for scalar/array element
     count: int       # array length (1 for scalar)
     is_float: bool
@@ -72,6 +76,8 @@ class MessageType:
         for fname, ftype, _unit, _desc in spec["fields"]:
             if ftype == "str":
                 self.fields.append(_Field(fname, "str", "", 1, False))
+            elif ftype == "f64[]":
+                self.fields.append(_Field(fname, "varray", "d", 0, True))
             elif ftype.startswith("f64[") and ftype.endswith("]"):
                 self.fields.append(_Field(fname, "array", "d", int(ftype[4:-1]), True))
             elif ftype in _SCALAR:
@@ -82,16 +88,17 @@ class MessageType:
         self.header = MAGIC + struct.pack("<BB", wire_version, len(name_b)) + name_b + struct.pack(
             "<H", self.version)
         # Segments: runs of consecutive fixed-size fields (one struct each: its size is the
-        # truncation check) and strings; see _plan for how they are encoded and decoded.
+        # truncation check), strings and variable arrays; see _plan for how they are encoded
+        # and decoded.
         self._segments: list[tuple[str, object, list[_Field]]] = []
         cur: list[_Field] = []
         for f in self.fields:
-            if f.kind == "str":
+            if f.kind in ("str", "varray"):
                 if cur:
                     self._segments.append(("fixed", struct.Struct("<" + "".join(
                         (str(x.count) if x.count > 1 else "") + x.fmt for x in cur)), cur))
                     cur = []
-                self._segments.append(("str", None, [f]))
+                self._segments.append((f.kind, None, [f]))
             else:
                 cur.append(f)
         if cur:
@@ -114,8 +121,8 @@ class MessageType:
         """Encode/decode plan of one segment. Encoding: one op per field (arrays as one
         little-endian float64 block, scalars with a 1-item struct). Decoding: runs of f64
         fields (one numpy block each) and integer scalars (struct)."""
-        if kind == "str":
-            return ("str", flist[0].name, None)
+        if kind in ("str", "varray"):
+            return (kind, flist[0].name, None)
         enc = []  # (name, count of an array or 0 for a scalar, struct of a scalar, is_float)
         dec = []  # ("f64", n_values, [(name, count or 0 for a scalar, start)]) | ("int", Struct, name)
         for f in flist:
@@ -159,6 +166,8 @@ class MessageType:
                 if a.shape[0] != count:
                     raise ValueError(f"{self.name}.{name}: expected {count} values, got {a.size}")
                 out[name] = a
+            elif kind == "varray":
+                out[name] = np.zeros(0) if v is None else np.array(v, dtype=np.float64).reshape(-1)
             elif kind == "str":
                 out[name] = "" if v is None else str(v)
             else:
@@ -185,6 +194,11 @@ class MessageType:
                 b = d[enc].encode("utf-8")
                 parts.append(struct.pack("<I", len(b)))
                 parts.append(b)
+                continue
+            if kind == "varray":
+                a = np.asarray(d[enc], dtype="<f8").reshape(-1)
+                parts.append(struct.pack("<I", a.size))
+                parts.append(a.tobytes())
                 continue
             for name, count, sc, is_float in enc:
                 v = d[name]
@@ -227,6 +241,20 @@ class MessageType:
                     raise DecodeError("bad_string", f"{name}: {exc}", schema=self.schema) from None
                 off += n
                 continue
+            if kind == "varray":
+                name = dec
+                if off + 4 > len(data):
+                    raise DecodeError("truncated", f"array {name} cut short", schema=self.schema)
+                (n,) = struct.unpack_from("<I", data, off)
+                off += 4
+                if off + 8 * n > len(data):
+                    raise DecodeError("truncated", f"array {name} cut short", schema=self.schema)
+                arr = np.frombuffer(data, dtype="<f8", count=n, offset=off).astype(np.float64)
+                off += 8 * n
+                if not np.isfinite(arr).all():
+                    raise DecodeError("non_finite", f"{self.name}.{name} holds NaN/inf", schema=self.schema)
+                out[name] = arr
+                continue
             if off + st_size > len(data):
                 raise DecodeError("truncated", "fixed fields cut short", schema=self.schema)
             for op in dec:
@@ -267,7 +295,7 @@ class MessageType:
         raise DecodeError("bad_header", "malformed header", schema=schema)  # not reached
 
     def to_dict(self, msg: Message) -> dict:
-        return {f.name: (getattr(msg, f.name).tolist() if f.kind == "array" else getattr(msg, f.name))
+        return {f.name: (getattr(msg, f.name).tolist() if f.kind in ("array", "varray") else getattr(msg, f.name))
                 for f in self.fields}
 
     def json_schema(self) -> dict:
@@ -276,6 +304,8 @@ class MessageType:
             d = {"description": f"{desc} [{unit}]"}
             if f.kind == "array":
                 d.update(type="array", items={"type": "number"}, minItems=f.count, maxItems=f.count)
+            elif f.kind == "varray":
+                d.update(type="array", items={"type": "number"})
             elif f.kind == "str":
                 d["type"] = "string"
             else:

@@ -23,7 +23,7 @@ def key_table() -> str:
     rows = ["| key expression | message type | publisher | rate |", "| --- | --- | --- | --- |"]
     for k in man.keys:
         rate = "latched (also a queryable)" if k.latched else f"{k.rate_hz:g} Hz"
-        if k.signal == "wrench":
+        if k.signal in ("wrench", "preview"):
             rate += " (scenario `controller.rate_hz`)"
         if k.signal == "status":
             rate = "1 Hz and on change"
@@ -47,12 +47,12 @@ def message_tables() -> str:
 def _fixed_size(mt) -> str:
     n, var = 0, False
     for f in mt.fields:
-        if f.kind == "str":
+        if f.kind in ("str", "varray"):
             n += 4
             var = True
         else:
             n += {"B": 1, "H": 2, "I": 4, "Q": 8, "i": 4, "d": 8}[f.fmt] * f.count
-    return f"{n} bytes + string bytes" if var else f"{n} bytes"
+    return f"{n} bytes + string and f64[] bytes" if var else f"{n} bytes"
 
 
 def render(text: str, name: str, content: str) -> str:
