@@ -49,7 +49,7 @@ def cmd_run(args) -> int:
         from kinopush.launcher import RunFailed, run_multiprocess
 
         try:
-            summary = run_multiprocess(sc, run_dir=out)
+            summary = run_multiprocess(sc, run_dir=out, endpoint=args.listen)
         except RunFailed as exc:
             print(f"kinopush run: FAILED: {exc}", file=sys.stderr)
             s = out / "summary.json"
@@ -201,6 +201,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--run", help="run id (default: the scenario's run.name)")
     r.add_argument("--duration", type=float, help="override run.duration, s")
     r.add_argument("--timing", choices=("lockstep", "realtime"), help="override run.timing")
+    r.add_argument("--listen", help="multiprocess: the run's router endpoint (default: a free loopback "
+                   "port), e.g. tcp/127.0.0.1:7447 for kinopush view --connect / kinopush echo")
     s = sub.add_parser("service", help="run one service process (joins a Zenoh router)")
     s.add_argument("name", choices=("plant", "planner", "controller", "mapper"))
     s.add_argument("--scenario", required=True)
@@ -240,6 +242,8 @@ def build_parser() -> argparse.ArgumentParser:
                    add_help=False)
     sub.add_parser("replay", help="video of a recorded run: --mp4 / --gif (see kinopush replay --help)",
                    add_help=False)
+    sub.add_parser("view", help="3D view in the browser (Rerun): live from the keys (--run ID) or of a "
+                   "recording (RUN_DIR); see kinopush view --help", add_help=False)
     f = sub.add_parser("fmu", help="friction FMU tools", add_help=False)
     f.add_argument("fmu_args", nargs=argparse.REMAINDER)
     return p
@@ -264,6 +268,9 @@ def main(argv: list[str] | None = None) -> int:
     if argv and argv[0] == "replay":
         from kinopush.viz.video import main_replay
         return main_replay(argv[1:])
+    if argv and argv[0] == "view":
+        from kinopush.viz.view import main_view
+        return main_view(argv[1:])
     if argv and argv[0] == "fmu":
         from kinopush.fmu.build import main as fmu_main
         return fmu_main(argv[1:])

@@ -46,9 +46,8 @@ def _figure(nrows: int, ncols: int = 1, *, title: str, size=(8.0, 6.0)):
 
 
 def _finish(fig, axes, *, xlabel: str = "t, s"):
-    for ax in axes[-1]:
-        ax.set_xlabel(xlabel)
     for ax in axes.flat:
+        ax.set_xlabel(xlabel)
         ax.grid(True, alpha=0.3)
         if ax.get_legend_handles_labels()[0]:
             ax.legend(fontsize=7, loc="best")
@@ -156,9 +155,10 @@ def fig_yaw(run: RunData):
 def snapshot_frames(run: RunData, *, n: int = 6, width: int = 480, height: int = 400):
     """``n`` MuJoCo renders at evenly spaced times (camera on the robot), with force arrows."""
     from kinopush.viz.scene import Scene, force_arrows, latest_at
+    from kinopush.viz.video import FollowCamera
 
-    scene = Scene(run.scenario)
-    ticks = np.array([s.tick for s in run.states])
+    scene = Scene.of_scenario(run.scenario)
+    cam = FollowCamera(run)
     dticks = np.array([d.tick for d in run.diags]) if run.diags else None
     wticks = np.array([w.tick for w in run.wrenches]) if run.wrenches else None
     out = []
@@ -169,19 +169,12 @@ def snapshot_frames(run: RunData, *, n: int = 6, width: int = 480, height: int =
             scene.set_state(st)
             arrows = force_arrows(scene, diag=latest_at(run.diags, dticks, st.tick) if dticks is not None else None,
                                   wrench=latest_at(run.wrenches, wticks, st.tick) if wticks is not None else None)
-            look = _look_at(st, run)
-            out.append((float(st.t), scene.render(r, lookat=look, arrows=arrows)))
+            cam.reset()
+            look, az = cam(st)
+            out.append((float(st.t), scene.render(r, lookat=look, arrows=arrows, azimuth=az)))
     finally:
         r.close()
     return out
-
-
-def _look_at(state, run: RunData):
-    """Camera target: between the trunk and the box (or the trunk), 0.35 m up."""
-    p = np.array(state.p_WB, float)
-    if run.scenario.box.enabled:
-        p = 0.6 * p + 0.4 * np.array(state.p_WO, float)
-    return [p[0], p[1], 0.35]
 
 
 def fig_snapshots(run: RunData, *, n: int = 6):

@@ -41,16 +41,17 @@ class Shape:
 class Scene:
     """MuJoCo model + data of a scenario's scene, posed from recorded states."""
 
-    def __init__(self, scenario):
+    def __init__(self, *, box):
+        """``box``: a :class:`kinopush.models.BoxGeometry` or None (see :meth:`of_scenario`,
+        :func:`box_of_task`)."""
         import mujoco
 
         from kinopush.models import JOINT_NAMES, build_scene
-        from kinopush.plant.core import box_geometry
 
         self._mj = mujoco
-        self.model = m = build_scene(box=box_geometry(scenario))
+        self.model = m = build_scene(box=box)
         self.data = mujoco.MjData(m)
-        self.has_box = scenario.box.enabled
+        self.has_box = box is not None
         self._jq = np.array([m.jnt_qposadr[m.joint(n).id] for n in JOINT_NAMES])
         self._bq = m.jnt_qposadr[m.joint("box_free").id] if self.has_box else None
         mujoco.mj_forward(m, self.data)
@@ -68,6 +69,12 @@ class Scene:
                                      quat_wxyz=tuple(map(float, m.geom_quat[g])),
                                      rgba=tuple(map(float, m.geom_rgba[g]))))
         self.bodies = sorted({s.body for s in self.shapes}, key=lambda b: m.body(b).id)
+
+    @classmethod
+    def of_scenario(cls, scenario) -> "Scene":
+        from kinopush.plant.core import box_geometry
+
+        return cls(box=box_geometry(scenario))
 
     def set_state(self, state) -> None:
         """Pose the scene at a PlantState (positions only; kinematics, sites, geoms)."""
@@ -128,6 +135,15 @@ class Scene:
                              np.asarray(start, float) + np.asarray(vec, float))
             scn.ngeom += 1
         return renderer.render()
+
+
+def box_of_task(task):
+    """The box of a Task message (what a live viewer knows of the scene)."""
+    from kinopush.models import BoxGeometry
+
+    return BoxGeometry(size_m=tuple(map(float, task.box_size_m)), mass_kg=float(task.box_mass_kg),
+                       mu_ground=float(task.mu_ground), p_xy_W=tuple(map(float, task.p_box0_W[:2])),
+                       yaw_rad=float(task.yaw_box0), mu_hand=float(task.mu_hand))
 
 
 def force_arrows(scene: Scene, *, diag=None, wrench=None) -> list:

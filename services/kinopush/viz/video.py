@@ -42,6 +42,10 @@ class FollowCamera:
         self._t = None
         self._wt = np.array([w.tick for w in run.wrenches]) if run.wrenches else None
 
+    def reset(self) -> None:
+        """Forget the filter state (the next call looks straight at the robot)."""
+        self._p = None
+
     def __call__(self, state):
         from kinopush.viz.scene import latest_at
 
@@ -66,7 +70,7 @@ def render_frames(run: RunData, *, fps: float, speed: float = 1.0, width: int = 
     """Yield the RGB frames (H, W, 3 uint8) of the replay."""
     from kinopush.viz.scene import Scene, force_arrows, latest_at
 
-    scene = Scene(run.scenario)
+    scene = Scene.of_scenario(run.scenario)
     cam = FollowCamera(run)
     dt = np.array([d.tick for d in run.diags]) if run.diags else None
     wt = np.array([w.tick for w in run.wrenches]) if run.wrenches else None
