@@ -35,6 +35,12 @@ def _overrides(args) -> dict:
     return o
 
 
+def _progress(sc, args):
+    from kinopush.progress import RunProgress
+
+    return None if args.quiet else RunProgress(name=sc.run.name, duration_s=sc.run.duration)
+
+
 def cmd_run(args) -> int:
     from kinopush.summary import format_summary
 
@@ -43,13 +49,13 @@ def cmd_run(args) -> int:
     if args.runner == "inprocess":
         from kinopush.runner import run_inprocess
 
-        run_inprocess(sc, run_dir=out)
+        run_inprocess(sc, run_dir=out, progress=_progress(sc, args))
         summary = json.loads((out / "summary.json").read_text())
     else:
         from kinopush.launcher import RunFailed, run_multiprocess
 
         try:
-            summary = run_multiprocess(sc, run_dir=out, endpoint=args.listen)
+            summary = run_multiprocess(sc, run_dir=out, endpoint=args.listen, progress=_progress(sc, args))
         except RunFailed as exc:
             print(f"kinopush run: FAILED: {exc}", file=sys.stderr)
             s = out / "summary.json"
@@ -69,7 +75,8 @@ def cmd_supervise(args) -> int:
     sc = _load(args.scenario, _overrides(args))
     out = Path(args.out) / sc.run.name
     try:
-        summary = run_multiprocess(sc, run_dir=out, spawn=False, connect=args.connect)
+        summary = run_multiprocess(sc, run_dir=out, spawn=False, connect=args.connect,
+                                   progress=_progress(sc, args))
     except RunFailed as exc:
         print(f"kinopush supervise: FAILED: {exc}", file=sys.stderr)
         return EXIT_FAIL
@@ -84,8 +91,12 @@ def cmd_service(args) -> int:
 
     sc = _load(args.scenario, _overrides(args))
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {args.name} %(levelname)s %(message)s")
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)   # PyOpenGL's import notice
+    log = logging.getLogger(f"kinopush.{args.name}")
+    log.info("starting: run %s, scenario %s", sc.run.name, args.scenario)
     t = ZenohTransport(connect=[args.connect], mode=args.zenoh_mode,
                        listen=[args.listen] if args.zenoh_mode == "peer" else None)
+    log.info("connected to %s (zenoh %s)", args.connect, args.zenoh_mode)
     import signal
 
     def _term(*_):
@@ -201,6 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--run", help="run id (default: the scenario's run.name)")
     r.add_argument("--duration", type=float, help="override run.duration, s")
     r.add_argument("--timing", choices=("lockstep", "realtime"), help="override run.timing")
+    r.add_argument("--quiet", action="store_true", help="no progress line")
     r.add_argument("--listen", help="multiprocess: the run's router endpoint (default: a free loopback "
                    "port), e.g. tcp/127.0.0.1:7447 for kinopush view --connect / kinopush echo")
     s = sub.add_parser("service", help="run one service process (joins a Zenoh router)")
@@ -222,6 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
     su.add_argument("--run", help="run id (default: the scenario's run.name)")
     su.add_argument("--duration", type=float)
     su.add_argument("--timing", choices=("lockstep", "realtime"))
+    su.add_argument("--quiet", action="store_true", help="no progress line")
     e = sub.add_parser("echo", help="print decoded messages of a key expression")
     e.add_argument("key", help="e.g. 'kinopush/stand/plant/state' or 'kinopush/**'")
     e.add_argument("--connect", default=DEFAULT_ENDPOINT)

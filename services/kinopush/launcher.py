@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -26,6 +27,8 @@ from kinopush.scenario import Scenario
 from kinopush.tasks import task_from_scenario
 
 log = logging.getLogger("kinopush.launcher")
+#: the plant's running status in real time carries its deadline misses so far
+_MISSES = re.compile(r"deadline misses (\d+)")
 SERVICES = ("planner", "controller", "mapper", "plant")
 
 
@@ -47,11 +50,13 @@ def service_command(name: str, *, scenario_path: Path, endpoint: str, run: str) 
 
 
 def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None,
-                     on_start=None, spawn: bool = True, connect: str | None = None) -> dict:
+                     on_start=None, spawn: bool = True, connect: str | None = None,
+                     progress=None) -> dict:
     """Run ``sc`` through four processes; returns the summary dict (raises RunFailed).
 
     ``spawn=False, connect=EP``: supervise services started elsewhere (other terminals,
     containers) through the router at ``EP``: publish the task, record, wait for the end.
+    ``progress``: a :class:`kinopush.progress.RunProgress` shown while the run goes.
     """
     from kinopush.summary import summarize_states
     from kinopush.transport import ZenohTransport
@@ -91,6 +96,9 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                 if prev is None or prev.state not in (DONE, ERROR):  # the first final status wins
                     statuses[msg.service] = msg
                 if msg.service == "plant":
+                    m = _MISSES.search(msg.message)
+                    if m:
+                        plant_status["misses"] = int(m.group(1))
                     if "last" not in plant_status or plant_status["last"].state not in (DONE, ERROR):
                         plant_status["last"] = msg
                     if msg.state in (DONE, ERROR):
@@ -134,6 +142,8 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
             on_start(procs)
         deadline = time.monotonic() + sc.run.startup_timeout
         task_sent = False
+        t_shown = 0.0
+        log.info("router at %s; waiting for %s", endpoint, ", ".join(SERVICES))
         while not done.is_set():
             for name, p in procs.items():
                 rc = p.poll()
@@ -145,11 +155,17 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                 rec.write(man.expr("supervisor", "task", run=run), task_payload, sim_time_s=0.0)
                 task_sent = True
                 t_start = time.perf_counter()
+                log.info("all services alive: task published")
+                if progress is not None:
+                    progress.start()
             if not task_sent and time.monotonic() > deadline:
                 missing = [s for s in SERVICES if not alive.get(s)]
                 raise RunFailed(f"services did not join within {sc.run.startup_timeout} s: "
                                 f"{', '.join(missing)}", service=missing[0] if missing else None)
             done.wait(0.02)
+            if progress is not None and states and time.monotonic() - t_shown > 0.25:
+                t_shown = time.monotonic()
+                progress.update(decode(states[-1]), misses=plant_status.get("misses"))
         st = plant_status.get("last")
         if st is not None and st.state == ERROR:
             culprit = st.message.split(":", 1)[0].strip() or "plant"
@@ -181,6 +197,10 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                 p.wait()
         for f in logs.values():
             f.close()
+        if progress is not None:
+            if states:
+                progress.update(decode(states[-1]), misses=plant_status.get("misses"))
+            progress.close()
         wall = time.perf_counter() - (t_start or t_wall0)
         sup.close()
         # a state re-sent at start-up (subscription race) is recorded twice: keep one per tick

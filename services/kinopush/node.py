@@ -131,6 +131,8 @@ class NodeContext:
         self.plant_status = None
         self._state = STARTING
         self._tick = 0
+        self._ticked = False
+        self._logged = False
         self._status_thread = None
         self.t.watch_alive(self.man.liveliness.format(run=run, service="*"), self._on_alive)
         self.t.subscribe(self.man.expr("plant", "status", run=run), self._on_plant_status)
@@ -154,6 +156,14 @@ class NodeContext:
 
     def fetch_latched(self, service: str, signal: str, inbox: Inbox, *, timeout: float):
         """A latched message: from the subscription if it came, else by querying for it."""
+        if inbox.latest is None:
+            self.log.info("waiting for %s/%s", service, signal)
+        msg = self._fetch_latched(service, signal, inbox, timeout=timeout)
+        if msg is not None:
+            self.log.info("got %s/%s", service, signal)
+        return msg
+
+    def _fetch_latched(self, service: str, signal: str, inbox: Inbox, *, timeout: float):
         deadline = time.monotonic() + timeout
         while not self.stop.is_set():
             if inbox.latest is not None:
@@ -185,10 +195,12 @@ class NodeContext:
 
     def wait_alive(self, services, *, timeout: float) -> None:
         deadline = time.monotonic() + timeout
+        self.log.info("waiting for %s", ", ".join(services))
         with self._alive_cv:
             while True:
                 missing = [s for s in services if not self.alive.get(s)]
                 if not missing:
+                    self.log.info("%s alive", ", ".join(services))
                     return
                 left = deadline - time.monotonic()
                 if left <= 0 or self.stop.is_set():
@@ -215,6 +227,11 @@ class NodeContext:
             self._final = True  # no heartbeat after a final status
         elif getattr(self, "_final", False):
             return
+        if state != self._state or state in (DONE, ERROR) or not self._logged:
+            self._logged = True   # the life cycle at info: ready, running, done (with its detail)
+            (self.log.error if state == ERROR else self.log.info)(
+                "%s%s", STATE_NAMES[state],
+                f": {message[:300]}" if message and message not in ("heartbeat", STATE_NAMES[state]) else "")
         self._state = state
         if tick is not None:
             self._tick = tick
@@ -239,6 +256,9 @@ class NodeContext:
         self.start_heartbeat()
 
     def set_tick(self, tick: int) -> None:
+        if not self._ticked:
+            self._ticked = True
+            self.log.info("first tick %d", tick)
         self._tick = tick
 
 

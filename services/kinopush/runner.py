@@ -60,8 +60,9 @@ def _rt(msg):
 
 
 def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = True,
-                  cores=None) -> RunResult:
-    """Run ``sc`` to its duration in this process; optionally record to ``run_dir``."""
+                  cores=None, progress=None) -> RunResult:
+    """Run ``sc`` to its duration in this process; optionally record to ``run_dir``.
+    ``progress``: a :class:`kinopush.progress.RunProgress`, updated every 100 ticks."""
     from kinopush.controller.preview import preview_message
     from kinopush.recording import Recorder
 
@@ -84,6 +85,8 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
         return msg
 
     t0 = time.perf_counter()
+    if progress is not None:
+        progress.start()
     try:
         task = emit("supervisor/task", task_from_scenario(sc), 0)
         plan = emit("planner/plan", planner.solve(task=task), 0)
@@ -120,6 +123,8 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
             state = emit("plant/state", r.state, k + 1)
             diag = emit("plant/diag", r.diag, k + 1) if r.diag is not None else None
             res.ticks = k + 1
+            if progress is not None and res.ticks % 100 == 0:
+                progress.update(state)
         if keep:
             res.states.append(state)
             if diag is not None:
@@ -128,6 +133,8 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
         res.error = f"{type(exc).__name__}: {exc}"
         raise
     finally:
+        if progress is not None:
+            progress.close()
         res.wall_s = time.perf_counter() - t0
         res.sim_s = res.ticks * sc.plant.dt
         res.timings = {n: _stats(v) for n, v in (("controller", t_ctrl), ("mapper", t_map),
