@@ -83,3 +83,29 @@ def test_low_hand_setups_are_pushed(seed, index):
     assert r.plan_hand_z_m < 0.3
     assert r.success, r
     assert r.body_box_max_n < 5.0
+
+
+@pytest.mark.slow
+def test_ray_backend_equals_local(tmp_path, capsys):
+    """kinopush sweep --backend ray on a local Ray of 2 workers: the same rows as the local
+    backend for the same seed (the runs are deterministic), streamed as they finish, and the
+    success map."""
+    import json
+
+    pytest.importorskip("ray")
+    args = ["sweep", "--n", "3", "--seed", "11", "--duration", "2"]
+    assert main([*args, "--jobs", "1", "--json", str(tmp_path / "local.json")]) == 0
+    assert main([*args, "--jobs", "2", "--backend", "ray", "--json", str(tmp_path / "ray.json"),
+                 "--plot", str(tmp_path / "map.png")]) == 0
+    out = capsys.readouterr().out
+    assert sum(line.startswith("[") and "/3] " in line for line in out.splitlines()) == 6   # streamed rows
+    local, ray_rows = (json.loads((tmp_path / f).read_text()) for f in ("local.json", "ray.json"))
+    assert [r["index"] for r in ray_rows] == [0, 1, 2]
+    assert ray_rows == local
+    assert (tmp_path / "map.png").stat().st_size > 10_000
+
+
+def test_address_needs_the_ray_backend(capsys):
+    with pytest.raises(SystemExit) as ei:
+        main(["sweep", "--address", "auto"])
+    assert ei.value.code == 2 and "--backend ray" in capsys.readouterr().err

@@ -13,7 +13,12 @@ drawn independently, mass 1-20 kg, mu_ground 0.2-0.7; the same seed gives the sa
 - only the hands touch the box: the contact force between the box and any other robot geom
   (feet, legs, trunk, arms; PlantDiag.f_body_box_max_N) stays below BODY_TOUCH_N.
 
-Runs are independent and deterministic, so ``--jobs`` only changes the wall time.
+Runs are independent and deterministic, so ``--jobs`` and the backend only change the wall time.
+Backends: ``local`` (default: ``--jobs`` processes on this machine) or ``ray`` (the ``ray`` extra:
+a Ray cluster at ``--address``, or a local Ray of ``--jobs`` workers; the cluster's nodes need
+kinopush installed). Rows stream in as runs finish: one line each, ``--json`` rewritten after
+each, so an interrupted sweep keeps what it ran; ``--plot`` writes the success map over mass x
+friction at the end (the ``viz`` extra).
 """
 from __future__ import annotations
 
@@ -119,6 +124,52 @@ def _run_one(args):
     return run_setup(*args)
 
 
+def row_dict(r: SweepRow) -> dict:
+    return {**asdict(r), "success": r.success, "failed": r.failed_checks}
+
+
+#: worker environment: one BLAS thread per run (the runs are the parallelism)
+WORKER_ENV = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
+
+def run_local(jobs, *, workers: int):
+    """Yield SweepRows as they finish, on ``workers`` local processes (1: in this process)."""
+    if workers == 1:
+        yield from map(_run_one, jobs)
+        return
+    import multiprocessing as mp
+    import os
+    from concurrent.futures import as_completed
+
+    for k, v in WORKER_ENV.items():
+        os.environ.setdefault(k, v)   # inherited by the spawned workers
+    # spawn: a clean interpreter per worker (MuJoCo/Pinocchio state is not shared by fork)
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn")) as ex:
+        for f in as_completed([ex.submit(_run_one, j) for j in jobs]):
+            yield f.result()
+
+
+def run_ray(jobs, *, address: str | None, workers: int):
+    """Yield SweepRows as they finish, on a Ray cluster (``address``) or a local Ray of ``workers``."""
+    try:
+        import ray
+    except ImportError:
+        raise SystemExit("kinopush sweep: --backend ray needs Ray: pip install 'kinopush[ray]'") from None
+    env = {"env_vars": dict(WORKER_ENV)}
+    if address:
+        ray.init(address=address, runtime_env=env, log_to_driver=False)
+    else:
+        ray.init(num_cpus=workers, include_dashboard=False, runtime_env=env, log_to_driver=False)
+    try:
+        task = ray.remote(num_cpus=1)(_run_one)
+        pending = [task.remote(j) for j in jobs]
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(ready[0])
+    finally:
+        ray.shutdown()
+
+
 def format_rows(rows) -> str:
     head = (f"{'#':>3s} {'l x w x h m':>17s} {'kg':>5s} {'mu':>5s} {'plan':>4s} {'CoM/hand z':>10s} {'box dx':>7s} "
             f"{'yaw deg':>7s} {'r/p deg':>7s} {'tau cmd/app':>11s} {'body N':>7s}  result")
@@ -172,32 +223,51 @@ def _ranged(kind, lo, hi, *, lo_open: bool = False):
 
 def main_sweep(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="kinopush sweep", description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=_ranged(int, 1, 500), default=50, help="number of setups (1-500; default: the pose benchmark's 50)")
+    ap.add_argument("--n", type=_ranged(int, 1, 100_000), default=50,
+                    help="number of setups (1-100000; default: the pose benchmark's 50)")
     ap.add_argument("--seed", type=int, default=2024)
     ap.add_argument("--speed", type=_ranged(float, 0.0, 0.5, lo_open=True), default=0.3, help="push speed, m/s, (0, 0.5]")
     ap.add_argument("--duration", type=_ranged(float, 0.0, 60.0, lo_open=True), default=13.0, help="sim time per setup, s, (0, 60]")
-    ap.add_argument("--jobs", type=_ranged(int, 1, 64), default=2, help="parallel runs (1-64)")
-    ap.add_argument("--json", type=Path, default=None, help="also write the rows to this file")
+    ap.add_argument("--jobs", type=_ranged(int, 1, 64), default=2,
+                    help="parallel runs (1-64): local processes, or the workers of a local Ray")
+    ap.add_argument("--backend", choices=("local", "ray"), default="local",
+                    help="local processes (default) or Ray (the ray extra)")
+    ap.add_argument("--address", default=None,
+                    help="--backend ray: the Ray cluster's address (e.g. ray://HEAD:10001 or auto); default: a local Ray")
+    ap.add_argument("--json", type=Path, default=None, help="also write the rows to this file (rewritten as rows arrive)")
+    ap.add_argument("--plot", type=Path, default=None, help="write the success map over mass x friction (PNG)")
     a = ap.parse_args(argv)
+    if a.address and a.backend != "ray":
+        ap.error("--address needs --backend ray")
     scs = sweep_scenarios(n=a.n, seed=a.seed, speed=a.speed, duration=a.duration)
     print(f"push sweep: {a.n} setups (seed {a.seed}; sides 0.3-1 m, mass 1-20 kg, mu_g 0.2-0.7), "
           f"loco_manip+pose, {a.speed} m/s, {a.duration} s each", flush=True)
     jobs = list(enumerate(scs))
-    if a.jobs == 1:
-        rows = [_run_one(j) for j in jobs]
-    else:
-        import multiprocessing as mp
-
-        # spawn: a clean interpreter per worker (MuJoCo/Pinocchio state is not shared by fork)
-        with ProcessPoolExecutor(max_workers=a.jobs, mp_context=mp.get_context("spawn")) as ex:
-            rows = list(ex.map(_run_one, jobs))
+    stream = run_ray(jobs, address=a.address, workers=a.jobs) if a.backend == "ray" else run_local(jobs, workers=a.jobs)
+    rows: list[SweepRow] = []
+    for r in stream:
+        rows.append(r)
+        print(f"[{len(rows)}/{a.n}] " + format_rows([r]).splitlines()[-1].strip(), flush=True)
+        if a.json is not None:
+            _write_json(a.json, rows)
+    rows.sort(key=lambda r: r.index)
     print(format_rows(rows))
     for line in summary_lines(rows):
         print(line)
     if a.json is not None:
-        a.json.write_text(json.dumps([{**asdict(r), "success": r.success, "failed": r.failed_checks}
-                                      for r in rows], indent=1))
+        _write_json(a.json, rows)
+    if a.plot is not None:
+        from kinopush.viz.plots import fig_sweep_map
+
+        fig_sweep_map([row_dict(r) for r in rows], title=f"push sweep seed {a.seed}").savefig(a.plot, dpi=110)
+        print(f"success map: {a.plot}")
     return 0
+
+
+def _write_json(path: Path, rows) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps([row_dict(r) for r in sorted(rows, key=lambda r: r.index)], indent=1))
+    tmp.replace(path)
 
 
 if __name__ == "__main__":
