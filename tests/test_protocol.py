@@ -157,3 +157,30 @@ def test_encode_checks_array_length_and_decode_rejects_non_finite_sum_overflow()
     with pytest.raises(DecodeError) as e:
         decode(nan)
     assert e.value.reason == "non_finite"
+
+
+@pytest.mark.parametrize("name", sorted(TYPES))
+def test_protobuf_form_is_exact(name):
+    """Recordings' protobuf encoding (generated from the manifest): wire -> protobuf -> wire is
+    the same bytes, for every type."""
+    from kinopush.protocol.proto import from_protobuf, to_protobuf
+
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        msg = _random_message(TYPES[name], rng)
+        assert from_protobuf(name, to_protobuf(msg)).encode() == msg.encode()
+
+
+def test_protobuf_schema_follows_the_manifest():
+    from google.protobuf import descriptor_pb2
+
+    from kinopush.protocol.proto import file_descriptor_set, proto_file
+
+    fds = descriptor_pb2.FileDescriptorSet.FromString(file_descriptor_set())
+    (f,) = fds.file
+    assert f.package == "kinopush"
+    by_name = {m.name: m for m in f.message_type}
+    assert set(by_name) == set(TYPES)
+    for name, mt in TYPES.items():
+        assert [fd.name for fd in by_name[name].field] == [x.name for x in mt.fields]
+    assert "repeated double tau = 2;" in proto_file()

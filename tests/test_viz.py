@@ -193,6 +193,19 @@ def _stop(proc):
         proc.wait()
 
 
+def _check_view(browser, url: str, viewer, out: Path) -> None:
+    """The page at ``url`` shows the robot and the box; after the viewer stops, its --save file
+    (``out``.rrd) holds the expected entity paths."""
+    from kinopush.viz.view import ENTITIES
+
+    img = browser.screenshot_until(url, lambda im: min(robot_and_box_pixels(im)) > 400, timeout=240)
+    img.save(out.with_suffix(".png"))
+    robot, box = robot_and_box_pixels(img)
+    assert robot > 400 and box > 400, (robot, box, out.with_suffix(".png"))
+    _stop(viewer)
+    assert set(ENTITIES) <= _entity_paths(out.with_suffix(".rrd"))
+
+
 @pytest.mark.slow
 def test_view_in_browser_live_and_replay(push_dir, tmp_path):
     """The Rerun view in headless Chromium shows the robot and the box, live during a
@@ -200,13 +213,10 @@ def test_view_in_browser_live_and_replay(push_dir, tmp_path):
     expected entity paths are logged (read back from --save)."""
     from browser import Browser, chromium_path
 
-    from kinopush.viz.view import ENTITIES
-
     exe = chromium_path()
     if exe is None:
         pytest.skip("chromium is not installed (apt-get install -y chromium; .ci/run installs it)")
     env = dict(os.environ, MUJOCO_GL="egl", PYTHONUNBUFFERED="1", OPENBLAS_NUM_THREADS="1")
-    seen = lambda img: min(robot_and_box_pixels(img)) > 400  # noqa: E731
     browser = Browser(exe)
     procs = []
     try:
@@ -218,17 +228,19 @@ def test_view_in_browser_live_and_replay(push_dir, tmp_path):
         procs.append(live)
         lines: list = []
         url = _read_until(live, r"^viewer: ", lines).split("viewer: ", 1)[1].strip()
-        run = subprocess.run([sys.executable, "-m", "kinopush.cli", "run", str(SC / "push_10kg.toml"), "--run", "vizlive",
-                              "--listen", ep, "--duration", "3", "--out", str(tmp_path / "runs")],
-                             env=env, capture_output=True, text=True, timeout=600)
-        assert run.returncode == 0, run.stderr
+        run = subprocess.Popen([sys.executable, "-m", "kinopush.cli", "run", str(SC / "push_10kg.toml"), "--run",
+                                "vizlive", "--listen", ep, "--duration", "8", "--quiet", "--out", str(tmp_path / "runs")],
+                               env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        _read_until(live, r"first state", lines)
+        # while the run goes (it lasts ~10-30 s here): the page shows what came over the keys so far
+        img = browser.screenshot_until(url, lambda im: min(robot_and_box_pixels(im)) > 400, timeout=240)
+        img.save(tmp_path / "live_during.png")
+        during = run.poll() is None
+        assert min(robot_and_box_pixels(img)) > 400, tmp_path / "live_during.png"
+        assert run.wait(timeout=600) == 0, run.stderr.read()
         _read_until(live, r"^done", lines)
-        img = browser.screenshot_until(url, seen, timeout=240)
-        img.save(tmp_path / "live.png")
-        robot, box = robot_and_box_pixels(img)
-        assert robot > 400 and box > 400, (robot, box, tmp_path / "live.png")
-        _stop(live)
-        assert set(ENTITIES) <= _entity_paths(tmp_path / "live.rrd")
+        print(f"live screenshot taken {'during' if during else 'after'} the run")
+        _check_view(browser, url, live, tmp_path / "live")
 
         # replay of a recording, the same way
         web, grpc = free_port(), free_port()
@@ -238,12 +250,7 @@ def test_view_in_browser_live_and_replay(push_dir, tmp_path):
         lines = []
         url = _read_until(rep, r"^viewer: ", lines).split("viewer: ", 1)[1].strip()
         _read_until(rep, r"^ready", lines)
-        img = browser.screenshot_until(url, seen, timeout=240)
-        img.save(tmp_path / "replay.png")
-        robot, box = robot_and_box_pixels(img)
-        assert robot > 400 and box > 400, (robot, box, tmp_path / "replay.png")
-        _stop(rep)
-        assert set(ENTITIES) <= _entity_paths(tmp_path / "replay.rrd")
+        _check_view(browser, url, rep, tmp_path / "replay")
     finally:
         for p in procs:
             _stop(p)

@@ -198,6 +198,9 @@ def cmd_bench(args, rest) -> int:
     if args.what == "fmu":
         from kinopush.bench import main_bench_fmu
         return main_bench_fmu(rest)
+    if args.what == "record":
+        from kinopush.record_bench import main_bench_record
+        return main_bench_record(rest)
     from kinopush.bench import main_bench_run
     return main_bench_run(rest)
 
@@ -246,8 +249,8 @@ def build_parser() -> argparse.ArgumentParser:
     v = sub.add_parser("validate", help="check a scenario file and print it with defaults")
     v.add_argument("scenario")
     sub.add_parser("plan", help="solve the pushing pose (see kinopush plan --help)", add_help=False)
-    b = sub.add_parser("bench", help="benchmarks: run | plan | mpc | fmu", add_help=False)
-    b.add_argument("what", choices=("run", "plan", "mpc", "fmu"))
+    b = sub.add_parser("bench", help="benchmarks: run | plan | mpc | fmu | record", add_help=False)
+    b.add_argument("what", choices=("run", "plan", "mpc", "fmu", "record"))
     sub.add_parser("report", help="run the scenarios and print the outcome table", add_help=False)
     sub.add_parser("sweep", help="seeded sweep of pushing setups over the paper's object ranges, "
                    "success table (see kinopush sweep --help)", add_help=False)

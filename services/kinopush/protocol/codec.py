@@ -227,33 +227,26 @@ class MessageType:
                               schema=self.schema)
         out = {}
         for kind, st_size, dec in self._dplans:
-            if kind == "str":
-                name = dec
+            if kind in ("str", "varray"):
+                # u32 count, then the bytes (str) or count f64 (varray)
+                name, what, width = dec, "string" if kind == "str" else "array", 1 if kind == "str" else 8
                 if off + 4 > len(data):
-                    raise DecodeError("truncated", f"string {name} cut short", schema=self.schema)
+                    raise DecodeError("truncated", f"{what} {name} cut short", schema=self.schema)
                 (n,) = struct.unpack_from("<I", data, off)
                 off += 4
-                if off + n > len(data):
-                    raise DecodeError("truncated", f"string {name} cut short", schema=self.schema)
-                try:
-                    out[name] = data[off:off + n].decode("utf-8")
-                except UnicodeDecodeError as exc:
-                    raise DecodeError("bad_string", f"{name}: {exc}", schema=self.schema) from None
-                off += n
-                continue
-            if kind == "varray":
-                name = dec
-                if off + 4 > len(data):
-                    raise DecodeError("truncated", f"array {name} cut short", schema=self.schema)
-                (n,) = struct.unpack_from("<I", data, off)
-                off += 4
-                if off + 8 * n > len(data):
-                    raise DecodeError("truncated", f"array {name} cut short", schema=self.schema)
-                arr = np.frombuffer(data, dtype="<f8", count=n, offset=off).astype(np.float64)
-                off += 8 * n
-                if not np.isfinite(arr).all():
-                    raise DecodeError("non_finite", f"{self.name}.{name} holds NaN/inf", schema=self.schema)
-                out[name] = arr
+                if off + width * n > len(data):
+                    raise DecodeError("truncated", f"{what} {name} cut short", schema=self.schema)
+                if kind == "str":
+                    try:
+                        out[name] = data[off:off + n].decode("utf-8")
+                    except UnicodeDecodeError as exc:
+                        raise DecodeError("bad_string", f"{name}: {exc}", schema=self.schema) from None
+                else:
+                    arr = np.frombuffer(data, dtype="<f8", count=n, offset=off).astype(np.float64)
+                    if not np.isfinite(arr).all():
+                        raise DecodeError("non_finite", f"{self.name}.{name} holds NaN/inf", schema=self.schema)
+                    out[name] = arr
+                off += width * n
                 continue
             if off + st_size > len(data):
                 raise DecodeError("truncated", "fixed fields cut short", schema=self.schema)
