@@ -18,7 +18,7 @@ import urllib.request
 
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
          "--disable-background-networking", "--disable-component-update", "--disable-sync",
-         "--enable-unsafe-swiftshader", "--use-angle=swiftshader", "--window-size=1400,800",
+         "--enable-unsafe-swiftshader", "--use-angle=swiftshader", "--window-size=1000,600",
          "--remote-debugging-port=0"]
 
 
@@ -41,6 +41,7 @@ class Browser:
         if self.port is None:
             raise RuntimeError("chromium did not start its DevTools endpoint")
         self.ws = None
+        self._target = None
         self._stack = contextlib.ExitStack()
         self._id = 0
 
@@ -51,8 +52,11 @@ class Browser:
         from websockets.sync.client import connect
 
         self._stack.close()
+        if self._target is not None:   # close the previous tab: it would keep rendering
+            urllib.request.urlopen(f"http://127.0.0.1:{self.port}/json/close/{self._target}", timeout=30).read()
         req = urllib.request.Request(f"http://127.0.0.1:{self.port}/json/new?{quote(url, safe=':/?=&+')}", method="PUT")
         target = json.loads(urllib.request.urlopen(req, timeout=30).read())
+        self._target = target["id"]
         self.ws = self._stack.enter_context(connect(target["webSocketDebuggerUrl"], max_size=None, open_timeout=30))
 
     def call(self, method: str, **params):

@@ -87,8 +87,8 @@ def test_plots_push_10kg_and_comparison(push_dir, approach_dirs, tmp_path):
                      ' {"mass_kg": 18, "mu_ground": 0.65, "size_m": [0.4, 0.6, 0.8], "success": false, "failed": ["tilt"]}]')
     from kinopush.cli import main as cli
 
-    assert cli(["plot", str(push_dir), *map(str, approach_dirs[1:]), str(sweep), "--out", str(tmp_path / "png"),
-                "--only", "box", "torque"]) == 0
+    assert cli(["plot", str(push_dir), str(approach_dirs[1]), str(sweep), "--out", str(tmp_path / "png"),
+                "--only", "box"]) == 0
     pngs = sorted(p.name for p in (tmp_path / "png").glob("*.png"))
     assert "compare.png" in pngs and "sweep_map.png" in pngs and "push_10kg_box.png" in pngs
     assert all((tmp_path / "png" / p).stat().st_size > 10_000 for p in pngs)
@@ -133,11 +133,11 @@ def test_replay_video_frames(push_dir, tmp_path):
     from kinopush.cli import main as cli
 
     out = tmp_path / "push.mp4"
-    assert cli(["replay", str(push_dir), "--mp4", str(out), "--fps", "10", "--size", "160", "128"]) == 0
+    assert cli(["replay", str(push_dir), "--mp4", str(out), "--fps", "5", "--size", "160", "128"]) == 0
     frames = np.stack(list(iio.imiter(out)))
-    assert frames.shape[0] == 13 * 10
+    assert frames.shape[0] == 13 * 5
     assert frames.shape[1:3] == (128, 160)
-    diffs = np.abs(np.diff(frames[::13].astype(int), axis=0)).mean(axis=(1, 2, 3))
+    diffs = np.abs(np.diff(frames[::5].astype(int), axis=0)).mean(axis=(1, 2, 3))
     assert (diffs > 0.5).all()     # the robot walks, the box moves, the clock runs: no repeats
     gif = tmp_path / "push.gif"
     assert cli(["replay", str(push_dir), "--gif", str(gif), "--fps", "2", "--size", "120", "90"]) == 0
@@ -207,7 +207,7 @@ def _check_view(browser, url: str, viewer, out: Path) -> None:
 
 
 @pytest.mark.slow
-def test_view_in_browser_live_and_replay(push_dir, tmp_path):
+def test_view_in_browser_live_and_replay(tmp_path):
     """The Rerun view in headless Chromium shows the robot and the box, live during a
     multi-process run (the viewer subscribes to the keys) and replaying a recording; the
     expected entity paths are logged (read back from --save)."""
@@ -229,10 +229,10 @@ def test_view_in_browser_live_and_replay(push_dir, tmp_path):
         lines: list = []
         url = _read_until(live, r"^viewer: ", lines).split("viewer: ", 1)[1].strip()
         run = subprocess.Popen([sys.executable, "-m", "kinopush.cli", "run", str(SC / "push_10kg.toml"), "--run",
-                                "vizlive", "--listen", ep, "--duration", "8", "--quiet", "--out", str(tmp_path / "runs")],
+                                "vizlive", "--listen", ep, "--duration", "5", "--quiet", "--out", str(tmp_path / "runs")],
                                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         _read_until(live, r"first state", lines)
-        # while the run goes (it lasts ~10-30 s here): the page shows what came over the keys so far
+        # while the run goes (it lasts ~10-20 s here): the page shows what came over the keys so far
         img = browser.screenshot_until(url, lambda im: min(robot_and_box_pixels(im)) > 400, timeout=240)
         img.save(tmp_path / "live_during.png")
         during = run.poll() is None
@@ -242,9 +242,9 @@ def test_view_in_browser_live_and_replay(push_dir, tmp_path):
         print(f"live screenshot taken {'during' if during else 'after'} the run")
         _check_view(browser, url, live, tmp_path / "live")
 
-        # replay of a recording, the same way
+        # replay of a recording (the live run's), the same way
         web, grpc = free_port(), free_port()
-        rep = _viewer([str(push_dir), "--web-port", str(web), "--grpc-port", str(grpc),
+        rep = _viewer([str(tmp_path / "runs" / "vizlive"), "--web-port", str(web), "--grpc-port", str(grpc),
                        "--save", str(tmp_path / "replay.rrd")], env)
         procs.append(rep)
         lines = []

@@ -84,12 +84,49 @@ def _set_color(c, rgba) -> None:
     c.r, c.g, c.b, c.a = (float(v) for v in rgba)
 
 
+#: topic -> Foxglove schema name
+TOPICS = {TF_TOPIC: "FrameTransforms", ROBOT_TOPIC: "SceneUpdate", FORCES_TOPIC: "SceneUpdate",
+          MPC_TOPIC: "SceneUpdate"}
+POSE_EVERY = 10        # plant ticks between scene poses (the PlantDiag rate: arrows start right)
+
+
 class FoxgloveScene:
     """Builds the Foxglove messages of one run from its Scene (MuJoCo model + posed data)."""
 
     def __init__(self, scene):
         self.scene = scene
         self._last_scene_ns = None
+        self._posed = False
+
+    @classmethod
+    def of_scenario(cls, scenario) -> "FoxgloveScene":
+        from kinopush.viz.scene import Scene
+
+        return cls(Scene.of_scenario(scenario))
+
+    def messages_for(self, msg, stamp_ns: int) -> list[tuple[str, bytes]]:
+        """(topic, protobuf bytes) of the Foxglove messages a recorded kinopush message makes
+        (in tick order per type): PlantState -> /tf (+ /scene/robot every second), PlantDiag and
+        MpcWrench -> /scene/forces, ControllerPreview -> /scene/mpc."""
+        name = msg.TYPE.name
+        out = []
+        if name == "PlantState":
+            if msg.tick % POSE_EVERY == 0 or not self._posed:
+                self.scene.set_state(msg)
+                self._posed = True
+            if msg.tick % TF_EVERY == 0:
+                out.append((TF_TOPIC, self.transforms(stamp_ns)))
+                if self.robot_due(stamp_ns):
+                    out.append((ROBOT_TOPIC, self.robot(stamp_ns)))
+        elif not self._posed:
+            return out
+        elif name == "PlantDiag" and msg.tick % TF_EVERY == 0:
+            out.append((FORCES_TOPIC, self.forces(stamp_ns, diag=msg)))
+        elif name == "MpcWrench":
+            out.append((FORCES_TOPIC, self.forces(stamp_ns, wrench=msg)))
+        elif name == "ControllerPreview":
+            out.append((MPC_TOPIC, self.mpc(stamp_ns, msg)))
+        return out
 
     # -- frames ------------------------------------------------------------------------
     def transforms(self, stamp_ns: int) -> bytes:

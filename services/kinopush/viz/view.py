@@ -17,7 +17,7 @@ messages, in order:
 
 The live view is an independent process, a Zenoh client of the run's router (``kinopush run
 --listen EP`` fixes the router's endpoint). It only subscribes: it cannot slow a lockstep run,
-and it skips nothing it receives (poses are decimated to 50 Hz, plots to 100 Hz).
+and it skips nothing it receives but what it decimates: poses, plots and arrows at 50 Hz.
 """
 from __future__ import annotations
 
@@ -36,8 +36,10 @@ log = logging.getLogger("kinopush.view")
 
 APP_ID = "kinopush"
 TIMELINE = "sim_time"
-POSE_EVERY = 20     # ticks between robot poses (50 Hz at 1 kHz)
-PLOT_EVERY = 10     # ticks between state plots (100 Hz, the PlantDiag rate)
+#: ticks between robot poses, state plots and PlantDiag arrows/plots (50 Hz at 1 kHz: a browser
+#: viewer on a CPU keeps up with a live run; the recording keeps every message)
+POSE_EVERY = 20
+PLOT_EVERY = 20
 #: plot series colours by the last path element (plant / measured light, MPC dark)
 SERIES_RGBA = {
     "x": (31, 119, 180), "y": (150, 150, 150), "x_ref": (44, 160, 44), "v_x": (31, 119, 180),
@@ -217,6 +219,8 @@ class RerunLogger:
     def _on_PlantDiag(self, d) -> None:
         from kinopush.viz.scene import RGBA_MEASURED
 
+        if d.tick % PLOT_EVERY:
+            return
         self._time(d.tick)
         self._arrows("world/forces/measured", d, "f_hand_box_W", "f_foot_W", RGBA_MEASURED)
         h, f = np.asarray(d.f_hand_box_W), np.asarray(d.f_foot_W)
