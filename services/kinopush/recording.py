@@ -3,36 +3,103 @@
 Layout of a run directory::
 
     scenario.toml    the validated scenario (all defaults filled in)
-    run.mcap         every message: one channel per key, message_encoding "kinopush-v1"
-                     (the wire bytes, see protocol/README.md), schema = JSON Schema of the type
+    run.mcap         every message: one channel per key, protobuf (:data:`ENCODING`), and the
+                     Foxglove 3D channels (/tf, /scene/...: kinopush.viz.foxglove); zstd chunks
     summary.json     one-screen summary (sim/wall time, real-time factor, outcomes)
 
-MCAP log_time and publish_time are the simulation time of the message (ns), so recordings of
-the same scenario are comparable across runners. A recording cut short (crash, kill -9) stays
-readable up to its last written chunk: :func:`read_recording` scans without the summary section.
+MCAP ``log_time`` is the wall clock (ns since the epoch) when the recorder wrote the message;
+``publish_time`` is the simulation time of the message (tick x dt, ns), which the messages also
+carry (``tick``, ``PlantState.t``). A recording cut short (crash, kill -9) stays readable up to
+its last written chunk: :func:`read_recording` scans without the summary section.
 """
 from __future__ import annotations
 
 import json
 import threading
+import time
 from pathlib import Path
 
-from kinopush.protocol import decode, load_manifest, message_types
+from kinopush.protocol import DecodeError, decode, load_manifest, message_types
 from kinopush.scenario import Scenario, to_toml
 
-MESSAGE_ENCODING = "kinopush-v1"
+
+class WireEncoding:
+    """Messages stored as the wire frames (``kinopush-v1``, protocol/README.md) with the JSON
+    Schema of the type: what recordings held before the protobuf encoding (still read)."""
+
+    message_encoding = "kinopush-v1"
+    schema_encoding = "jsonschema"
+
+    def schema_name(self, mt) -> str:
+        return mt.schema
+
+    def schema_data(self, mt) -> bytes:
+        return json.dumps(mt.json_schema()).encode()
+
+    def encode(self, msg, payload: bytes | None = None) -> bytes:
+        """Bytes to store for ``msg`` (``payload``: its wire frame, if at hand)."""
+        return payload if payload is not None else msg.encode()
+
+    def decode(self, data: bytes, type_name: str | None):
+        return decode(data, expected=type_name)
+
+
+class ProtobufEncoding(WireEncoding):
+    """Messages stored as protobuf generated from the manifest (kinopush.protocol.proto), the
+    FileDescriptorSet in each schema record: Foxglove and the stock ``mcap`` reader with
+    ``mcap-protobuf-support`` decode them with nothing of ours. Exact: doubles keep their bits,
+    so a recorded message equals the wire message (tested). The one place that knows how
+    messages are stored: the recorder writes through :data:`ENCODING`, readers pick the decoder
+    by each channel's ``message_encoding`` (:data:`DECODERS`)."""
+
+    message_encoding = "protobuf"
+    schema_encoding = "protobuf"
+
+    def schema_name(self, mt) -> str:
+        from kinopush.protocol.proto import schema_name
+
+        return schema_name(mt.name)
+
+    def schema_data(self, mt) -> bytes:
+        from kinopush.protocol.proto import file_descriptor_set
+
+        return file_descriptor_set()
+
+    def encode(self, msg, payload: bytes | None = None) -> bytes:
+        from kinopush.protocol.proto import to_protobuf
+
+        return to_protobuf(msg)
+
+    def decode(self, data: bytes, type_name: str | None):
+        from kinopush.protocol.proto import from_protobuf
+
+        try:
+            return from_protobuf(type_name, data)
+        except Exception as exc:   # protobuf's DecodeError, a wrong array length
+            raise DecodeError("bad_protobuf", f"{type_name}: {exc}") from None
+
+
+ENCODING = ProtobufEncoding()
+#: message_encoding -> decoder of recorded messages (older recordings: the wire frames)
+DECODERS = {e.message_encoding: e for e in (ENCODING, WireEncoding())}
+MESSAGE_ENCODING = ENCODING.message_encoding
 
 
 class Recorder:
-    def __init__(self, run_dir: Path):
+    """Writes one run.mcap (thread-safe). ``foxglove``: a :class:`kinopush.viz.foxglove.FoxgloveScene`
+    whose 3D channels are written beside the messages (see :meth:`create`)."""
+
+    def __init__(self, run_dir: Path, *, foxglove=None):
         from mcap.writer import CompressionType, Writer
 
         self.run_dir = Path(run_dir)
         self.run_dir.mkdir(parents=True, exist_ok=True)
         self._f = open(self.run_dir / "run.mcap", "wb")
-        # Small chunks: an interrupted run loses at most ~64 KiB of messages.
-        self._w = Writer(self._f, chunk_size=64 * 1024, compression=CompressionType.NONE)
+        # Small zstd chunks: an interrupted run loses at most ~64 KiB of messages.
+        self._w = Writer(self._f, chunk_size=64 * 1024, compression=CompressionType.ZSTD)
         self._w.start(profile="kinopush", library="kinopush")
+        self._fox = foxglove
+        self._fox_channels: dict[str, int] = {}
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._seq: dict[str, int] = {}
@@ -41,8 +108,13 @@ class Recorder:
         self.count = 0
 
     @classmethod
-    def create(cls, run_dir: Path, *, scenario: Scenario) -> "Recorder":
-        rec = cls(run_dir)
+    def create(cls, run_dir: Path, *, scenario: Scenario, foxglove: bool = True) -> "Recorder":
+        fox = None
+        if foxglove:
+            from kinopush.viz.foxglove import FoxgloveScene
+
+            fox = FoxgloveScene.of_scenario(scenario)
+        rec = cls(run_dir, foxglove=fox)
         (rec.run_dir / "scenario.toml").write_text(to_toml(scenario))
         return rec
 
@@ -56,15 +128,34 @@ class Recorder:
         mt = message_types()[tname]
         sid = self._schemas.get(tname)
         if sid is None:
-            sid = self._w.register_schema(name=mt.schema, encoding="jsonschema",
-                                          data=json.dumps(mt.json_schema()).encode())
+            sid = self._w.register_schema(name=ENCODING.schema_name(mt), encoding=ENCODING.schema_encoding,
+                                          data=ENCODING.schema_data(mt))
             self._schemas[tname] = sid
-        ch = self._w.register_channel(topic=key, message_encoding=MESSAGE_ENCODING, schema_id=sid,
+        ch = self._w.register_channel(topic=key, message_encoding=ENCODING.message_encoding, schema_id=sid,
                                       metadata={"type": tname, "version": str(mt.version)})
         self._channels[key] = ch
         return ch
 
-    def write(self, key: str, payload: bytes, *, sim_time_s: float) -> None:
+    def write(self, key: str, payload: bytes, *, sim_time_s: float):
+        """Record a frame received on ``key``; returns its message (None: not recorded)."""
+        ch = self._channel_locked(key)
+        if ch is None:
+            return None
+        try:
+            msg = decode(payload, expected=load_manifest().type_for_expr(key))
+        except DecodeError:
+            return None
+        self.write_message(key, msg, sim_time_s=sim_time_s, payload=payload)
+        return msg
+
+    def _channel_locked(self, key: str):
+        with self._lock:
+            return None if self._closed else self._channel(key)
+
+    def write_message(self, key: str, msg, *, sim_time_s: float, payload: bytes | None = None) -> None:
+        """Record a decoded message (``payload``: its wire frame, if at hand)."""
+        data = ENCODING.encode(msg, payload)
+        now = time.time_ns()
         with self._lock:
             if self._closed:
                 return
@@ -74,8 +165,26 @@ class Recorder:
             t = int(round(sim_time_s * 1e9))
             seq = self._seq.get(key, 0)
             self._seq[key] = seq + 1
-            self._w.add_message(channel_id=ch, log_time=t, publish_time=t, data=payload, sequence=seq)
+            self._w.add_message(channel_id=ch, log_time=now, publish_time=t, data=data, sequence=seq)
             self.count += 1
+            if self._fox is not None:
+                for topic, fdata in self._fox.messages_for(msg, now):
+                    self._w.add_message(channel_id=self._fox_channel(topic), log_time=now, publish_time=t,
+                                        data=fdata)
+
+    def _fox_channel(self, topic: str) -> int:
+        ch = self._fox_channels.get(topic)
+        if ch is None:
+            from kinopush.viz.foxglove import TOPICS, schema
+
+            name = TOPICS[topic]
+            sid = self._schemas.get(f"foxglove.{name}")
+            if sid is None:
+                sid = self._schemas[f"foxglove.{name}"] = self._w.register_schema(
+                    name=f"foxglove.{name}", encoding="protobuf", data=schema(name))
+            ch = self._fox_channels[topic] = self._w.register_channel(topic=topic, message_encoding="protobuf",
+                                                                      schema_id=sid)
+        return ch
 
     def close(self, *, summary: dict | None = None) -> None:
         with self._lock:
@@ -103,7 +212,11 @@ def read_recording(path: Path) -> dict[str, list]:
         reader = NonSeekingReader(f, validate_crcs=False)
         try:
             for schema, channel, message in reader.iter_messages():
-                out.setdefault(channel.topic, []).append(decode(message.data))
+                dec = DECODERS.get(channel.message_encoding)
+                tname = channel.metadata.get("type")
+                if dec is None or tname is None:    # the Foxglove channels, foreign ones
+                    continue
+                out.setdefault(channel.topic, []).append(dec.decode(message.data, tname))
         except Exception:  # truncated tail: keep what was read
             pass
     return out

@@ -81,7 +81,7 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
         # receiver's decoded copy equals ``msg``; encode only to record. (A test checks that
         # this runner's trajectory equals the Zenoh run's to the bit.)
         if rec is not None:
-            rec.write(keys[name], msg.encode(), sim_time_s=tick * sc.plant.dt)
+            rec.write_message(keys[name], msg, sim_time_s=tick * sc.plant.dt)
         return msg
 
     t0 = time.perf_counter()

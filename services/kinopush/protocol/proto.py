@@ -6,13 +6,16 @@ Python reader with ``mcap-protobuf-support``, ``mcap`` CLI) decodes it with noth
 Field mapping: ``u8``/``u16``/``u32`` -> ``uint32``, ``u64`` -> ``uint64``, ``i32`` -> ``int32``,
 ``f64`` -> ``double``, ``f64[N]`` and ``f64[]`` -> ``repeated double`` (packed), ``str`` ->
 ``string``; field numbers follow the manifest order from 1. Doubles are IEEE 754 bit patterns
-in both encodings, so wire -> protobuf -> wire is exact (tested).
+in both encodings, so wire -> protobuf -> wire is exact (tested). :func:`to_protobuf` writes the
+bytes itself (the recorder's hot path: a packed double array is the numpy buffer);
+:func:`from_protobuf` parses with the protobuf library, so the tests check one against the other.
 
 The wire itself stays the manifest's binary frames (protocol/README.md).
 :func:`proto_file` prints the ``.proto`` text for people who want to generate code.
 """
 from __future__ import annotations
 
+import struct
 from functools import lru_cache
 
 import numpy as np
@@ -65,17 +68,59 @@ def file_descriptor_set() -> bytes:
     return _pool()[1]
 
 
-def to_protobuf(msg: Message) -> bytes:
-    mt = msg.TYPE
-    pb = _pool()[0][mt.name]()
-    d = msg.__dict__
-    for f in mt.fields:
-        v = d[f.name]
-        if f.kind in ("array", "varray"):
-            getattr(pb, f.name).extend(np.asarray(v, float).tolist())
+def _varint(n: int) -> bytes:
+    n &= (1 << 64) - 1          # negative int32: ten bytes, two's complement (protobuf's rule)
+    out = bytearray()
+    while True:
+        b = n & 0x7F
+        n >>= 7
+        if n:
+            out.append(b | 0x80)
         else:
-            setattr(pb, f.name, v)
-    return pb.SerializeToString()
+            out.append(b)
+            return bytes(out)
+
+
+@lru_cache(maxsize=None)
+def _plan(type_name: str):
+    """Per field: (name, kind, prefix bytes): "d" double (fixed64), "v" varint, "s" string,
+    "p" packed repeated double (length-delimited; "P": of fixed length, the length is in the
+    prefix)."""
+    mt = message_types()[type_name]
+    plan = []
+    for i, (f, (_n, ftype, _u, _d)) in enumerate(zip(mt.fields, mt.rows), 1):
+        pt, rep = _proto_type(ftype)
+        kind = "p" if rep else "s" if pt == "string" else "d" if pt == "double" else "v"
+        tag = _varint(i << 3 | {"d": 1, "v": 0, "s": 2, "p": 2}[kind])
+        if kind == "p" and f.kind == "array":
+            kind, tag = "P", tag + _varint(8 * f.count)
+        plan.append((f.name, kind, tag))
+    return plan
+
+
+_F64 = struct.Struct("<d")
+
+
+def to_protobuf(msg: Message) -> bytes:
+    """Protobuf bytes of a message, written directly (a packed double array is its numpy bytes);
+    every field is written, zeros too (valid protobuf: a parser takes them as set)."""
+    d = msg.__dict__
+    parts = []
+    add = parts.append
+    for name, kind, prefix in _plan(msg.TYPE.name):
+        v = d[name]
+        add(prefix)
+        if kind == "P":
+            add(np.asarray(v, dtype="<f8").tobytes())
+        elif kind == "d":
+            add(_F64.pack(v))
+        elif kind == "v":
+            add(_varint(int(v)))
+        else:
+            b = np.asarray(v, dtype="<f8").tobytes() if kind == "p" else v.encode("utf-8")
+            add(_varint(len(b)))
+            add(b)
+    return b"".join(parts)
 
 
 def from_protobuf(type_name: str, data: bytes) -> Message:

@@ -17,6 +17,7 @@ All stamps are the record's log time (wall clock of the run), as the 3D panel ex
 """
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import numpy as np
@@ -61,17 +62,18 @@ def _stamp(ts, ns: int) -> None:
 
 
 def _quat_x_to(v) -> tuple:
-    """Quaternion (x, y, z, w) turning +x onto the direction of ``v``."""
-    v = np.asarray(v, float) / max(float(np.linalg.norm(v)), 1e-12)
-    c = float(v[0])
-    axis = np.cross([1.0, 0.0, 0.0], v)
-    s = float(np.linalg.norm(axis))
-    if s < 1e-9:
-        return (0.0, 0.0, 0.0, 1.0) if c > 0 else (0.0, 0.0, 1.0, 0.0)
-    axis /= s
-    ang = np.arctan2(s, c)
-    sh = np.sin(ang / 2)
-    return (axis[0] * sh, axis[1] * sh, axis[2] * sh, np.cos(ang / 2))
+    """Quaternion (x, y, z, w) turning +x onto the direction of ``v`` (scalar math: called per arrow)."""
+    x, y, z = (float(c) for c in v)
+    n = math.sqrt(x * x + y * y + z * z)
+    if n < 1e-12:
+        return (0.0, 0.0, 0.0, 1.0)
+    x, y, z = x / n, y / n, z / n
+    # half-way quaternion: axis e_x x v = (0, -z, y), w = 1 + x, normalised
+    w = 1.0 + x
+    if w < 1e-9:
+        return (0.0, 0.0, 1.0, 0.0)   # v = -x: half a turn about z
+    k = 1.0 / math.sqrt(w * w + z * z + y * y)
+    return (0.0, -z * k, y * k, w * k)
 
 
 def _set_pose(pose, pos, q_wxyz=(1.0, 0.0, 0.0, 0.0)) -> None:

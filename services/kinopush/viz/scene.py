@@ -69,6 +69,10 @@ class Scene:
                                      quat_wxyz=tuple(map(float, m.geom_quat[g])),
                                      rgba=tuple(map(float, m.geom_rgba[g]))))
         self.bodies = sorted({s.body for s in self.shapes}, key=lambda b: m.body(b).id)
+        # ids once: MuJoCo's named accessors cost ~10 us a call
+        self._body_id = {b: m.body(b).id for b in self.bodies}
+        self._contact_sites = [(f"{s}_{p}", m.site(f"{s}_{p}").id) for s in ("left", "right")
+                               for p in ("hand", "foot")]
 
     @classmethod
     def of_scenario(cls, scenario) -> "Scene":
@@ -89,7 +93,9 @@ class Scene:
 
     def body_pose(self, body: str) -> tuple[np.ndarray, np.ndarray]:
         """World position (m) and quaternion (w-x-y-z) of a body at the current state."""
-        b = self.model.body(body).id
+        b = self._body_id.get(body)
+        if b is None:
+            b = self.model.body(body).id
         return self.data.xpos[b].copy(), self.data.xquat[b].copy()
 
     def site(self, name: str) -> np.ndarray:
@@ -97,7 +103,8 @@ class Scene:
 
     def contact_points(self) -> dict[str, np.ndarray]:
         """World positions of the hand and foot contact sites (where the force arrows start)."""
-        return {f"{s}_{p}": self.site(f"{s}_{p}") for s in ("left", "right") for p in ("hand", "foot")}
+        x = self.data.site_xpos
+        return {name: x[i].copy() for name, i in self._contact_sites}
 
     # -- offscreen rendering (video, snapshots) ---------------------------------------------
     def renderer(self, *, width: int, height: int, quality: str = "high"):
