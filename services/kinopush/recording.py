@@ -15,6 +15,7 @@ its last written chunk: :func:`read_recording` scans without the summary section
 from __future__ import annotations
 
 import json
+import queue
 import threading
 import time
 from pathlib import Path
@@ -100,6 +101,8 @@ class Recorder:
         self._w.start(profile="kinopush", library="kinopush")
         self._fox = foxglove
         self._fox_channels: dict[str, int] = {}
+        self._queue = None
+        self._writer = None
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._seq: dict[str, int] = {}
@@ -136,26 +139,39 @@ class Recorder:
         self._channels[key] = ch
         return ch
 
-    def write(self, key: str, payload: bytes, *, sim_time_s: float):
-        """Record a frame received on ``key``; returns its message (None: not recorded)."""
-        ch = self._channel_locked(key)
-        if ch is None:
-            return None
-        try:
-            msg = decode(payload, expected=load_manifest().type_for_expr(key))
-        except DecodeError:
-            return None
-        self.write_message(key, msg, sim_time_s=sim_time_s, payload=payload)
-        return msg
+    def write(self, key: str, payload: bytes, *, sim_time_s: float) -> None:
+        """Record a frame received on ``key`` (a Zenoh callback: returns at once; a writer thread
+        decodes, encodes and writes it, so a busy recorder never holds up the receiving thread)."""
+        if self._queue is None:
+            self._start_writer()
+        self._queue.put((key, payload, sim_time_s, time.time_ns()))
 
-    def _channel_locked(self, key: str):
+    def _start_writer(self) -> None:
         with self._lock:
-            return None if self._closed else self._channel(key)
+            if self._queue is None:
+                self._queue = queue.SimpleQueue()
+                self._writer = threading.Thread(target=self._drain, name="recorder", daemon=True)
+                self._writer.start()
 
-    def write_message(self, key: str, msg, *, sim_time_s: float, payload: bytes | None = None) -> None:
-        """Record a decoded message (``payload``: its wire frame, if at hand)."""
+    def _drain(self) -> None:
+        man = load_manifest()
+        while True:
+            item = self._queue.get()
+            if item is None:
+                return
+            key, payload, sim_time_s, now = item
+            try:
+                msg = decode(payload, expected=man.type_for_expr(key))
+            except (DecodeError, KeyError):
+                continue   # not a frame of the manifest's: not recorded
+            self.write_message(key, msg, sim_time_s=sim_time_s, payload=payload, log_time_ns=now)
+
+    def write_message(self, key: str, msg, *, sim_time_s: float, payload: bytes | None = None,
+                      log_time_ns: int | None = None) -> None:
+        """Record a decoded message (``payload``: its wire frame, if at hand; ``log_time_ns``:
+        when it was received, default now)."""
         data = ENCODING.encode(msg, payload)
-        now = time.time_ns()
+        now = time.time_ns() if log_time_ns is None else log_time_ns
         with self._lock:
             if self._closed:
                 return
@@ -187,6 +203,9 @@ class Recorder:
         return ch
 
     def close(self, *, summary: dict | None = None) -> None:
+        if self._queue is not None:    # write what was received, then finish
+            self._queue.put(None)
+            self._writer.join()
         with self._lock:
             if self._closed:
                 return
