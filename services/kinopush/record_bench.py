@@ -19,8 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-#: the recorder's chunk size (kinopush.recording: small chunks lose little on a kill)
-CHUNK_SIZE = 64 * 1024
+from kinopush.recording import CHUNK_SIZE
 
 
 def _messages(run_dir: Path):
