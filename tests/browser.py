@@ -13,7 +13,6 @@ import json
 import shutil
 import subprocess
 import tempfile
-import time
 import urllib.request
 
 FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -75,21 +74,21 @@ class Browser:
         data = self.call("Page.captureScreenshot", format="png")["data"]
         return Image.open(io.BytesIO(base64.b64decode(data))).convert("RGB")
 
-    def screenshot_until(self, url: str, ok, *, timeout: float):
-        """Open ``url``; screenshots until ``ok(image)`` is true or ``timeout`` s pass; returns the
-        last image."""
+    def screenshot_until(self, url: str, ok, *, shots: int = 300):
+        """Open ``url``; screenshots until ``ok(image)`` is true (each one waits for a frame of
+        the page), at most ``shots``; returns the last image."""
         self._open(url)
-        deadline = time.monotonic() + timeout
         img = None
-        while True:
+        for i in range(shots):
             try:
                 img = self.screenshot()
             except RuntimeError:   # the tab is still starting: try again
-                if time.monotonic() > deadline:
+                if i == shots - 1:
                     raise
                 continue
-            if ok(img) or time.monotonic() > deadline:
-                return img
+            if ok(img):
+                break
+        return img
 
     def close(self) -> None:
         try:

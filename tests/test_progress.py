@@ -15,7 +15,7 @@ STAND = ROOT / "scenarios" / "stand.toml"
 def test_progress_lines_without_a_terminal(tmp_path):
     """Not a terminal: plain lines (sim time / duration, RTF, box dx, trunk z, misses), the last at the end."""
     r = subprocess.run([sys.executable, "-m", "kinopush.cli", "run", str(STAND), "--runner", "inprocess",
-                        "--duration", "1", "--out", str(tmp_path)], capture_output=True, text=True, timeout=300,
+                        "--run", "stand", "--duration", "1", "--out", str(tmp_path)], capture_output=True, text=True, timeout=300,
                        env=dict(os.environ, MUJOCO_GL="egl"))
     assert r.returncode == 0, r.stderr
     lines = [ln for ln in r.stderr.splitlines() if ln.startswith("stand: t ")]
@@ -31,7 +31,7 @@ def test_progress_bar_in_tmux_and_service_logs(tmp_path):
     session = f"kp{uuid.uuid4().hex[:8]}"
     done = tmp_path / "exit_code"
     # the pane signals a tmux channel when the run has ended (and stays open to be captured)
-    cmd = (f"cd {ROOT} && MUJOCO_GL=egl {sys.executable} -m kinopush.cli run {STAND} --duration 2 "
+    cmd = (f"cd {ROOT} && MUJOCO_GL=egl {sys.executable} -m kinopush.cli run {STAND} --run stand --duration 2 "
            f"--out {tmp_path}; echo $? > {done}; tmux wait-for -S {session}; sleep 600")
     subprocess.run(["tmux", "new-session", "-d", "-s", session, "-x", "160", "-y", "30", cmd], check=True)
     try:

@@ -2,9 +2,9 @@
 fresh venv with nothing of ours, decodes every channel (kinopush messages and the Foxglove 3D
 channels); chunks are zstd; log_time is the wall clock of the run, sim time is in the messages."""
 import json
+import datetime
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -59,9 +59,10 @@ def stock_venv(tmp_path_factory):
 @pytest.mark.slow
 def test_stock_mcap_reader_decodes_every_channel(stock_venv, tmp_path):
     sc = load_scenario(ROOT / "scenarios" / "push_10kg.toml").with_overrides(run={"duration": 3.0})
-    t0 = time.time_ns()
     run_inprocess(sc, run_dir=tmp_path / "run", keep=False)
-    t1 = time.time_ns()
+    meta = read_recording(tmp_path / "run").metadata["kinopush.run"]
+    t0 = int(datetime.datetime.fromisoformat(meta["started_utc"]).timestamp()) * 10**9   # whole seconds
+    t1 = (tmp_path / "run" / "run.mcap").stat().st_mtime_ns                              # the file's last write
     r = subprocess.run([str(stock_venv), "-c", READER, str(tmp_path / "run" / "run.mcap")],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr

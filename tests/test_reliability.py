@@ -124,9 +124,14 @@ def test_a_recording_cut_anywhere_is_read_up_to_the_cut_and_recovered(tmp_path):
 
 
 def test_a_corrupt_chunk_is_skipped_and_counted(tmp_path):
+    from mcap.reader import make_reader
+
     p = _recording_of(tmp_path)
     data = bytearray(p.read_bytes())
-    mid = len(data) // 2
+    with open(p, "rb") as f:   # the middle chunk (zstd: chunks are a part of the file only)
+        ci = sorted(make_reader(f).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    c = ci[len(ci) // 2]
+    mid = c.chunk_start_offset + c.chunk_length // 2
     data[mid:mid + 64] = b"\x00" * 64  # inside a chunk's messages: its CRC no longer matches
     p.write_bytes(bytes(data))
     r = read_recording(p)

@@ -198,7 +198,7 @@ def _check_view(browser, url: str, viewer, out: Path) -> None:
     (``out``.rrd) holds the expected entity paths."""
     from kinopush.viz.view import ENTITIES
 
-    img = browser.screenshot_until(url, lambda im: min(robot_and_box_pixels(im)) > 400, timeout=240)
+    img = browser.screenshot_until(url, lambda im: min(robot_and_box_pixels(im)) > 400)
     img.save(out.with_suffix(".png"))
     robot, box = robot_and_box_pixels(img)
     assert robot > 400 and box > 400, (robot, box, out.with_suffix(".png"))
@@ -233,7 +233,7 @@ def test_view_in_browser_live_and_replay(tmp_path):
                                env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         _read_until(live, r"first state", lines)
         # while the run goes (it lasts ~10-20 s here): the page shows what came over the keys so far
-        img = browser.screenshot_until(url, lambda im: min(robot_and_box_pixels(im)) > 400, timeout=240)
+        img = browser.screenshot_until(url, lambda im: min(robot_and_box_pixels(im)) > 400)
         img.save(tmp_path / "live_during.png")
         during = run.poll() is None
         assert min(robot_and_box_pixels(img)) > 400, tmp_path / "live_during.png"

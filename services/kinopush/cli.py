@@ -176,7 +176,6 @@ def cmd_service(args) -> int:
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {args.name} %(levelname)s %(message)s")
     logging.getLogger("OpenGL").setLevel(logging.WARNING)   # PyOpenGL's import notice
     slog = logging.getLogger(f"kinopush.{args.name}")
-    slog.info("starting: run %s, scenario %s", sc.run.name, args.scenario)
     secure = secure_dir(args.secure)
     mode = args.zenoh_mode
     if secure and mode == "peer":
@@ -186,7 +185,7 @@ def cmd_service(args) -> int:
     t = ZenohTransport(connect=[args.connect], mode=mode,
                        listen=[args.listen] if mode == "peer" else None,
                        extra=client_config(secure, args.name) if secure else None)
-    slog.info("connected to %s (zenoh %s)", args.connect, mode)
+    slog.info("connected to %s (zenoh %s): run %s, scenario %s", args.connect, mode, sc.run.name, args.scenario)
     got = {}
 
     def _term(signum, _frame):

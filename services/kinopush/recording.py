@@ -596,7 +596,7 @@ def read_recording(path: Path) -> Recording:
 @dataclass
 class RecoverResult:
     path: Path            #: the rewritten file
-    messages: int         #: messages in it
+    messages: int         #: kinopush messages in it (the Foxglove channels' are kept too)
     unreadable: int       #: records of the damaged file that could not be read (lost)
     was_complete: bool    #: the file was already complete and fully readable: not rewritten
     damaged: Path | None  #: where the damaged original was kept
@@ -635,7 +635,8 @@ def recover(path: Path, *, out: Path | None = None) -> RecoverResult:
         elif kind == "channel":
             channels[r.id] = r
         elif kind == "message":
-            if _decoded(r, channels) is None:
+            msg = _decoded(r, channels)
+            if msg is None:
                 unreadable += 1
                 continue
             ch = channels[r.channel_id]
@@ -652,7 +653,7 @@ def recover(path: Path, *, out: Path | None = None) -> RecoverResult:
                     metadata=dict(ch.metadata))
             w.add_message(channel_id=channel_ids[r.channel_id], log_time=r.log_time,
                           publish_time=r.publish_time, data=r.data, sequence=r.sequence)
-            n += 1
+            n += msg is not FOREIGN
         elif kind == "metadata":
             w.add_metadata(r.name, dict(r.metadata))
         elif kind == "attachment":
