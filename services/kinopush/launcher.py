@@ -2,14 +2,15 @@
 
 Starts one Zenoh router (a Python session in router mode: no zenohd needed) and the four
 services as separate OS processes, each a Zenoh client of it, started with the same command a
-user would type (``kinopush service NAME --scenario ... --connect ...``). This process is the
-*supervisor*: it publishes the task (latched), records every valid frame to MCAP, and ends the
-run when the plant reports done, or at once when a child dies (naming it) or on SIGINT/SIGTERM;
-the summary it writes carries the verdict (kinopush.verdict).
+user would type (``kinopush service NAME --connect ... --run ID``: no scenario file, the
+services build themselves from the run description on the wire). This process is the
+*supervisor*: it publishes the run description (Task + RunSpec, latched), records every valid
+frame to MCAP, and ends the run when the plant reports done, or at once when a service fails or
+leaves (naming it) or on SIGINT/SIGTERM; the summary it writes carries the verdict
+(kinopush.verdict).
 """
 from __future__ import annotations
 
-import json
 import logging
 import os
 import re
@@ -22,11 +23,10 @@ import time
 from pathlib import Path
 
 from kinopush.node import DONE, ERROR, STATE_NAMES, other_runs_text
-from kinopush.protocol import load_manifest
+from kinopush.protocol import load_manifest, message_types
 from kinopush.recording import Recorder, StopSignals
-from kinopush.security import SECURE_ENV
 from kinopush.scenario import Scenario
-from kinopush.tasks import task_from_scenario
+from kinopush.security import SECURE_ENV
 
 log = logging.getLogger("kinopush.launcher")
 #: the plant's running status in real time carries its deadline misses so far (progress line)
@@ -54,28 +54,53 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def service_command(name: str, *, scenario_path: Path, endpoint: str, run: str,
-                    secure: bool = False) -> list[str]:
-    cmd = [sys.executable, "-m", "kinopush.cli", "service", name, "--scenario", str(scenario_path),
-           "--connect", endpoint, "--run", run]
+def service_command(name: str, *, endpoint: str, run: str, secure: bool = False) -> list[str]:
+    """The command that starts one service for one run: no scenario file, the wire has it all."""
+    cmd = [sys.executable, "-m", "kinopush.cli", "service", name, "--connect", endpoint, "--run", run,
+           "--once"]
     # secure: through the router only (peer-to-peer links would bypass its access control)
     return cmd + ["--zenoh-mode", "client"] if secure else cmd
 
 
+def open_router(endpoint: str | None, *, fallback: bool, extra: dict | None = None):
+    """(router transport, endpoint): a router session listening on ``endpoint`` (a free
+    loopback port if None). ``fallback``: if ``endpoint`` is taken, use a free port instead
+    (else the TransportError "cannot listen on ..." goes up: exit 7)."""
+    from kinopush.transport import TransportError, ZenohTransport
+
+    if endpoint is not None:
+        try:
+            return ZenohTransport(mode="router", listen=[endpoint], extra=extra), endpoint
+        except TransportError as exc:
+            if not fallback or exc.kind != "listen":
+                raise
+            log.warning("%s: using a free port", exc)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    return ZenohTransport(mode="router", listen=[endpoint], extra=extra), endpoint
+
+
 def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None,
                      on_start=None, spawn: bool = True, connect: str | None = None,
+                     on_router=None, endpoint_fallback: bool = False,
                      secure: Path | None = None, progress=None) -> dict:
     """Run ``sc`` through four processes; returns the judged summary dict (``ok``, ``reasons``;
     raises RunFailed, with the summary written, when the run could not finish).
 
+    The router listens on ``endpoint`` (default: a free loopback port; ``endpoint_fallback``: a
+    free port if ``endpoint`` is taken); ``on_router(endpoint)`` is called once it listens.
     ``spawn=False, connect=EP``: supervise services started elsewhere (other terminals,
-    containers) through the router at ``EP``: publish the task, record, wait for the end.
+    containers, long-lived ``kinopush service`` processes) through the router at ``EP``.
     ``secure``: a credentials directory (kinopush.security): the router authenticates every
     session and enforces the manifest's publishers; the services log in with their own keys.
+
+    The run ends when the plant reports done; it fails, naming the service, when a service
+    reports an error, when a participant's liveliness token disappears before the plant's
+    "done", when a spawned process exits early, or on SIGINT/SIGTERM (when this runs in the
+    main thread: services stopped, recording finished, summary marked not ok). Either way the
+    supervisor then publishes its own final status, on which every service leaves the run.
     ``progress``: a :class:`kinopush.progress.RunProgress` shown while the run goes.
-    SIGINT and SIGTERM end the run cleanly (services stopped, recording finished, summary
-    marked not ok) when this runs in the main thread.
     """
+    from kinopush.runspec import new_session, wire_messages
     from kinopush.security import client_config, router_config
     from kinopush.summary import summarize_states
     from kinopush.tasks import uses_pose_plan
@@ -83,6 +108,7 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
     from kinopush.verdict import Reason, apply, judge
 
     man = load_manifest()
+    T = message_types()
     run = sc.run.name
     run_dir = Path(run_dir)
     if connect:
@@ -90,21 +116,22 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
         sup = ZenohTransport(connect=[connect],
                              extra=client_config(secure, "supervisor") if secure else None)
     else:
-        endpoint = endpoint or f"tcp/127.0.0.1:{free_port()}"
-        sup = ZenohTransport(mode="router", listen=[endpoint],
-                             extra=router_config(secure) if secure else None)
+        sup, endpoint = open_router(endpoint, fallback=endpoint_fallback,
+                                    extra=router_config(secure) if secure else None)
+    if on_router is not None:
+        on_router(endpoint)
     rec = Recorder.create(run_dir, scenario=sc, metadata={
         "runner": "multiprocess", "endpoint": endpoint, "secure": bool(secure)})
-    scenario_path = run_dir / "scenario.toml"
     states, diags = [], []
     plant_status: dict = {}
     statuses: dict[str, object] = {}
     got_plan: dict = {}
-    done = threading.Event()
-    task = task_from_scenario(sc)
-    task_payload = task.encode()
+    done = threading.Event()  # the plant's final status came (or a signal)
+    wake = threading.Event()  # something the main loop must look at
+    task, spec = wire_messages(sc, session=new_session())
+    task_payload, spec_payload = task.encode(), spec.encode()
     plan_needed = uses_pose_plan(task)
-    task_key = man.expr("supervisor", "task", run=run)
+    task_key, spec_key = man.expr("supervisor", "task", run=run), man.expr("supervisor", "run", run=run)
     state_key = man.expr("plant", "state", run=run)
     diag_key = man.expr("plant", "diag", run=run)
     plan_key = man.expr("planner", "plan", run=run)
@@ -126,6 +153,8 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
             prev = statuses.get(msg.service)
             if prev is None or prev.state not in (DONE, ERROR):  # the first final status wins
                 statuses[msg.service] = msg
+            if msg.state == ERROR:
+                wake.set()
             if msg.service == "plant":
                 m = _MISSES.search(msg.message)
                 if m:
@@ -134,17 +163,27 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                     plant_status["last"] = msg
                 if msg.state in (DONE, ERROR):
                     done.set()
+                    wake.set()
 
     sup.subscribe(f"kinopush/{run}/**", on_msg)
     alive: dict[str, bool] = {}
-    sup.watch_alive(man.liveliness.format(run=run, service="*"),
-                    lambda k, up: alive.__setitem__(k.rsplit("/", 1)[-1], up))
+    lost: list[str] = []
+
+    def on_alive(k: str, up: bool):
+        svc = k.rsplit("/", 1)[-1]
+        if alive.get(svc) and not up:
+            lost.append(svc)
+            wake.set()
+        alive[svc] = up
+    sup.watch_alive(man.liveliness.format(run=run, service="*"), on_alive)
     seen_runs: dict[str, set] = {}
 
     def on_any_alive(k: str, up: bool):  # every run id seen: names a run-id mismatch
         if up:
             seen_runs.setdefault(k.split("/")[1], set()).add(k.rsplit("/", 1)[-1])
     sup.watch_alive(man.liveliness.format(run="*", service="*"), on_any_alive)
+    sup.watch_alive(man.waiting_expr("*", run="*"), on_any_alive)  # services pinned to a run id
+    sup.serve_latched(spec_key, lambda: spec_payload)
     sup.serve_latched(task_key, lambda: task_payload)
     sup.declare_alive(man.alive_expr("supervisor", run=run))
 
@@ -160,15 +199,23 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
     logs = {}
     error: RunFailed | None = None
     t_wall0 = time.perf_counter()
-    t_start = None
-    stop = StopSignals(on_signal=done.set)
+    t_start = t_done = None
+
+    def final_status(state: int, message: str) -> None:
+        tick = states[-1].tick if states else 0
+        msg = T["ServiceStatus"].make(service="supervisor", state=state, message=message, tick=tick)
+        try:
+            sup.publish(man.expr("supervisor", "status", run=run), msg.encode())
+        except Exception:  # best effort: the services also leave when our token goes
+            log.exception("supervisor status publish failed")
+
+    stop = StopSignals(on_signal=lambda: (done.set(), wake.set()))
     with stop:
         try:
             for name in SERVICES if spawn else ():
                 logs[name] = open(run_dir / f"{name}.log", "wb")
                 procs[name] = subprocess.Popen(
-                    service_command(name, scenario_path=scenario_path, endpoint=endpoint, run=run,
-                                    secure=bool(secure)),
+                    service_command(name, endpoint=endpoint, run=run, secure=bool(secure)),
                     stdout=logs[name], stderr=subprocess.STDOUT, env=env, start_new_session=True)
             if on_start is not None:
                 on_start(procs)
@@ -177,12 +224,24 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
             t_shown = 0.0
             log.info("router at %s; waiting for %s", endpoint, ", ".join(SERVICES))
             while not done.is_set():
+                wake.clear()
                 for name, p in procs.items():
                     rc = p.poll()
                     if rc is not None:
                         raise RunFailed(f"service '{name}' exited with code {rc} before the run ended "
                                         f"(log: {run_dir / (name + '.log')})", service=name)
+                for name, st in list(statuses.items()):
+                    if st.state == ERROR and name != "plant":
+                        culprit = _culprit(st.message, default=name)
+                        raise RunFailed(f"{name} failed: {st.message}", service=culprit)
+                if task_sent and lost and not done.wait(0.2):  # (its "done" may be on the way)
+                    svc = lost[0]
+                    raise RunFailed(f"{svc} left the run without 'done' (its liveliness token "
+                                    f"disappeared: the process died or disconnected)", service=svc)
                 if not task_sent and all(alive.get(s) for s in SERVICES):
+                    lost.clear()  # a token lost before every service joined was a stale one
+                    # (recorded through our own subscription, like every key of the run)
+                    sup.publish(spec_key, spec_payload)
                     sup.publish(task_key, task_payload)
                     task_sent = True
                     t_start = time.perf_counter()
@@ -194,29 +253,37 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                     raise RunFailed(f"services did not join run '{run}' within {sc.run.startup_timeout} s: "
                                     f"{', '.join(missing)}" + other_runs_text(seen_runs, run, SERVICES),
                                     service=missing[0] if missing else None, code="did_not_join")
-                done.wait(0.02)
+                wake.wait(0.02)
                 if progress is not None and states and time.monotonic() - t_shown > 0.25:
                     t_shown = time.monotonic()
                     progress.update(states[-1], misses=plant_status.get("misses"))
+            t_done = time.perf_counter()
             if stop.signum is not None:
                 raise RunFailed(stop.describe(), service=None, code="interrupted", signum=stop.signum)
             st = plant_status.get("last")
             if st is not None and st.state == ERROR:
-                culprit = st.message.split(":", 1)[0].strip() or "plant"
-                raise RunFailed(f"plant stopped the run: {st.message}", service=culprit)
-            # normal end: services leave on the plant's DONE status
+                raise RunFailed(f"plant stopped the run: {st.message}",
+                                service=_culprit(st.message, default="plant"))
+            # normal end: the services leave on the plant's "done" (processes exit, tokens go)
             t_end = time.monotonic() + 5.0
             for name, p in procs.items():
                 try:
                     p.wait(timeout=max(0.1, t_end - time.monotonic()))
                 except subprocess.TimeoutExpired:
                     p.terminate()
+            while any(alive.get(s) for s in SERVICES) and time.monotonic() < t_end \
+                    and stop.signum is None:
+                wake.wait(0.02)
+                wake.clear()
+            final_status(DONE, "done")
         except KeyboardInterrupt:  # not in the main thread: no handler of ours
             error = RunFailed("interrupted (Ctrl-C)", service=None, code="interrupted",
                               signum=signal.SIGINT)
         except RunFailed as exc:
             error = exc
         finally:
+            if error is not None:
+                final_status(ERROR, f"{error.service or 'supervisor'}: {error}")
             for p in procs.values():
                 if p.poll() is None:
                     try:
@@ -236,7 +303,7 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                 if states:
                     progress.update(states[-1], misses=plant_status.get("misses"))
                 progress.close()
-            wall = time.perf_counter() - (t_start or t_wall0)
+            wall = (t_done or time.perf_counter()) - (t_start or t_wall0)
             sup.close()
             # a state re-sent at start-up (subscription race) is recorded twice: keep one per tick
             states[:] = sorted({s.tick: s for s in states}.values(), key=lambda s: s.tick)
@@ -246,28 +313,11 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                      "error": str(error) if error else None,
                      "failed_service": error.service if error else None,
                      # bad frames dropped by each service (its last status) and the recorder
-                     "dropped": {**{n: int(s.dropped) for n, s in sorted(statuses.items())},
+                     "dropped": {**{n: int(s.dropped) for n, s in sorted(statuses.items())
+                                    if n in SERVICES},
                                  "recorder": sum(rec.dropped.values())},
                      "recorder_dropped_by_key": dict(rec.dropped)}
-            st = plant_status.get("last")
-            if st is not None and st.state == DONE:
-                try:
-                    pstats = json.loads(st.message)
-                    extra["deadline_misses"] = pstats.get("deadline_misses")
-                    extra["plant_cmd_wait_ms"] = pstats.get("cmd_wait_ms")
-                except ValueError:
-                    pass
-            for name in ("mapper", "controller"):
-                s = statuses.get(name)
-                if s is not None and s.state == DONE:
-                    try:
-                        extra[f"{name}_compute_ms"] = json.loads(s.message)
-                    except ValueError:
-                        pass
-            if extra.get("plant_cmd_wait_ms") and extra.get("mapper_compute_ms"):
-                w, c = extra["plant_cmd_wait_ms"], extra["mapper_compute_ms"]
-                extra["transport_overhead_ms"] = {"median": w["median"] - c.get("median_ms", 0.0),
-                                                  "p99": w["p99"] - c.get("median_ms", 0.0)}
+            extra.update(_status_figures(statuses))
             summary = summarize_states(states, diags, scenario=sc, wall_s=wall, extra=extra)
             summary["service_states"] = {n: STATE_NAMES[s.state] for n, s in statuses.items()}
             failure = []
@@ -281,3 +331,30 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
         error.summary = summary
         raise error
     return summary
+
+
+def _culprit(message: str, *, default: str) -> str:
+    """The service an error status blames: its message starts with ``NAME:``."""
+    head = message.split(":", 1)[0].strip()
+    return head if head in (*SERVICES, "supervisor") else default
+
+
+def _status_figures(statuses: dict) -> dict:
+    """Summary figures from the services' final ServiceStatus (typed fields; the dropped
+    counts are in ``dropped``)."""
+    out: dict = {}
+    st = statuses.get("plant")
+    if st is not None and st.state == DONE:
+        out["deadline_misses"] = int(st.deadline_misses)
+        if st.steps:
+            out["plant_cmd_wait_ms"] = {"median": st.wait_median_s * 1e3, "p99": st.wait_p99_s * 1e3}
+    for name in ("mapper", "controller", "planner"):
+        s = statuses.get(name)
+        if s is not None and s.state == DONE and s.steps:
+            out[f"{name}_compute_ms"] = {"median_ms": s.compute_median_s * 1e3,
+                                         "p99_ms": s.compute_p99_s * 1e3, "n": int(s.steps)}
+    w, c = out.get("plant_cmd_wait_ms"), out.get("mapper_compute_ms")
+    if w and c:
+        out["transport_overhead_ms"] = {"median": w["median"] - c["median_ms"],
+                                        "p99": w["p99"] - c["median_ms"]}
+    return out

@@ -34,6 +34,10 @@ SITES = tuple(f"{s}_{p}" for s in SIDES for p in ("hand", "foot", "hip", "should
 BOX_BODY = "box"
 BOX_GEOM = "box"
 FLOOR_GEOM = "floor"
+#: Collision bit of objects (the box): the robot's body shells (hector.xml class "shell": motor
+#: housings, links) have contype OBJECT_BIT and conaffinity 0, so they touch objects only, not the
+#: floor or the robot (bit 1 is the environment: floor and box, touched by feet, hands and trunk).
+OBJECT_BIT = 4
 
 
 @lru_cache(maxsize=1)
@@ -48,6 +52,32 @@ def home_qpos() -> np.ndarray:
     """Robot qpos of the ``home`` keyframe: trunk position (m), quaternion (w-x-y-z), 16 joints
     (rad, JOINT_NAMES order). A fresh copy each call."""
     return np.array(_home_qpos())
+
+
+#: the four sole points: the robot starts with the lowest of them on the floor (z = 0)
+SOLE_SITES = tuple(f"{s}_{p}" for s in SIDES for p in ("toe", "heel"))
+
+
+@lru_cache(maxsize=1)
+def _initial_qpos() -> tuple:
+    import mujoco
+
+    m = mujoco.MjModel.from_xml_path(str(HECTOR_XML))
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, m.key("home").id)
+    mujoco.mj_kinematics(m, d)
+    q = d.qpos[:7 + NJ].copy()
+    q[2] -= min(d.site_xpos[m.site(s).id][2] for s in SOLE_SITES)
+    return tuple(q)
+
+
+def initial_qpos() -> np.ndarray:
+    """Robot qpos the plant starts from: the ``home`` keyframe with the trunk lowered until the
+    lowest sole point (toe/heel site) is on the floor. The keyframe's trunk height 0.5485 m
+    leaves the soles 0.373 mm above it (the exact touching height with the home angles is
+    0.197 + 0.04 + 0.44 cos 45 deg = 0.548127 m); starting there would drop the robot at t = 0.
+    Units and order as :func:`home_qpos`. A fresh copy each call."""
+    return np.array(_initial_qpos())
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -84,7 +114,7 @@ def build_scene_spec(*, box: BoxGeometry | None):
     body.add_geom(name=BOX_GEOM, type=mujoco.mjtGeom.mjGEOM_BOX, size=[l / 2, w / 2, h / 2],
                   mass=box.mass_kg, rgba=[0.55, 0.4, 0.25, 1.0],
                   # hand-box friction is MuJoCo's max of the two geoms: the box side is the hand's
-                  friction=[box.mu_hand, 0.005, 0.0001], contype=1, conaffinity=1)
+                  friction=[box.mu_hand, 0.005, 0.0001], contype=1, conaffinity=1 | OBJECT_BIT)
     body.add_site(name="box_center", pos=[0, 0, 0], size=[0.01, 0.01, 0.01], group=4)
     # Box-ground contact through an explicit pair so its friction is exactly mu_ground,
     # independent of the floor's (foot) friction; the automatic box-floor contact is excluded.

@@ -36,6 +36,7 @@ class Manifest:
     wire_version: int
     key_prefix: str
     liveliness: str
+    waiting: str
     services: tuple[str, ...]
     messages: dict
     keys: tuple[KeySpec, ...]
@@ -56,6 +57,10 @@ class Manifest:
     def alive_expr(self, service: str, *, run: str) -> str:
         return self.liveliness.format(run=run, service=service)
 
+    def waiting_expr(self, service: str, *, run: str) -> str:
+        """The token of a service waiting for run ``run``'s supervisor (it serves only that run)."""
+        return self.waiting.format(run=run, service=service)
+
     def type_for_expr(self, expr: str) -> str | None:
         """Message type of a concrete key expression (``kinopush/<run>/<service>/<signal>``)."""
         parts = expr.split("/")
@@ -75,5 +80,5 @@ def load_manifest(path: Path = MANIFEST_PATH) -> Manifest:
                          rate_hz=float(k["rate_hz"]), latched=bool(k.get("latched", False)))
                  for k in data["keys"])
     return Manifest(wire_version=int(data["wire_version"]), key_prefix=data["key_prefix"],
-                    liveliness=data["liveliness"], services=tuple(data["services"]),
+                    liveliness=data["liveliness"], waiting=data["waiting"], services=tuple(data["services"]),
                     messages=data["messages"], keys=keys)
