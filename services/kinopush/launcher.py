@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import logging
 import os
-import re
 import signal
 import socket
 import subprocess
@@ -29,8 +28,6 @@ from kinopush.scenario import Scenario
 from kinopush.security import SECURE_ENV
 
 log = logging.getLogger("kinopush.launcher")
-#: the plant's running status in real time carries its deadline misses so far (progress line)
-_MISSES = re.compile(r"deadline misses (\d+)")
 SERVICES = ("planner", "controller", "mapper", "plant")
 
 
@@ -131,6 +128,7 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
     task, spec = wire_messages(sc, session=new_session())
     task_payload, spec_payload = task.encode(), spec.encode()
     plan_needed = uses_pose_plan(task)
+    realtime = sc.run.timing != "lockstep"
     task_key, spec_key = man.expr("supervisor", "task", run=run), man.expr("supervisor", "run", run=run)
     state_key = man.expr("plant", "state", run=run)
     diag_key = man.expr("plant", "diag", run=run)
@@ -156,9 +154,8 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
             if msg.state == ERROR:
                 wake.set()
             if msg.service == "plant":
-                m = _MISSES.search(msg.message)
-                if m:
-                    plant_status["misses"] = int(m.group(1))
+                if realtime:   # the plant's typed count so far (progress line); none in lockstep
+                    plant_status["misses"] = int(msg.deadline_misses)
                 if "last" not in plant_status or plant_status["last"].state not in (DONE, ERROR):
                     plant_status["last"] = msg
                 if msg.state in (DONE, ERROR):

@@ -130,6 +130,6 @@ def _realtime(ctx, core, sc, cmd_in, stats) -> None:
                 pass
         if k % 1000 == 0:
             ctx.set_tick(k)
-            if stats["deadline_misses"]:   # for the supervisor's progress line
-                ctx.status(RUNNING, f"deadline misses {stats['deadline_misses']}", tick=k)
+            # the misses so far on every status (heartbeat included): the supervisor's progress line
+            ctx.stats["deadline_misses"] = stats["deadline_misses"]
     stats["wall_s"] = time.perf_counter() - t0
