@@ -126,6 +126,42 @@ def test_preview_is_the_mpc_plan(push_dir):
     assert np.median(errs) < 0.01
 
 
+def test_preview_reads_point_and_line_feet():
+    """The preview is a read-only accessor that follows the MPC's foot model: point feet
+    (StageData.r_f) or line feet with a toe and a heel point each (r_p: the issue-11 MPC), whose
+    midpoint it publishes; a push state 'none' goes out empty. Both from the same solve."""
+    from types import SimpleNamespace
+
+    from kinopush.controller.preview import preview_message
+    from kinopush.runner import make_cores
+
+    sc = load_scenario(SC / "push_10kg.toml").with_overrides(run={"duration": 1.5})
+    cores = make_cores(sc)
+    res = run_inprocess(sc, cores=cores, keep=False)
+    ctrl = cores[1]
+    assert res.error is None and ctrl.last_sd is not None
+    wrench = SimpleNamespace(tick=res.ticks, qp_status=0)
+    point = preview_message(ctrl, wrench)
+    sd = ctrl.last_sd
+    r_f = np.asarray(sd.r_f)
+    e = np.array([1.0, 0.0, 0.0])
+    # toe 0.10 m ahead, heel 0.06 m behind: the midpoint is 0.02 m ahead of the foot point
+    r_p = np.stack([r_f + 0.10 * e, r_f - 0.06 * e], axis=2)
+    line_sd = SimpleNamespace(x_ref=sd.x_ref, stance=sd.stance, r_p=r_p)
+    line_core = SimpleNamespace(mpc=ctrl.mpc, last_sd=line_sd, prev_U=ctrl.prev_U,
+                                push_state="none", has_box=True)
+    line = preview_message(line_core, wrench)
+    n = sc.controller.horizon
+    assert np.asarray(point.p_com_W).size == 3 * n
+    np.testing.assert_array_equal(line.p_com_W, point.p_com_W)
+    np.testing.assert_array_equal(line.stance, point.stance)
+    shift = np.asarray(line.p_foot_W).reshape(n, 2, 3) - np.asarray(point.p_foot_W).reshape(n, 2, 3)
+    np.testing.assert_allclose(shift, np.broadcast_to(0.02 * e, (n, 2, 3)), atol=1e-12)
+    assert point.phase == ctrl.push_state and line.phase == ""
+    wire = line.TYPE.decode(line.encode())
+    np.testing.assert_array_equal(wire.p_foot_W, line.p_foot_W)
+
+
 def test_replay_video_frames(push_dir, tmp_path):
     """A video of push_10kg: its frame count is duration x fps, its frames differ."""
     import imageio.v3 as iio
