@@ -62,7 +62,10 @@ def test_stock_mcap_reader_decodes_every_channel(stock_venv, tmp_path):
     run_inprocess(sc, run_dir=tmp_path / "run", keep=False)
     meta = read_recording(tmp_path / "run").metadata["kinopush.run"]
     t0 = int(datetime.datetime.fromisoformat(meta["started_utc"]).timestamp()) * 10**9   # whole seconds
-    t1 = (tmp_path / "run" / "run.mcap").stat().st_mtime_ns                              # the file's last write
+    # the file's last write, rounded up to whole seconds: file times come from the kernel's coarse
+    # clock, which lags the wall clock the recorder reads by up to a tick (the last messages can be
+    # logged a few ms "after" the mtime of the write that stores them)
+    t1 = ((tmp_path / "run" / "run.mcap").stat().st_mtime_ns // 10**9 + 1) * 10**9
     r = subprocess.run([str(stock_venv), "-c", READER, str(tmp_path / "run" / "run.mcap")],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
@@ -83,7 +86,7 @@ def test_stock_mcap_reader_decodes_every_channel(stock_venv, tmp_path):
     assert {"trunk", "box", "measured", "commanded", "mpc"} <= set(out["entities"])
     assert out["arrows"] > 100
     # log_time: the wall clock of the run; sim time: in the message
-    assert all(t0 <= t <= t1 for t in out["log_time"])
+    assert t0 <= min(out["log_time"]) and max(out["log_time"]) <= t1, (t0, t1, min(out["log_time"]), max(out["log_time"]))
     assert out["log_time"] == sorted(out["log_time"])
     assert out["t"][0] == 0.0 and out["t"][-1] == pytest.approx(3.0) and out["q_len"] == 16
 
