@@ -33,12 +33,14 @@ class RunProgress:
     def line(self, state, *, misses=None) -> str:
         rtf = self._rtf(float(state.t))
         dx = round(float(state.p_WO[0]) - self._box0, 3) + 0.0 if self._box0 is not None else 0.0  # no "-0.000"
-        return (f"RTF {rtf:.2f}x  box dx {dx:+.3f} m  trunk z {float(state.p_WB[2]):.3f} m  "
+        return (f"RTF {'-' if rtf is None else f'{rtf:.2f}x'}  box dx {dx:+.3f} m  trunk z {float(state.p_WB[2]):.3f} m  "
                 f"misses {'-' if misses is None else misses}")
 
-    def _rtf(self, t: float) -> float:
+    def _rtf(self, t: float) -> float | None:
+        """Sim time over wall time since the start; None in the first 0.2 s (the first states
+        come within microseconds of the start: their ratio means nothing)."""
         wall = time.perf_counter() - self._t_wall0
-        return t / wall if wall > 0 else 0.0
+        return t / wall if wall >= 0.2 else None
 
     def start(self) -> None:
         """The run's clock starts (sim time 0): the real-time factor counts from here."""
