@@ -62,10 +62,12 @@ def _rt(msg):
 
 
 def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = True,
-                  cores=None) -> RunResult:
+                  cores=None, progress=None) -> RunResult:
     """Run ``sc`` to its duration in this process; optionally record to ``run_dir`` (with the
     judged summary). SIGINT/SIGTERM (main thread) end the run after the current tick, with the
-    recording finished and ``error`` = 'interrupted (...)'."""
+    recording finished and ``error`` = 'interrupted (...)'. ``progress``: a
+    :class:`kinopush.progress.RunProgress`, updated every 100 ticks."""
+    from kinopush.controller.preview import preview_message
     from kinopush.recording import Recorder, StopSignals
     from kinopush.tasks import uses_pose_plan
     from kinopush.verdict import Reason, apply, judge
@@ -73,8 +75,8 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
     man = load_manifest()
     run = sc.run.name
     keys = {n: man.expr(*n.split("/"), run=run) for n in (
-        "supervisor/task", "supervisor/run", "planner/plan", "plant/state", "plant/diag", "controller/wrench", "controller/plan_request",
-        "mapper/joint_cmd")}
+        "supervisor/task", "supervisor/run", "planner/plan", "plant/state", "plant/diag",
+        "controller/wrench", "controller/plan_request", "controller/preview", "mapper/joint_cmd")}
     rec = Recorder.create(run_dir, scenario=sc, metadata={"runner": "inprocess"}) \
         if run_dir is not None else None
     res = RunResult(scenario=sc, wall_s=0.0, sim_s=0.0, ticks=0, plan=None, run_dir=run_dir)
@@ -91,6 +93,8 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
     t0 = time.perf_counter()
     task = None
     stop = StopSignals()
+    if progress is not None:
+        progress.start()
     try:
         with stop:
             planner, controller, mapper, plant = cores or make_cores(sc)
@@ -116,6 +120,10 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
                     a = time.perf_counter()
                     wrench = emit("controller/wrench", controller.step(state=state, plan=plan, task=task), k)
                     t_ctrl.append(time.perf_counter() - a)
+                    if rec is not None:
+                        pv = preview_message(controller, wrench)
+                        if pv is not None:
+                            emit("controller/preview", pv, k)
                     if controller.plan_request is not None and controller.plan_request is not asked:
                         # a re-plan: the planner answers before the controller's next update (the
                         # multi-process run does the same: the controller waits for the answer)
@@ -139,6 +147,8 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
                 state = emit("plant/state", r.state, k + 1)
                 diag = emit("plant/diag", r.diag, k + 1) if r.diag is not None else None
                 res.ticks = k + 1
+                if progress is not None and res.ticks % 100 == 0:
+                    progress.update(state)
             if keep:
                 res.states.append(state)
                 if diag is not None:
@@ -147,6 +157,8 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
         res.error = f"{type(exc).__name__}: {exc}"
         raise
     finally:
+        if progress is not None:
+            progress.close()
         res.wall_s = time.perf_counter() - t0
         res.sim_s = res.ticks * sc.plant.dt
         res.timings = {n: _stats(v) for n, v in (("controller", t_ctrl), ("mapper", t_map),

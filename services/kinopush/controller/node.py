@@ -1,4 +1,5 @@
-"""Controller service wiring: plant/state (+ planner/plan, supervisor/task) -> controller/wrench.
+"""Controller service wiring: plant/state (+ planner/plan, supervisor/task) -> controller/wrench
+(+ controller/preview, what the MPC planned: for viewers).
 
 Built from the run description on the wire. Computes a wrench for every state whose tick is a
 multiple of the decimation (25 Hz at 1 kHz). When the core wants a new plan
@@ -13,6 +14,7 @@ import time
 
 from kinopush.controller.core import ControllerCore
 from kinopush.controller.params import ControllerParams
+from kinopush.controller.preview import preview_message
 from kinopush.node import DONE, RUNNING, NodeContext, ServiceError, timing_stats
 from kinopush.runner import plan_request_message
 from kinopush.scenario import Scenario
@@ -68,6 +70,9 @@ def run_controller(*, transport, run: str, expect: Scenario | None = None,
             asked = core.plan_request
             n_req += 1
             ctx.publish("plan_request", plan_request_message(seq=n_req, tick=k, request=asked))
+        pv = preview_message(core, w)
+        if pv is not None:
+            ctx.publish("preview", pv)
         ctx.set_tick(k)
     ctx.stats.update(steps=len(compute), **timing_stats(compute, "compute"))
     ctx.status(DONE, "done")

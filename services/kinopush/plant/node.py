@@ -130,4 +130,6 @@ def _realtime(ctx, core, sc, cmd_in, stats) -> None:
                 pass
         if k % 1000 == 0:
             ctx.set_tick(k)
+            # the misses so far on every status (heartbeat included): the supervisor's progress line
+            ctx.stats["deadline_misses"] = stats["deadline_misses"]
     stats["wall_s"] = time.perf_counter() - t0
