@@ -326,50 +326,24 @@ def test_observer_learns_a_constant_unmodelled_acceleration():
     mdl = MpcModel(MpcParams(), box=BOX)
     sd = _stage(10)
     A, Bv = mdl.A(sd), mdl.B_vel(sd, np.linalg.inv(I_C))
-    obs = DisturbanceObserver(gain=0.2, phase_gain=0.0, acc_max=3.0, ang_max=20.0, dt=0.04, bins=1)
+    obs = DisturbanceObserver(gain=0.2, acc_max=3.0, ang_max=20.0, dt=0.04)
     d = np.zeros(NX)
     d[9], d[7] = 0.8, -5.0
     x, u = _x0(), np.zeros(NU)
     for _ in range(25):
         obs.correct(x, box_live=False)
-        obs.predict(x, A[0], Bv[0], u, box_live=False, phase=None)
+        obs.predict(x, A[0], Bv[0], u, box_live=False)
         x = rollout(x, A[:1], Bv[:1], u[None], 0.04, d)[0]        # the "plant": model + d
-    obs.correct(x, box_live=False)
-    c = obs.value(None)
+    c = obs.correct(x, box_live=False)
     assert c[9] == pytest.approx(0.8, rel=0.01) and c[7] == pytest.approx(-5.0, rel=0.01)
     assert np.all(c[20:23] == 0.0)
     d[9] = 50.0
     for _ in range(10):
-        obs.predict(x, A[0], Bv[0], u, box_live=False, phase=None)
+        obs.predict(x, A[0], Bv[0], u, box_live=False)
         x = rollout(x, A[:1], Bv[:1], u[None], 0.04, d)[0]
-        obs.correct(x, box_live=False)
-    assert obs.value(None)[9] == pytest.approx(3.0)                # bounded
+        c = obs.correct(x, box_live=False)
+    assert c[9] == pytest.approx(3.0)                              # bounded
 
-
-def test_observer_learns_an_error_that_repeats_with_the_gait():
-    """A residual that depends on the gait phase (here +6 / -2 m/s^2 on v_c,x in alternate bins,
-    mean 2) is learnt per bin: after 100 gait periods each bin predicts its own value within 2 %,
-    and the horizon uses the bin of each stage's phase (the bins' mean when standing)."""
-    from kinopush.controller.observer import DisturbanceObserver
-
-    mdl = MpcModel(MpcParams(), box=BOX)
-    sd = _stage(10)
-    A, Bv = mdl.A(sd), mdl.B_vel(sd, np.linalg.inv(I_C))
-    obs = DisturbanceObserver(gain=0.05, phase_gain=0.1, acc_max=10.0, ang_max=20.0, dt=0.04, bins=10)
-    x, u = _x0(), np.zeros(NU)
-    for k in range(1000):
-        phase = (k % 10) / 10
-        d = np.zeros(NX)
-        d[9] = 6.0 if k % 2 == 0 else -2.0
-        obs.predict(x, A[0], Bv[0], u, box_live=False, phase=phase)
-        x = rollout(x, A[:1], Bv[:1], u[None], 0.04, d)[0]
-        obs.correct(x, box_live=False)
-    for b in range(10):
-        assert obs.value(b)[9] == pytest.approx(6.0 if b % 2 == 0 else -2.0, rel=0.02)
-    assert obs.value(None)[9] == pytest.approx(2.0, rel=0.02)
-    c = obs.horizon([0.0, 0.1, None])
-    assert c[0, 9] == pytest.approx(6.0, rel=0.02) and c[1, 9] == pytest.approx(-2.0, rel=0.02)
-    assert c[2, 9] == pytest.approx(2.0, rel=0.02)
 
 
 def test_malformed_task_waypoints_are_ignored_and_reported():

@@ -242,9 +242,8 @@ class ControllerCore:
                       mu_foot=float(task.mu_foot), mu_hand=float(task.mu_hand) * self.P.hand_cone_scale,
                       tau_max=TAU_MAX.copy())
         self.mpc = LocoManipMPC(p, box=box)
-        self.obs = DisturbanceObserver(gain=self.P.observer_gain, phase_gain=self.P.observer_phase_gain,
-                                       acc_max=self.P.observer_acc_max, ang_max=self.P.observer_ang_max,
-                                       dt=self.ctrl_dt, bins=round(GAIT_PERIOD / self.ctrl_dt))
+        self.obs = DisturbanceObserver(gain=self.P.observer_gain, acc_max=self.P.observer_acc_max,
+                                       ang_max=self.P.observer_ang_max, dt=self.ctrl_dt)
         self.waypoints = self._waypoints(task.waypoints, 2, "waypoints")
         #: position waypoints [(t, x, y)] (s, m, m, W): the CoM (walk) or box (push) reference
         self.path = self._waypoints(task.path_waypoints, 3, "path_waypoints")
@@ -618,10 +617,7 @@ class ControllerCore:
                               box_yaw_des=box_yaw_des, v_fh=v_fh, p_path=p_path)
         x0 = self._x0(est, yaw_des, box_yaw_des)
         box_live = bool(sd.hand_on[0].any())
-        self.obs.correct(x0, box_live=box_live)
-        gait_on = self.mode in (MODE_WIP, MODE_WALK, MODE_PUSH)
-        sd.c_acc = self.obs.horizon([phase_at(ti + 1e-6, self.t_gait0) if gait_on and ti >= self.t_gait0 - 1e-9
-                                     else None for ti in t + self.mpc_dt * np.arange(self.N)])
+        sd.c_acc = self.obs.correct(x0, box_live=box_live)
         g = self.robot.gravity_torques()[6:]
         I_W = est.R_WB @ self.I_B @ est.R_WB.T
         U, status = self.mpc.solve(x0, sd, I_c_world=I_W, tau_offset=g)
@@ -634,7 +630,7 @@ class ControllerCore:
             u0 = self._fallback(stance_now, sd)
         self.prev_stance = stance_now
         A, Bv = self.mpc.stage0()
-        self.obs.predict(x0, A, Bv, u0, box_live=box_live, phase=phase if walking else None)
+        self.obs.predict(x0, A, Bv, u0, box_live=box_live)
         self.last_sd, self.last_x0, self.last_I_W, self.last_g = sd, x0, I_W, g
         F_foot, M_foot = np.zeros(6), np.zeros(4)
         for m in range(2):

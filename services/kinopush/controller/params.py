@@ -59,8 +59,7 @@ class ControllerParams:
     # --- gait initiation (lateral CoM sway before the first step)
     t_weight_shift: float = 0.4   # s
     # --- offset-free MPC: disturbance observer (kinopush.controller.observer)
-    observer_gain: float = 0.05   # per update, [0, 1]: the common part; 0 = off
-    observer_phase_gain: float = 0.1  # per visit of a gait-phase bin, [0, 1]: the repeating part
+    observer_gain: float = 0.05   # per update, [0, 1]; 0 = off
     observer_acc_max: float = 3.0     # m/s^2, bound of each linear acceleration estimate
     observer_ang_max: float = 20.0    # rad/s^2, bound of each angular acceleration estimate
 
@@ -71,7 +70,6 @@ class ControllerParams:
             ("horizon", isinstance(self.horizon, int) and 2 <= self.horizon <= 50, "an integer in [2, 50]"),
             ("mpc_dt", 0 < self.mpc_dt <= 0.2, "in (0, 0.2] s"),
             ("observer_gain", 0 <= self.observer_gain <= 1, "in [0, 1]"),
-            ("observer_phase_gain", 0 <= self.observer_phase_gain <= 1, "in [0, 1]"),
         ]
         for name, ok, allowed in checks:
             if not ok:
