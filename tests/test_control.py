@@ -379,3 +379,20 @@ def test_foothold_clamp_keeps_the_half_plane():
     assert (q - p) @ np.array([-s, c]) == pytest.approx(0.0, abs=1e-12)
     inside = np.array([0.1, 0.0])
     assert np.array_equal(clamp_foothold(inside, lim), inside)
+
+
+def test_controller_params_are_typed_and_reject_bad_values():
+    """ControllerParams: unknown keys and out-of-range values are refused with the field's name
+    and its allowed range; the decimation follows rate and plant tick."""
+    from kinopush.controller.params import ControllerParams, ParamsError
+
+    p = ControllerParams.from_mapping({"rate_hz": 50.0, "horizon": 12})
+    assert p.decimation == 20 and p.ctrl_dt == pytest.approx(0.02) and p.horizon == 12
+    with pytest.raises(ParamsError) as e:
+        ControllerParams.from_mapping({"rate_hz": 25.0, "no_such_gain": 1.0})
+    assert e.value.field == "no_such_gain" and "known keys" in str(e.value)
+    for bad, field in (({"horizon": 1}, "horizon"), ({"rate_hz": 30.0}, "rate_hz"),
+                       ({"observer_gain": 1.5}, "observer_gain"), ({"v_approach": float("nan")}, "v_approach")):
+        with pytest.raises(ParamsError) as e:
+            ControllerParams(**bad)
+        assert e.value.field == field and "allowed" in str(e.value)
