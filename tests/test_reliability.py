@@ -421,7 +421,7 @@ def test_sigkill_of_the_supervisor_loses_under_1_percent(tmp_path):
 # supervisor/task, kinopush.node.NodeContext.join_run): every subscriber must count every bad frame
 _JOIN = ("supervisor/run", "supervisor/task", "plant/status")
 SUBSCRIBED = {"plant": ("mapper/joint_cmd", *_JOIN),
-              "planner": _JOIN,
+              "planner": ("controller/plan_request", *_JOIN),   # re-plan requests
               "controller": ("plant/state", "planner/plan", *_JOIN),
               "mapper": ("plant/state", "controller/wrench", "planner/plan", *_JOIN)}
 

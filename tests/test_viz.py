@@ -114,7 +114,7 @@ def test_preview_is_the_mpc_plan(push_dir):
     assert len(solved) > 0.9 * len(pv)
     for p in solved:
         assert np.asarray(p.p_com_W).size == 3 * n and np.asarray(p.p_foot_W).size == 6 * n
-    assert {p.phase for p in pv} == {"approach", "contact", "push"}
+    assert {p.phase for p in pv} == {"approach", "contact", "lean", "push"}
     # stage-1 prediction vs the state 0.04 s later: the model's one-step error is small
     ticks = np.array([s.tick for s in run.states])
     errs = []
@@ -141,23 +141,22 @@ def test_preview_reads_point_and_line_feet():
     ctrl = cores[1]
     assert res.error is None and ctrl.last_sd is not None
     wrench = SimpleNamespace(tick=res.ticks, qp_status=0)
-    point = preview_message(ctrl, wrench)
+    line = preview_message(ctrl, wrench)
     sd = ctrl.last_sd
-    r_f = np.asarray(sd.r_f)
     e = np.array([1.0, 0.0, 0.0])
-    # toe 0.10 m ahead, heel 0.06 m behind: the midpoint is 0.02 m ahead of the foot point
-    r_p = np.stack([r_f + 0.10 * e, r_f - 0.06 * e], axis=2)
-    line_sd = SimpleNamespace(x_ref=sd.x_ref, stance=sd.stance, r_p=r_p)
-    line_core = SimpleNamespace(mpc=ctrl.mpc, last_sd=line_sd, prev_U=ctrl.prev_U,
-                                push_state="none", has_box=True)
-    line = preview_message(line_core, wrench)
+    # point feet 0.02 m ahead of the line feet's midpoints (toe 0.10 m ahead, heel 0.06 m behind)
+    r_f = np.asarray(sd.r_p).mean(axis=2) + 0.02 * e
+    point_sd = SimpleNamespace(x_ref=sd.x_ref, stance=sd.stance, r_f=r_f)
+    point_core = SimpleNamespace(mpc=ctrl.mpc, last_sd=point_sd, prev_U=ctrl.prev_U,
+                                 push_state="none", has_box=True)
+    point = preview_message(point_core, wrench)
     n = sc.controller.horizon
-    assert np.asarray(point.p_com_W).size == 3 * n
+    assert np.asarray(line.p_com_W).size == 3 * n
     np.testing.assert_array_equal(line.p_com_W, point.p_com_W)
     np.testing.assert_array_equal(line.stance, point.stance)
-    shift = np.asarray(line.p_foot_W).reshape(n, 2, 3) - np.asarray(point.p_foot_W).reshape(n, 2, 3)
+    shift = np.asarray(point.p_foot_W).reshape(n, 2, 3) - np.asarray(line.p_foot_W).reshape(n, 2, 3)
     np.testing.assert_allclose(shift, np.broadcast_to(0.02 * e, (n, 2, 3)), atol=1e-12)
-    assert point.phase == ctrl.push_state and line.phase == ""
+    assert line.phase == ctrl.push_state and point.phase == ""
     wire = line.TYPE.decode(line.encode())
     np.testing.assert_array_equal(wire.p_foot_W, line.p_foot_W)
 

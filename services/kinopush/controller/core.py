@@ -48,7 +48,7 @@ from kinopush.robot import PinRobot, R_from_quat_wxyz, mj_to_pin_q, mj_to_pin_v,
 from kinopush.tasks import uses_pose_plan
 
 from .gait import GAIT_PERIOD, clamp_foothold, foothold, gait_start_time, phase_at, stance_of_phase
-from .model import NU, NX, BoxModel, MpcParams, StageData, foot_wrench
+from .model import NU, NX, Q_PAPER, BoxModel, MpcParams, StageData, foot_wrench
 from .mpc import LocoManipMPC
 from .observer import DisturbanceObserver
 from .params import ControllerParams
@@ -238,9 +238,11 @@ class ControllerCore:
         self.box_size = (l, w, h)
         box = BoxModel(mass=float(task.box_mass_kg), size=(l, w, h), mu_ground=float(task.mu_ground)) \
             if self.loco_manip else None
+        Q = Q_PAPER.copy()
+        Q[3:5] = self.P.q_com_xy
         p = MpcParams(horizon=self.N, dt=self.mpc_dt, mass=self.m, inertia_B=self.I_B,
                       mu_foot=float(task.mu_foot), mu_hand=float(task.mu_hand) * self.P.hand_cone_scale,
-                      tau_max=TAU_MAX.copy())
+                      tau_max=TAU_MAX.copy(), Q=Q)
         self.mpc = LocoManipMPC(p, box=box)
         self.obs = DisturbanceObserver(gain=self.P.observer_gain, acc_max=self.P.observer_acc_max,
                                        ang_max=self.P.observer_ang_max, dt=self.ctrl_dt)

@@ -44,14 +44,19 @@ class ControllerParams:
     box_lead: float = 0.05        # m, max lead of the box reference over the measured box
     #: pushing, the CoM reference is the pose's offset from this blend of the measured box (1)
     #: and the box reference (0)
-    com_follows_box: float = 0.0
+    com_follows_box: float = 1.0
     com_lead: float = 0.05        # m, max lead of the CoM reference over the measured CoM
     #: m, least gap the footholds keep between the toe tip and the box face before the push
     foot_clearance: float = 0.03
-    #: the MPC's hand friction cone: mu_hand times this. The hands hold no sustained tangential
-    #: force: walking, the trunk bobs and a force-controlled hand slides up and down the face,
-    #: its friction alternating in sign (measured: -8 N commanded, +1 N delivered on average)
-    hand_cone_scale: float = 1.0
+    #: the MPC's hand friction cone: mu_hand times this. The hands hold little sustained
+    #: tangential force: walking, the trunk bobs and a force-controlled hand slides up and down the
+    #: face, its friction alternating in sign (measured: -8 N commanded, -1.5 N delivered on
+    #: average; the pose planner's hand cone is scaled for the same reason, PlannerOptions)
+    hand_cone_scale: float = 0.2
+    #: MPC weight of the CoM's horizontal position error (the paper's 500). With 500 the MPC
+    #: trades centimetres of CoM position for trunk pitch: in crouched poses the CoM stood 4 cm
+    #: ahead of its reference, where the footholds (kept behind the face) could not stop it
+    q_com_xy: float = 3000.0
     # --- footholds (Raibert + CoM position feedback)
     k_pos_foot: float = 4.0       # 1/s, along the heading
     k_pos_foot_lat: float = 12.0  # 1/s, across it
@@ -70,6 +75,7 @@ class ControllerParams:
             ("horizon", isinstance(self.horizon, int) and 2 <= self.horizon <= 50, "an integer in [2, 50]"),
             ("mpc_dt", 0 < self.mpc_dt <= 0.2, "in (0, 0.2] s"),
             ("observer_gain", 0 <= self.observer_gain <= 1, "in [0, 1]"),
+            ("q_com_xy", 0 < self.q_com_xy <= 1e5, "in (0, 1e5]"),
         ]
         for name, ok, allowed in checks:
             if not ok:

@@ -133,7 +133,10 @@ class PushMachine:
                 self.t_lost = t
             e = v_o[:2] - v_des[:2]
             e_fwd = float(e @ n_o[:2])
-            got_away = e_fwd > P.v_slip or float(np.linalg.norm(e - e_fwd * n_o[:2])) > P.v_slip_lat
+            # a box faster than commanded that both hands still push is being pushed too hard,
+            # not lost: the MPC's box model brings it back
+            got_away = (e_fwd > P.v_slip or float(np.linalg.norm(e - e_fwd * n_o[:2])) > P.v_slip_lat) \
+                and not hand_on.all()
             if got_away or (self.t_lost is not None and t - self.t_lost >= P.t_lost - 1e-9):
                 self._go(PushState.RECOVER, t)
                 self.t_lost = None
@@ -157,13 +160,19 @@ class PushMachine:
             if self.state == PushState.RECOVER:
                 refs.p_anchor = refs.p_c_des.copy()
                 return PushOutput(hands_rel_com - P.pre_gap * n_o, v_c_ref, v_o_ref, False, foot_off, foot_limit)
-        if self.state == PushState.APPROACH:
-            # stop where the feet (nominal offsets, under the CoM) keep the toes off the box; the
-            # contact state then moves the CoM onto the pose (no limit, zeros: excess 0)
-            n2 = foot_limit[:2]
-            excess = float(n2 @ target[:2]) + self._front_foot(n2, yaw_o) - float(foot_limit[2])
+        # where the CoM stands before the hands hold it: the feet (nominal offsets, under the
+        # CoM) keep the toes off the box and the front foot can still step onto the capture point
+        # of a CoM arriving at v_contact (v sqrt(z/g) ahead of it), so the CoM can be stopped there
+        # (no limit, zeros: excess 0); the lean then moves it onto the pose
+        stop = target.copy()
+        n2 = foot_limit[:2]
+        if float(np.linalg.norm(n2)) > 0:
+            capture = P.v_contact * math.sqrt(max(float(com[2]), 0.1) / 9.81)   # CoM height over the (flat) floor
+            excess = float(n2 @ target[:2]) + self._front_foot(n2, yaw_o) + capture - float(foot_limit[2])
             if excess > 0:
-                target[:2] -= excess * n2
+                stop[:2] -= excess * n2
+        if self.state == PushState.APPROACH:
+            target = stop
             d = target[:2] - refs.p_c_des[:2]
             nd = float(np.linalg.norm(d))
             if nd > 1e-9:
@@ -192,12 +201,12 @@ class PushMachine:
                 self.t_lean = None
         elif self.state in (PushState.CONTACT, PushState.LEAN):
             s = min(1.0, (t - self.t_enter if self.state == PushState.CONTACT else P.t_contact) / P.t_contact)
-            refs.p_c_des[:2] = target[:2]
+            sl = 0.0 if self.state == PushState.CONTACT else min(1.0, (t - self.t_enter) / P.t_lean)
+            refs.p_c_des[:2] = (1 - sl) * stop[:2] + sl * target[:2]
             hands = hand_face - (1 - s) * P.pre_gap * n_o + s * P.preload * n_o
             if self.state == PushState.CONTACT and s >= 1.0 and (
                     hand_on.all() or t - self.t_enter > P.t_contact + P.t_lean_wait):
                 self._go(PushState.LEAN, t)
-            sl = 0.0 if self.state == PushState.CONTACT else min(1.0, (t - self.t_enter) / P.t_lean)
             foot_off = (1 - sl) * self.nominal_off + sl * pose.foot_off
             refs.p_o_des = p_o.copy()
             if self.state == PushState.LEAN and sl >= 1.0:
@@ -222,8 +231,10 @@ class PushMachine:
                 refs.p_c_des[:2] += v_des[:2] * dtc
                 hands = hands_rel_com
             refs.p_anchor = refs.p_c_des.copy()
-            refs.p_c_des[:2] = com[:2] + np.clip(refs.p_c_des[:2] - com[:2], -P.com_lead, P.com_lead)
         if self.state != PushState.PUSH:
             refs.p_anchor = refs.p_c_des.copy()
+        # the MPC sees at most com_lead of CoM position error in every state (the anchor keeps
+        # the unclipped reference for the footholds)
+        refs.p_c_des[:2] = com[:2] + np.clip(refs.p_c_des[:2] - com[:2], -P.com_lead, P.com_lead)
         use = loco_manip and self.state in (PushState.CONTACT, PushState.LEAN, PushState.PUSH)
         return PushOutput(hands, v_c_ref, v_o_ref, use, foot_off, foot_limit)

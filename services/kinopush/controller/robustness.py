@@ -37,6 +37,7 @@ from kinopush import SHARE_DIR
 
 SCENARIOS = SHARE_DIR / "scenarios"
 #: no fall: |roll|, |pitch| below this (deg) and the trunk height within FALL_DZ (m) of its start
+#: height, or of the band between it and the pose plan's trunk height when the push crouches
 FALL_RP_DEG = 15.0
 FALL_DZ = 0.1
 #: a hand is on the box when its contact force (PlantDiag.f_hand_box_W) exceeds this (N)
@@ -57,12 +58,20 @@ class GridRow:
 
 def trajectory_checks(a, *, z_ref=None) -> dict:
     """Fall and torque metrics of a trajectory (kinopush.summary.trajectory_arrays). ``z_ref``
-    (m, per tick): the trunk height to stay near (default: the start height)."""
+    (m, per tick, NaN: not judged): a second trunk height beside the start height; the height is
+    judged against the band between the two (default: the start height alone)."""
     from kinopush.models import TAU_MAX
 
     z = a["p_WB"][:, 2]
     rp = float(np.degrees(np.max(np.abs(a["rpy_WB"][:, :2]))))
-    dz = float(np.nanmax(np.abs(z - (z[0] if z_ref is None else z_ref))))
+    z0 = np.full(len(z), z[0])
+    lo, hi = z0.copy(), z0.copy()
+    if z_ref is not None:
+        zr = np.asarray(z_ref, float)
+        lo, hi = np.fmin(z0, zr), np.fmax(z0, zr)
+        out = np.isnan(zr)   # not judged while crouching into the pose
+        lo[out], hi[out] = -np.inf, np.inf
+    dz = float(np.max(np.maximum(0.0, np.maximum(z - hi, lo - z))))
     at_lim = int(np.count_nonzero(np.any(np.abs(a["tau"]) >= (1 - TAU_AT_LIMIT_TOL) * TAU_MAX, axis=1)))
     return dict(rp_max_deg=rp, dz_max_m=dz, fell=bool(rp >= FALL_RP_DEG or dz >= FALL_DZ),
                 tau_at_limit_ticks=at_lim, tau_max_ratio=float(np.max(np.abs(a["tau"]) / TAU_MAX)))
@@ -93,8 +102,8 @@ def first_hold(t, on, *, t_from: float, t_to: float, hold: float) -> float | Non
 
 
 def height_reference(sc, plan, t) -> np.ndarray | None:
-    """Trunk height (m) to judge a fall by, per time t (s): the start height, and pushing with an
-    ok plan the plan's trunk height from 1 s after the command start (NaN while crouching)."""
+    """The plan's trunk height (m) per time t (s) to judge a fall by beside the start height:
+    pushing with an ok plan, from 1 s after the command start (NaN before: crouching); else None."""
     if sc.command.mode != "push" or plan is None or not plan.ok or not sc.command.approach.endswith("+pose"):
         return None
     z = np.full(len(t), float(plan.p_WB[2]))

@@ -240,10 +240,11 @@ class PlannerOptions:
     hand_cone_scale: float = 0.05
     #: clearance of every robot geom but the hands and feet (trunk, motor housings, links; the
     #: forearm at its elbow end) from the box face, m. Larger than a margin alone: walking and
-    #: pushing, the hips come nearer the face than planned (measured: RESULTS.md)
-    body_clearance: float = 0.04
+    #: pushing, the CoM tracks its reference to a few cm and the hips come that much nearer the
+    #: face than planned (measured: RESULTS.md; 0.04 left the hip motors touching 5 kg boxes)
+    body_clearance: float = 0.06
     #: clearance of the toe sites from the box face, m (the toe capsule's tip is 0.01 m ahead of
-    #: the site). Larger than body_clearance: walking, the footholds land a few cm off the planned
+    #: the site). Walking, the footholds land a few cm off the planned
     #: ones, and a toe that touches a light box knocks it (push_5kg, measured: with 0.02 the left
     #: toe hit the box at 9.5 s and the robot fell; 0.04 and 0.06 push it 2.33 m). Only the
     #: low-hand poses have their toes this close (the others: feet >= 0.33 m behind the face)
