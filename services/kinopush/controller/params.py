@@ -42,6 +42,7 @@ class ControllerParams:
     v_slip: float = 0.3           # m/s, box faster than commanded along the push by more: let go
     v_slip_lat: float = 0.25      # m/s, box sliding across the push faster than this: let go
     box_lead: float = 0.05        # m, max lead of the box reference over the measured box
+    a_push: float = 0.5           # m/s^2, the box reference's speed ramps up at this from the push's start
     #: pushing, the CoM reference is the pose's offset from this blend of the measured box (1)
     #: and the box reference (0)
     com_follows_box: float = 1.0
@@ -76,6 +77,7 @@ class ControllerParams:
             ("mpc_dt", 0 < self.mpc_dt <= 0.2, "in (0, 0.2] s"),
             ("observer_gain", 0 <= self.observer_gain <= 1, "in [0, 1]"),
             ("q_com_xy", 0 < self.q_com_xy <= 1e5, "in (0, 1e5]"),
+            ("a_push", 0 < self.a_push <= 10, "in (0, 10] m/s^2"),
         ]
         for name, ok, allowed in checks:
             if not ok:

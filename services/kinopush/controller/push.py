@@ -13,7 +13,7 @@ States (:class:`PushState`) and transitions, all timed in simulation seconds:
 - LEAN: the feet blend from the nominal offsets to the pose's (the pose leans on the box, which
   balances only with the hands pushing) over ``t_lean``. -> PUSH.
 - PUSH: the box reference integrates the commanded velocity (or follows the position
-  waypoints), kept within ``box_lead`` of the measured box; the CoM reference = box reference +
+  waypoints; the speed ramps up at ``a_push``), kept within ``box_lead`` of the measured box; the CoM reference = box reference +
   the pose's CoM-box offset. -> RECOVER when both hands have been off the face for ``t_lost``,
   or the box got away (faster than commanded by ``v_slip`` along the push or ``v_slip_lat``
   across it).
@@ -214,10 +214,14 @@ class PushMachine:
         else:   # PUSH
             hands = hand_face + P.preload * n_o
             foot_off = pose.foot_off
-            v_c_ref = v_des.copy()
-            v_o_ref = v_des.copy()
+            # the commanded speed reached at a_push from the push's start: a step asks the hands
+            # for an impulse while the box still sticks, and the robot pitches into it
+            sp = float(np.linalg.norm(v_des[:2]))
+            ramp = 1.0 if sp < 1e-9 else min(1.0, (t - self.t_enter) * P.a_push / sp)
+            v_c_ref = ramp * v_des
+            v_o_ref = ramp * v_des
             if p_path is None:
-                refs.p_o_des[:2] += v_des[:2] * dtc
+                refs.p_o_des[:2] += v_o_ref[:2] * dtc
             else:
                 refs.p_o_des[:2] = p_path
             refs.p_o_des[:2] = p_o[:2] + np.clip(refs.p_o_des[:2] - p_o[:2], -P.box_lead, P.box_lead)
