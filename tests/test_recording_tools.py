@@ -62,10 +62,10 @@ def test_stock_mcap_reader_decodes_every_channel(stock_venv, tmp_path):
     run_inprocess(sc, run_dir=tmp_path / "run", keep=False)
     meta = read_recording(tmp_path / "run").metadata["kinopush.run"]
     t0 = int(datetime.datetime.fromisoformat(meta["started_utc"]).timestamp()) * 10**9   # whole seconds
-    # the file's last write, rounded up to whole seconds: file times come from the kernel's coarse
-    # clock, which lags the wall clock the recorder reads by up to a tick (the last messages can be
-    # logged a few ms "after" the mtime of the write that stores them)
-    t1 = ((tmp_path / "run" / "run.mcap").stat().st_mtime_ns // 10**9 + 1) * 10**9
+    # the file's last write plus 1 s: file times come from the kernel's coarse clock, which lags
+    # the wall clock the recorder reads by up to a tick (the last messages can be logged a few ms
+    # "after" the mtime of the write that stores them, also across a whole second)
+    t1 = (tmp_path / "run" / "run.mcap").stat().st_mtime_ns + 10**9
     r = subprocess.run([str(stock_venv), "-c", READER, str(tmp_path / "run" / "run.mcap")],
                        capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
