@@ -290,8 +290,8 @@ def test_paper_box_setups_are_pushed_2m_at_0p3(paper_box):
 
 
 _PITCH_5KG = pytest.mark.xfail(
-    strict=True, reason="issue 15's pose (joint margins, collision shells) crouches lower; the "
-    "controller on main pitches 16 deg under it: issue 11 (line-foot MPC, offset-free) addresses it")
+    strict=True, reason="the crouched 5 kg push pitches 11.9 / 11.6 deg (> 10; no fall, box 2.27 m, no "
+    "body contact): surges of the unmodelled pitch acceleration of crouched walking (controller/RESULTS.md)")
 
 
 @pytest.mark.parametrize("over", [pytest.param({}, marks=_PITCH_5KG),
@@ -299,14 +299,12 @@ _PITCH_5KG = pytest.mark.xfail(
                                   {"mu_ground": 0.65}])
 def test_5kg_short_grippy_box_is_pushed_2m_crouched(over):
     """Paper: 5 kg, 0.3 m cube, mu_g 0.7 (a short, grippy box: the plan pushes it low, hands at
-    0.18 m, CoM crouched to 0.36 m and 0.1 m from the face), 0.3 m/s, 11 s; with 4.5 kg and mu_g
-    0.65 so that it does not pass by luck. Measured: box 2.37 / 2.38 / 2.34 m, roll/pitch <= 9.9 /
-    7.4 / 6.1 deg, box yaw <= 2.5 / 1.3 / 2.2 deg, only the hands touch the box. Needed: box
-    friction growing with the hands' downward force in the MPC's box model (else the box stalled
-    and the robot ran into it), the lateral foothold gain (else the trunk rolled over ~5 s and the
-    robot fell at 8.6 s), and the foothold limit of close-stance poses (else the approach's last
-    steps kicked the box with 436 N). Not yet: 4 / 5.5 / 6 kg, mu_g 0.75 and the box 2 cm to the
-    right fall; the box 2 cm to the left pitches 12 deg."""
+    0.18 m, the robot crouched close to the face), 0.3 m/s, 11 s; with 4.5 kg and mu_g 0.65 so
+    that it does not pass by luck. Measured (issue 11's controller, `kinopush robustness
+    neighbours`): box 2.27 / 2.27 / 2.28 m, roll/pitch 11.9 / 11.6 / 7.3 deg, box yaw <= 0.9 / 1.1
+    / 0.6 deg, only the hands touch the box. Needed: the CoM position weight in the MPC (with the
+    paper's 500 the CoM stood 4 cm ahead of its reference and the hips hit the box), the planner's
+    0.06 m body clearance, the foothold limit of close-stance poses."""
     sc = load_scenario(ROOT / "scenarios" / "push_5kg.toml").with_overrides(box=over) if over else \
         load_scenario(ROOT / "scenarios" / "push_5kg.toml")
     r = run_inprocess(sc)
