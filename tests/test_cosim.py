@@ -91,6 +91,26 @@ def test_pushing_through_the_cosimulation_equals_the_inprocess_run(tmp_path):
     assert np.array_equal(_state_matrix(mp_states), _state_matrix(ip.states))
 
 
+@pytest.mark.slow
+def test_jacobi_with_the_motor_command_through_the_cosimulation_equals_the_inprocess_run(tmp_path):
+    """The other coupling and the motor-level command (JointCommand v2 with gains on the wire)
+    over Zenoh: bit for bit the in-process runner's trajectory (4 s of the 10 kg push: the
+    approach and the first contact), and the command is really motor-level on the wire."""
+    sc = load_scenario(ROOT / "scenarios" / "push_10kg.toml").with_overrides(
+        run={"duration": 4.0, "coupling": "jacobi"}, mapper={"command": "motor_pd"})
+    summary = run_multiprocess(sc, run_dir=tmp_path / "mp")
+    assert summary["error"] is None and summary["ticks"] == sc.n_ticks
+    assert summary["coupling"] == "jacobi"
+    rec = read_recording(tmp_path / "mp")
+    mp_states = sorted({s.tick: s for s in rec[f"kinopush/{sc.run.name}/plant/state"]}.values(),
+                       key=lambda s: s.tick)
+    cmds = rec[f"kinopush/{sc.run.name}/mapper/joint_cmd"]
+    assert sum(c.kp.any() for c in cmds) > 0.5 * len(cmds)
+    ip = run_inprocess(sc)
+    assert np.array_equal(_state_matrix(mp_states), _state_matrix(ip.states))
+    assert trajectory_arrays(mp_states)["p_WO"][-1, 0] - mp_states[0].p_WO[0] > 0.05  # touched it
+
+
 def test_killing_the_controller_ends_the_run_naming_it(tmp_path):
     sc = load_scenario(STAND).with_overrides(run={"duration": 30.0, "name": "killtest"})
     killed = {}

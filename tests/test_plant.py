@@ -5,6 +5,7 @@ import pytest
 from kinopush.models import TAU_MAX
 from kinopush.plant.core import PlantCore
 from kinopush.plant.friction import friction_model_for
+from kinopush.protocol import message_types
 from kinopush.scenario import from_dict
 
 
@@ -151,3 +152,66 @@ def test_box_contact_with_the_robot_body_is_reported_not_the_hands():
     near = dataclasses.replace(far, box=dataclasses.replace(far.box, position=(0.08 + 0.15, 0.0)))
     f = diags(near)
     assert f.max() > 1.0
+
+
+# --------------------------------------------------------------------------- motor command
+def _motor_cmd(rng, p):
+    from kinopush.robot import JOINT_Q_SLICE, JOINT_V_SLICE
+
+    q_t = p.data.qpos[JOINT_Q_SLICE] + rng.uniform(-0.2, 0.2, 16)
+    qd_t = rng.uniform(-1.0, 1.0, 16)
+    kp = np.where(rng.random(16) < 0.6, rng.uniform(5.0, 80.0, 16), 0.0)
+    kd = np.where(rng.random(16) < 0.6, rng.uniform(0.1, 3.0, 16), 0.0)
+    tau = rng.uniform(-5.0, 5.0, 16)
+    assert JOINT_V_SLICE.start == 6
+    return tau, q_t, qd_t, kp, kd
+
+
+def test_motor_pd_is_evaluated_and_clipped_at_every_physics_step():
+    """The motor PD (JointCommand v2) as the motor driver runs it: from the state at the start of
+    each physics step, clipped to the limits. A tick of 2 substeps equals two 1-step ticks whose
+    pure torques are computed from the state before each of them (same physics timestep)."""
+    rng = np.random.default_rng(11)
+    a = PlantCore(scenario=_sc(plant={"dt": 0.002, "substeps": 2}))
+    b = PlantCore(scenario=_sc(plant={"dt": 0.001, "substeps": 1}))
+    a.reset(), b.reset()
+    for _ in range(50):
+        tau, q_t, qd_t, kp, kd = _motor_cmd(rng, a)
+        kp[3] = 1e4  # one joint far beyond its limit: clipped, every substep
+        ra = a.step(tau=tau, q=q_t, qd=qd_t, kp=kp, kd=kd)
+        applied = []
+        for _ in range(2):
+            qm, qdm = b.data.qpos[7:23].copy(), b.data.qvel[6:22].copy()
+            t = np.clip(tau + kp * (q_t - qm) + kd * (qd_t - qdm), -TAU_MAX, TAU_MAX)
+            applied.append(t)
+            b.step(tau=t)
+        assert np.array_equal(a.data.qpos, b.data.qpos) and np.array_equal(a.data.qvel, b.data.qvel)
+        np.testing.assert_allclose(ra.state.tau_applied, np.mean(applied, axis=0), rtol=0, atol=1e-12)
+        assert np.all(np.abs(ra.state.tau_applied) <= TAU_MAX)
+    assert ra.diag is not None and ra.diag.tau_cmd_max_ratio > 1.0  # the excess is reported
+
+
+def test_zero_gains_are_a_pure_torque_command_bit_for_bit():
+    rng = np.random.default_rng(5)
+    a, b = PlantCore(scenario=_sc()), PlantCore(scenario=_sc())
+    a.reset(), b.reset()
+    T = message_types()["JointCommand"]
+    for _ in range(100):
+        tau, q_t, qd_t, _, _ = _motor_cmd(rng, a)
+        ra = a.step_command(T.make(tick=0, q=q_t, qd=qd_t, tau=tau))  # kp = kd = 0
+        rb = b.step(tau=tau)
+        assert ra.state.encode() == rb.state.encode()
+
+
+def test_negative_gains_are_rejected_naming_the_field():
+    from kinopush.plant.core import validate_command
+
+    p = PlantCore(scenario=_sc())
+    kp = np.zeros(16)
+    kp[2] = -1.0
+    with pytest.raises(ValueError, match="kp"):
+        p.step(tau=np.zeros(16), kp=kp, kd=np.zeros(16))
+    T = message_types()["JointCommand"]
+    with pytest.raises(ValueError, match="JointCommand.kd"):
+        validate_command(T.make(tick=1, kd=kp))
+    validate_command(T.make(tick=1, kp=np.ones(16)))  # (no error)

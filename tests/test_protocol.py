@@ -155,3 +155,14 @@ def test_encode_checks_array_length_and_decode_rejects_non_finite_sum_overflow()
     with pytest.raises(DecodeError) as e:
         decode(nan)
     assert e.value.reason == "non_finite"
+
+
+def test_inbox_drops_and_counts_commands_the_motor_driver_would_not_take():
+    from kinopush.plant.core import validate_command
+
+    ib = Inbox(type_name="JointCommand", key="kinopush/t/mapper/joint_cmd", log=logging.getLogger("t"),
+               validate=validate_command)
+    ib.on_payload(ib.key, TYPES["JointCommand"].make(tick=3, kp=np.full(16, -1.0)).encode())
+    ib.on_payload(ib.key, _frame())
+    assert ib.dropped == 1 and ib.received == 1
+    assert ib.wait_tick(3, 0.0) is None and ib.wait_tick(7, 0.0).tick == 7

@@ -1,7 +1,8 @@
 """The ``kinopush`` command line.
 
-Exit codes: 0 ok, 1 run failed (the message names the service), 2 bad input (scenario or
-arguments: the message names the field and the allowed range), 3 infeasible plan, 130 Ctrl-C.
+Exit codes: 0 ok, 1 run failed (the message names the service; also a real-time run that missed
+more than 1 % of its deadlines), 2 bad input (scenario or arguments: the message names the field
+and the allowed range), 3 infeasible plan, 130 Ctrl-C.
 """
 from __future__ import annotations
 
@@ -11,8 +12,11 @@ import logging
 import sys
 from pathlib import Path
 
+from kinopush.scenario import COUPLINGS
+
 EXIT_OK, EXIT_FAIL, EXIT_INPUT, EXIT_INFEASIBLE = 0, 1, 2, 3
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+
 
 
 def _load(path: str, overrides: dict | None = None):
@@ -30,6 +34,8 @@ def _overrides(args) -> dict:
         o.setdefault("run", {})["duration"] = args.duration
     if getattr(args, "timing", None):
         o.setdefault("run", {})["timing"] = args.timing
+    if getattr(args, "coupling", None):
+        o.setdefault("run", {})["coupling"] = args.coupling
     if getattr(args, "run", None):
         o.setdefault("run", {})["name"] = args.run
     return o
@@ -59,7 +65,7 @@ def cmd_run(args) -> int:
             return 130 if "Ctrl-C" in str(exc) else EXIT_FAIL
     print(format_summary(summary))
     print(f"run directory: {out}")
-    return EXIT_OK
+    return EXIT_FAIL if summary.get("realtime_reasons") else EXIT_OK
 
 
 def cmd_supervise(args) -> int:
@@ -75,7 +81,7 @@ def cmd_supervise(args) -> int:
         return EXIT_FAIL
     print(format_summary(summary))
     print(f"run directory: {out}")
-    return EXIT_OK
+    return EXIT_FAIL if summary.get("realtime_reasons") else EXIT_OK
 
 
 def cmd_service(args) -> int:
@@ -84,6 +90,10 @@ def cmd_service(args) -> int:
 
     sc = _load(args.scenario, _overrides(args))
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {args.name} %(levelname)s %(message)s")
+    if sc.run.timing == "realtime":  # before Zenoh starts its threads: they inherit it
+        from kinopush.sched import realtime_scheduling
+
+        logging.info("real-time scheduling: %s", realtime_scheduling(args.name))
     t = ZenohTransport(connect=[args.connect], mode=args.zenoh_mode,
                        listen=[args.listen] if args.zenoh_mode == "peer" else None)
     import signal
@@ -187,6 +197,12 @@ def cmd_bench(args, rest) -> int:
     if args.what == "fmu":
         from kinopush.bench import main_bench_fmu
         return main_bench_fmu(rest)
+    if args.what == "trace":
+        from kinopush.bench import main_bench_trace
+        return main_bench_trace(rest)
+    if args.what == "soak":
+        from kinopush.bench import main_bench_soak
+        return main_bench_soak(rest)
     from kinopush.bench import main_bench_run
     return main_bench_run(rest)
 
@@ -201,6 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--run", help="run id (default: the scenario's run.name)")
     r.add_argument("--duration", type=float, help="override run.duration, s")
     r.add_argument("--timing", choices=("lockstep", "realtime"), help="override run.timing")
+    r.add_argument("--coupling", choices=COUPLINGS, help="override run.coupling")
     s = sub.add_parser("service", help="run one service process (joins a Zenoh router)")
     s.add_argument("name", choices=("plant", "planner", "controller", "mapper"))
     s.add_argument("--scenario", required=True)
@@ -208,6 +225,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--run", help="run id (default: the scenario's run.name)")
     s.add_argument("--duration", type=float)
     s.add_argument("--timing", choices=("lockstep", "realtime"))
+    s.add_argument("--coupling", choices=COUPLINGS)
     s.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
                    help="peer (default): direct links between services, discovered through the "
                         "router; client: all traffic through the router (e.g. across containers)")
@@ -220,6 +238,7 @@ def build_parser() -> argparse.ArgumentParser:
     su.add_argument("--run", help="run id (default: the scenario's run.name)")
     su.add_argument("--duration", type=float)
     su.add_argument("--timing", choices=("lockstep", "realtime"))
+    su.add_argument("--coupling", choices=COUPLINGS)
     e = sub.add_parser("echo", help="print decoded messages of a key expression")
     e.add_argument("key", help="e.g. 'kinopush/stand/plant/state' or 'kinopush/**'")
     e.add_argument("--connect", default=DEFAULT_ENDPOINT)
@@ -231,8 +250,8 @@ def build_parser() -> argparse.ArgumentParser:
     v = sub.add_parser("validate", help="check a scenario file and print it with defaults")
     v.add_argument("scenario")
     sub.add_parser("plan", help="solve the pushing pose (see kinopush plan --help)", add_help=False)
-    b = sub.add_parser("bench", help="benchmarks: run | plan | mpc | fmu", add_help=False)
-    b.add_argument("what", choices=("run", "plan", "mpc", "fmu"))
+    b = sub.add_parser("bench", help="benchmarks: run | plan | mpc | fmu | trace | soak", add_help=False)
+    b.add_argument("what", choices=("run", "plan", "mpc", "fmu", "trace", "soak"))
     sub.add_parser("report", help="run the scenarios and print the outcome table", add_help=False)
     sub.add_parser("sweep", help="seeded sweep of pushing setups over the paper's object ranges, "
                    "success table (see kinopush sweep --help)", add_help=False)

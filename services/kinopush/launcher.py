@@ -27,6 +27,20 @@ from kinopush.tasks import task_from_scenario
 
 log = logging.getLogger("kinopush.launcher")
 SERVICES = ("planner", "controller", "mapper", "plant")
+#: s between the recorder's batches; messages it can hold (a lockstep plant waits when full)
+RECORD_PERIOD = 0.02
+RECORD_QUEUE = 1 << 16
+#: nice increment of the recorder thread (Linux: per thread)
+RECORDER_NICE = 5
+
+
+def _lower_priority(inc: int) -> None:
+    """Raise this thread's nice value by ``inc`` (Linux applies it per thread; elsewhere no-op)."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), os.getpriority(
+            os.PRIO_PROCESS, threading.get_native_id()) + inc)
+    except (OSError, AttributeError):
+        pass
 
 
 class RunFailed(RuntimeError):
@@ -53,7 +67,7 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
     ``spawn=False, connect=EP``: supervise services started elsewhere (other terminals,
     containers) through the router at ``EP``: publish the task, record, wait for the end.
     """
-    from kinopush.summary import summarize_states
+    from kinopush.summary import realtime_reasons, summarize_states
     from kinopush.transport import ZenohTransport
 
     man = load_manifest()
@@ -78,7 +92,7 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
     status_pat = man.expr("plant", "status", run=run).rsplit("/", 2)[0]
 
     def on_msg(key: str, payload: bytes):
-        # Hot path (2 kHz): no full decode except for status messages.
+        # 2 kHz: no full decode except for status messages.
         tick = peek_tick(payload)
         if tick is None:
             try:
@@ -104,7 +118,24 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
         elif key == diag_key:
             diags.append(payload)
 
-    sup.subscribe(f"kinopush/{run}/**", on_msg)
+    # The recorder is off the critical path: Zenoh queues every sample of the run (a Rust
+    # channel: no Python runs per message on the network thread), and this thread takes them
+    # in batches RECORD_PERIOD s apart, at a lower CPU priority than the services.
+    channel = sup.channel(f"kinopush/{run}/**", capacity=RECORD_QUEUE)
+    rec_stop = threading.Event()
+
+    def record_loop():
+        _lower_priority(RECORDER_NICE)
+        while True:
+            last = rec_stop.is_set()  # one more drain after the stop: nothing is left behind
+            while (item := channel.try_recv_keyed()) is not None:
+                on_msg(*item)
+            if last:
+                return
+            rec_stop.wait(RECORD_PERIOD)
+
+    recorder = threading.Thread(target=record_loop, name="recorder", daemon=True)
+    recorder.start()
     alive: dict[str, bool] = {}
     sup.watch_alive(man.liveliness.format(run=run, service="*"),
                     lambda k, up: alive.__setitem__(k.rsplit("/", 1)[-1], up))
@@ -182,6 +213,8 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
         for f in logs.values():
             f.close()
         wall = time.perf_counter() - (t_start or t_wall0)
+        rec_stop.set()
+        recorder.join(timeout=30.0)
         sup.close()
         # a state re-sent at start-up (subscription race) is recorded twice: keep one per tick
         states[:] = sorted({s.tick: s for s in map(decode, states)}.values(), key=lambda s: s.tick)
@@ -197,6 +230,9 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                 extra["deadline_misses"] = pstats.get("deadline_misses")
                 extra["plant_cmd_wait_ms"] = pstats.get("cmd_wait_ms")
                 extra["dropped_messages"] = pstats.get("dropped")
+                for k in ("late_commands", "overruns", "state_lateness_ms", "loop_s"):
+                    if k in pstats:
+                        extra[k if k != "loop_s" else "plant_loop_s"] = pstats[k]
             except ValueError:
                 pass
         for name in ("mapper", "controller"):
@@ -211,6 +247,8 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
             extra["transport_overhead_ms"] = {"median": w["median"] - c.get("median_ms", 0.0),
                                               "p99": w["p99"] - c.get("median_ms", 0.0)}
         summary = summarize_states(states, diags, scenario=sc, wall_s=wall, extra=extra)
+        summary["coupling"] = sc.run.coupling
+        summary["realtime_reasons"] = realtime_reasons(summary)
         summary["service_states"] = {n: STATE_NAMES[s.state] for n, s in statuses.items()}
         rec.close(summary=summary)
     if error is not None:

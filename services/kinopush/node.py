@@ -27,20 +27,29 @@ class ServiceError(RuntimeError):
 
 
 class Inbox:
-    """Decoded messages of one key. Malformed payloads are dropped, counted and logged."""
+    """Decoded messages of one key, pulled from a transport channel by the service's own thread.
+
+    Malformed payloads (and those ``validate`` rejects) are dropped, counted and logged. Messages
+    are decoded only when the consumer asks for them (a frame ``tick_filter`` rejects is skipped
+    before decoding). One consumer thread; the node's status thread only wakes it (timeouts,
+    stop). Without a channel (tests) the inbox holds what :meth:`on_payload` was given.
+    """
 
     def __init__(self, *, type_name: str, key: str, log: logging.Logger, maxlen: int = 4096,
-                 tick_filter=None):
+                 tick_filter=None, channel=None, validate=None):
         self.tick_filter = tick_filter  # skip (without decoding) frames whose tick fails it
+        self.validate = validate        # msg -> None, or raises ValueError: dropped and counted
         self.type_name = type_name
         self.key = key
         self.log = log
+        self.channel = channel
         self.dropped = 0
         self.received = 0
         self._by_tick: dict[int, object] = {}
         self._order: deque = deque(maxlen=maxlen)
         self._latest = None
-        self._cv = threading.Condition()
+        #: monotonic time after which the status thread wakes a blocked wait (None: not waiting)
+        self.deadline: float | None = None
 
     def on_payload(self, key: str, payload: bytes) -> None:
         if self.tick_filter is not None:
@@ -49,72 +58,104 @@ class Inbox:
                 return
         try:
             msg = decode(payload, expected=self.type_name)
-        except DecodeError as exc:
-            with self._cv:
-                self.dropped += 1
-                n = self.dropped
+            if self.validate is not None:
+                self.validate(msg)
+        except (DecodeError, ValueError) as exc:
+            self.dropped += 1
+            n = self.dropped
             if n <= 10 or n % 1000 == 0:
                 self.log.warning("dropped malformed message #%d on %s: %s", n, key, exc)
             return
-        with self._cv:
-            self.received += 1
-            self._latest = msg
-            tick = getattr(msg, "tick", None)
-            if tick is not None:
-                if len(self._order) == self._order.maxlen:
-                    self._by_tick.pop(self._order.popleft(), None)
-                self._by_tick[tick] = msg
-                self._order.append(tick)
-            self._cv.notify_all()
+        self.received += 1
+        self._latest = msg
+        tick = getattr(msg, "tick", None)
+        if tick is not None:
+            if len(self._order) == self._order.maxlen:
+                self._by_tick.pop(self._order.popleft(), None)
+            self._by_tick[tick] = msg
+            self._order.append(tick)
+
+    def poll(self) -> None:
+        """Take in every payload that has arrived (never blocks)."""
+        ch = self.channel
+        if ch is None:
+            return
+        key = self.key
+        while (p := ch.try_recv()) is not None:
+            self.on_payload(key, p)
+
+    def _block(self, deadline: float, stop: threading.Event | None) -> bool:
+        """Wait for one payload (or a wake-up); False when the deadline passed or stop is set."""
+        if self.channel is None or time.monotonic() >= deadline or (stop is not None and stop.is_set()):
+            return False
+        self.deadline = deadline
+        try:
+            p = self.channel.recv()
+        finally:
+            self.deadline = None
+        if p is not None:  # (None: woken)
+            self.on_payload(self.key, p)
+        return True
 
     @property
     def latest(self):
+        self.poll()
         return self._latest
 
     def wait_tick(self, tick: int, timeout: float, *, stop: threading.Event | None = None):
         """Message with this tick, or None after ``timeout`` s (or when ``stop`` is set)."""
         deadline = time.monotonic() + timeout
-        with self._cv:
-            while True:
-                msg = self._by_tick.get(tick)
-                if msg is not None:
-                    return msg
-                left = deadline - time.monotonic()
-                if left <= 0 or (stop is not None and stop.is_set()):
-                    return None
-                self._cv.wait(min(left, 0.05))
+        by_tick = self._by_tick
+        while True:
+            msg = by_tick.get(tick)
+            if msg is not None:
+                return msg
+            self.poll()
+            msg = by_tick.get(tick)
+            if msg is not None:
+                return msg
+            if not self._block(deadline, stop):
+                return by_tick.get(tick)
 
     def wait_any(self, timeout: float, *, stop: threading.Event | None = None):
         deadline = time.monotonic() + timeout
-        with self._cv:
-            while self._latest is None:
-                left = deadline - time.monotonic()
-                if left <= 0 or (stop is not None and stop.is_set()):
-                    return None
-                self._cv.wait(min(left, 0.05))
-            return self._latest
+        self.poll()
+        while self._latest is None:
+            if not self._block(deadline, stop):
+                break
+        return self._latest
 
-    def wait_newer(self, tick: int, timeout: float, *, stop: threading.Event | None = None):
-        """Smallest tick > ``tick`` (in order, lockstep), or None after timeout."""
+    def wait_newer(self, tick: int, timeout: float, *, stop: threading.Event | None = None,
+                   newest: bool = False):
+        """The smallest tick > ``tick`` (in order, lockstep; ``newest``: the largest, real time),
+        or None after ``timeout`` s."""
         deadline = time.monotonic() + timeout
-        with self._cv:
-            while True:
-                newer = [t for t in self._by_tick if t > tick]
-                if newer:
-                    return self._by_tick[min(newer)]
-                left = deadline - time.monotonic()
-                if left <= 0 or (stop is not None and stop.is_set()):
-                    return None
-                self._cv.wait(min(left, 0.05))
+        pick = max if newest else min
+        while True:
+            self.poll()
+            newer = [t for t in self._by_tick if t > tick]
+            if newer:
+                return self._by_tick[pick(newer)]
+            if not self._block(deadline, stop):
+                return None
 
     def discard_upto(self, tick: int) -> None:
-        with self._cv:
-            for t in [t for t in self._by_tick if t < tick]:
-                del self._by_tick[t]
+        for t in [t for t in self._by_tick if t < tick]:
+            del self._by_tick[t]
 
 
 class NodeContext:
-    """Keys, publishing, inboxes, status and liveliness of one service of one run."""
+    """Keys, publishing, inboxes, status and liveliness of one service of one run.
+
+    Two threads per service: the service's own loop, and this context's status thread, which
+    every :data:`PERIOD` s takes in liveliness changes and the plant's status (pulled channels:
+    no Python callback runs in Zenoh's threads), publishes the 1 Hz heartbeat, and wakes an
+    inbox wait whose deadline passed, or every blocked wait once the run stops or a service is
+    lost (``interrupt``).
+    """
+
+    #: s, period of the status thread (timeout resolution of the inbox waits)
+    PERIOD = 0.05
 
     def __init__(self, *, service: str, run: str, transport):
         self.service = service
@@ -124,6 +165,8 @@ class NodeContext:
         self.types = message_types()
         self.log = logging.getLogger(f"kinopush.{service}")
         self.stop = threading.Event()
+        #: set with ``stop`` and when a service loses liveliness: blocked waits return
+        self.interrupt = threading.Event()
         self.inboxes: list[Inbox] = []
         self.alive: dict[str, bool] = {}
         self.lost: list[str] = []
@@ -131,9 +174,18 @@ class NodeContext:
         self.plant_status = None
         self._state = STARTING
         self._tick = 0
-        self._status_thread = None
-        self.t.watch_alive(self.man.liveliness.format(run=run, service="*"), self._on_alive)
-        self.t.subscribe(self.man.expr("plant", "status", run=run), self._on_plant_status)
+        self._final = False
+        self._beat_period: float | None = None
+        self._closed = threading.Event()
+        self._alive_ch = self.t.alive_channel(self.man.liveliness.format(run=run, service="*"))
+        self._status_ch = self.t.channel(self.man.expr("plant", "status", run=run), capacity=256)
+        self._thread = threading.Thread(target=self._housekeeping, name=f"{service}-status",
+                                        daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        """End the status thread (the service is leaving)."""
+        self._closed.set()
 
     # -- keys / publishing ------------------------------------------------------------
     def key(self, service: str, signal: str) -> str:
@@ -144,11 +196,14 @@ class NodeContext:
         self.t.publish(self.key(self.service, signal), payload)
         return payload
 
-    def inbox(self, service: str, signal: str, *, tick_filter=None) -> Inbox:
+    def inbox(self, service: str, signal: str, *, tick_filter=None, capacity: int = 1024,
+              drop_oldest: bool = False, validate=None) -> Inbox:
+        """Inbox of another service's key (a pulled channel; see :class:`Inbox`)."""
         spec = self.man.key(service, signal)
-        ib = Inbox(type_name=spec.type, key=self.key(service, signal), log=self.log,
-                   tick_filter=tick_filter)
-        self.t.subscribe(ib.key, ib.on_payload)
+        key = self.key(service, signal)
+        ib = Inbox(type_name=spec.type, key=key, log=self.log, tick_filter=tick_filter,
+                   channel=self.t.channel(key, capacity=capacity, drop_oldest=drop_oldest),
+                   validate=validate)
         self.inboxes.append(ib)
         return ib
 
@@ -176,11 +231,13 @@ class NodeContext:
 
     def _on_alive(self, key: str, up: bool) -> None:
         svc = key.rsplit("/", 1)[-1]
+        self.log.info("liveliness: %s %s", svc, "up" if up else "gone")
         with self._alive_cv:
             was = self.alive.get(svc, False)
             self.alive[svc] = up
             if was and not up:
                 self.lost.append(svc)
+                self.interrupt.set()
             self._alive_cv.notify_all()
 
     def wait_alive(self, services, *, timeout: float) -> None:
@@ -196,8 +253,31 @@ class NodeContext:
                                        f"{timeout:.1f} s", service=missing[0])
                 self._alive_cv.wait(min(left, 0.1))
 
-    # -- status --------------------------------------------------------------------------
-    def _on_plant_status(self, key: str, payload: bytes) -> None:
+    # -- status thread --------------------------------------------------------------------
+    def _housekeeping(self) -> None:
+        next_beat = 0.0
+        while not self._closed.wait(self.PERIOD):
+            try:
+                while (ev := self._alive_ch.try_recv_keyed()) is not None:
+                    self._on_alive(ev[0], ev[1] == b"+")
+                while (p := self._status_ch.try_recv()) is not None:
+                    self._on_plant_status(p)
+                if self.stop.is_set():
+                    self.interrupt.set()
+                now = time.monotonic()
+                wake_all = self.interrupt.is_set()
+                for ib in self.inboxes:
+                    d = ib.deadline
+                    if d is not None and (wake_all or now >= d):
+                        ib.channel.wake()
+                if self._beat_period is not None and not self._final and now >= next_beat:
+                    if next_beat:
+                        self.status(self._state, "heartbeat")
+                    next_beat = now + self._beat_period
+            except Exception:  # the status thread must outlive any one bad event
+                self.log.exception("status thread")
+
+    def _on_plant_status(self, payload: bytes) -> None:
         try:
             st = decode(payload, expected="ServiceStatus")
         except DecodeError:
@@ -205,6 +285,7 @@ class NodeContext:
         self.plant_status = st
         if st.state in (DONE, ERROR) and self.service != "plant":
             self.stop.set()
+            self.interrupt.set()
 
     @property
     def dropped(self) -> int:
@@ -213,7 +294,7 @@ class NodeContext:
     def status(self, state: int, message: str = "", *, tick: int | None = None) -> None:
         if state in (DONE, ERROR):
             self._final = True  # no heartbeat after a final status
-        elif getattr(self, "_final", False):
+        elif self._final:
             return
         self._state = state
         if tick is not None:
@@ -226,11 +307,8 @@ class NodeContext:
             self.log.exception("status publish failed")
 
     def start_heartbeat(self, period: float = 1.0) -> None:
-        def beat():
-            while not self.stop.wait(period):
-                self.status(self._state, "heartbeat")
-        self._status_thread = threading.Thread(target=beat, daemon=True)
-        self._status_thread.start()
+        """Publish the current status every ``period`` s (from the status thread)."""
+        self._beat_period = period
 
     def announce_ready(self, message: str = "") -> None:
         """Start-up, once the inboxes exist: liveliness token, READY status, 1 Hz heartbeat."""

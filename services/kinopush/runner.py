@@ -1,9 +1,12 @@
 """In-process runner: the same service cores as the Zenoh run, wired in one process.
 
-Data flow per plant tick k (identical to the lockstep protocol, see protocol/README.md):
-state_k -> [controller, if k % decimation == 0] -> wrench -> mapper -> joint_cmd_k -> plant.
-Messages are not re-decoded in process (the codec is exact, so a decoded copy equals the
-original); the trajectory equals the multi-process lockstep run to the bit (tested).
+Data flow per plant tick k (identical to the lockstep protocol, see protocol/README.md and
+:mod:`kinopush.coupling`): state_k -> [controller, if k % decimation == 0] -> wrench ->
+mapper -> joint_cmd_k; the plant steps k with joint_cmd_k (Gauss-Seidel) or joint_cmd_(k-1)
+(Jacobi: the mapper's answer to state k waits for step k+1, and the mapper answers state k
+with the newest wrench computed before k). Messages are not re-decoded in process (the codec
+is exact, so a decoded copy equals the original); the trajectory equals the multi-process
+lockstep run to the bit, in both couplings (tested).
 """
 from __future__ import annotations
 
@@ -14,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from kinopush.coupling import JACOBI
 from kinopush.protocol import decode, load_manifest, message_types
 from kinopush.scenario import Scenario
 from kinopush.tasks import task_from_scenario
@@ -34,6 +38,8 @@ class RunResult:
     wrenches: list = field(default_factory=list)
     commands: list = field(default_factory=list)
     timings: dict = field(default_factory=dict)
+    #: s, wall time of ticks 1..N-1 (the steady state: without the plan and the first MPC setup)
+    loop_s: float = 0.0
     run_dir: Path | None = None
     error: str | None = None
 
@@ -90,8 +96,14 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
         r = plant.reset()
         state, diag = emit("plant/state", r.state, 0), emit("plant/diag", r.diag, 0)
         dec = sc.decimation
+        jacobi = sc.run.coupling == JACOBI
         wrench = None
+        used = None  # Jacobi: the wrench the mapper uses (computed before the current tick)
+        pending = None  # Jacobi: the mapper's answer to the previous state
+        t_loop = None
         for k in range(sc.n_ticks):
+            if k == 1:
+                t_loop = time.perf_counter()
             if keep:
                 res.states.append(state)
                 if diag is not None:
@@ -105,9 +117,12 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
                 if keep:
                     res.wrenches.append(wrench)
             a = time.perf_counter()
-            cmd = emit("mapper/joint_cmd", mapper.step(state=state, wrench=wrench, plan=plan), k)
+            cmd = emit("mapper/joint_cmd", mapper.step(state=state, wrench=used if jacobi else wrench,
+                                                      plan=plan), k)
             b = time.perf_counter()
-            r = plant.step(tau=cmd.tau)
+            if jacobi:
+                cmd, pending, used = (cmd if pending is None else pending), cmd, wrench
+            r = plant.step_command(cmd)
             t_plant.append(time.perf_counter() - b)
             t_map.append(b - a)
             if keep:
@@ -115,6 +130,8 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
             state = emit("plant/state", r.state, k + 1)
             diag = emit("plant/diag", r.diag, k + 1) if r.diag is not None else None
             res.ticks = k + 1
+        if t_loop is not None:
+            res.loop_s = time.perf_counter() - t_loop
         if keep:
             res.states.append(state)
             if diag is not None:

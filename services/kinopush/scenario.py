@@ -15,6 +15,11 @@ from typing import Any
 MODES = ("stand", "walk_in_place", "walk", "push")
 APPROACHES = ("loco_manip+pose", "loco_manip", "locomotion+pose", "locomotion")
 TIMINGS = ("lockstep", "realtime")
+#: co-simulation coupling of the plant and the mapper (protocol/README.md, "Coupling")
+COUPLINGS = ("gauss-seidel", "jacobi")
+#: what the mapper sends (protocol/README.md, JointCommand): pure joint torques, or the motor
+#: command (q, qd, kp, kd, tau) with joint-space gains for the swing legs and the hands
+MAPPER_COMMANDS = ("torque", "motor_pd")
 FRICTIONS = ("mujoco", "fmu")
 
 
@@ -38,6 +43,10 @@ class RunConfig:
     name: str = _f("run", doc="run id used in the Zenoh keys")
     duration: float = _f(10.0, lo=0.0, hi=3600.0, lo_open=True, doc="simulated time, s")
     timing: str = _f("lockstep", choices=TIMINGS)
+    coupling: str = _f("gauss-seidel", choices=COUPLINGS,
+                       doc="gauss-seidel: the plant steps tick k with the command computed from "
+                           "state k; jacobi: with the one computed from state k-1 (one tick of "
+                           "delay; the plant and the mapper compute in parallel)")
     seed: int = _f(0, lo=0, hi=2**31 - 1)
     timeout: float = _f(2.0, lo=0.05, hi=60.0, doc="lockstep: max wait for a service, s")
     startup_timeout: float = _f(60.0, lo=1.0, hi=600.0, doc="max wait for services to join, s")
@@ -96,6 +105,13 @@ class ControllerConfig:
 
 
 @dataclass(frozen=True, kw_only=True)
+class MapperConfig:
+    command: str = _f("torque", choices=MAPPER_COMMANDS,
+                      doc="torque: kp = kd = 0 everywhere; motor_pd: the swing legs and hands get "
+                          "joint targets and gains that the plant's motor PD tracks between commands")
+
+
+@dataclass(frozen=True, kw_only=True)
 class Scenario:
     run: RunConfig = field(default_factory=RunConfig)
     box: BoxConfig = field(default_factory=BoxConfig)
@@ -104,6 +120,7 @@ class Scenario:
     disturbance: tuple = field(default=())  # tuple[Disturbance, ...]
     plant: PlantConfig = field(default_factory=PlantConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
+    mapper: MapperConfig = field(default_factory=MapperConfig)
     source: str = field(default="", compare=False)
 
     @property
@@ -127,7 +144,7 @@ class Scenario:
 
 
 _SECTIONS = {"run": RunConfig, "box": BoxConfig, "robot": RobotConfig, "command": CommandConfig,
-             "plant": PlantConfig, "controller": ControllerConfig}
+             "plant": PlantConfig, "controller": ControllerConfig, "mapper": MapperConfig}
 
 
 def _check_number(path: str, v: Any, md: dict, want_int: bool) -> float:

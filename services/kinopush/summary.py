@@ -64,6 +64,24 @@ def summarize_states(states, diags, *, scenario: Scenario, wall_s: float, extra:
     return out
 
 
+#: a real-time run that misses more than this fraction of its ticks' deadlines did not keep up
+REALTIME_MISS_LIMIT = 0.01
+
+
+def realtime_reasons(s: dict) -> list[str]:
+    """Why a real-time run's result is not a real-time result ([] when it is, or not real time)."""
+    if s.get("timing") != "realtime" or not s.get("ticks"):
+        return []
+    miss = s.get("deadline_misses")
+    if miss is None:
+        return ["real time: the plant reported no deadline count"]
+    ratio = miss / s["ticks"]
+    if ratio > REALTIME_MISS_LIMIT:
+        return [f"real time not kept: {miss} of {s['ticks']} ticks missed their deadline "
+                f"({ratio * 100:.2f} %, limit {REALTIME_MISS_LIMIT * 100:g} %)"]
+    return []
+
+
 def format_summary(s: dict) -> str:
     def g(k, fmt="{:.3f}"):
         v = s.get(k)
@@ -72,7 +90,9 @@ def format_summary(s: dict) -> str:
         f"run {s.get('scenario')}  ({s.get('runner', '?')}, {s.get('timing', '?')})",
         f"  sim time       {g('sim_time_s', '{:.3f}')} s    wall time {g('wall_time_s', '{:.3f}')} s"
         f"    real-time factor {g('real_time_factor', '{:.2f}')}x",
-        f"  deadline misses {g('deadline_misses', '{}')}    ticks {g('ticks', '{}')}",
+        f"  deadline misses {g('deadline_misses', '{}')}    ticks {g('ticks', '{}')}"
+        + (f"    (late commands {s['late_commands']}, plant overruns {s['overruns']})"
+           if s.get("late_commands") is not None else ""),
         f"  trunk height   start {g('trunk_height_start_m')} m  final {g('trunk_height_final_m')} m"
         f"  max |dz| {g('trunk_height_max_dev_m')} m",
         f"  trunk roll/pitch max {g('trunk_roll_max_deg', '{:.2f}')} / {g('trunk_pitch_max_deg', '{:.2f}')} deg"
@@ -83,6 +103,12 @@ def format_summary(s: dict) -> str:
     if s.get("transport_overhead_ms"):
         o = s["transport_overhead_ms"]
         lines.append(f"  per-tick transport overhead: median {o.get('median', 0):.3f} ms  p99 {o.get('p99', 0):.3f} ms")
+    for n in ("controller", "mapper"):
+        c = s.get(f"{n}_compute_ms")
+        if c and s.get("timing") == "realtime":
+            lines.append(f"  {n} compute: median {c['median_ms']:.3f} ms  p99 {c['p99_ms']:.3f} ms")
+    for r in s.get("realtime_reasons") or ():
+        lines.append(f"  NOT A REAL-TIME RESULT: {r}")
     if s.get("error"):
         lines.append(f"  ERROR: {s['error']}")
     return "\n".join(lines)

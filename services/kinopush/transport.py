@@ -2,12 +2,25 @@
 
 A transport moves opaque payloads (bytes, encoded by ``kinopush.protocol``) between keys, and
 tracks liveliness. Services never import zenoh directly; only :class:`ZenohTransport` does.
+
+Two ways to receive:
+
+* :meth:`Transport.channel`: the consumer's own thread pulls the payloads (``recv`` blocks,
+  ``try_recv`` does not). With Zenoh the network thread only pushes the sample into a Rust
+  queue: no Python runs per message outside the consumer, one wake-up per message. The hot
+  keys (state, joint_cmd, wrench, the recorder's ``**``) use channels.
+* :meth:`Transport.subscribe`: a Python callback per message, for rare messages only.
+
+``Channel.wake()`` makes a blocked ``recv`` return None (a sample only this session sees,
+marked by an attachment): stop requests and timeouts reach a waiting service that way.
 """
 from __future__ import annotations
 
+import json
 import logging
+import os
 import threading
-from collections import defaultdict
+from collections import defaultdict, deque
 from typing import Callable
 
 log = logging.getLogger("kinopush.transport")
@@ -16,11 +29,31 @@ Callback = Callable[[str, bytes], None]
 AliveCallback = Callable[[str, bool], None]
 
 
+class Channel:
+    """Interface of a pulled subscription (see the module docstring). ``recv`` returns None
+    when woken; ``try_recv`` returns None when nothing is queued (wake-ups are skipped)."""
+
+    key: str
+
+    def recv(self) -> bytes | None: ...
+    def try_recv(self) -> bytes | None: ...
+    def try_recv_keyed(self) -> tuple[str, bytes] | None: ...
+    def wake(self) -> None: ...
+
+
 class Transport:
     """Interface. ``key`` arguments are concrete key expressions (``kinopush/<run>/...``)."""
 
     def publish(self, key: str, payload: bytes) -> None: ...
     def subscribe(self, key: str, callback: Callback) -> None: ...
+    def channel(self, key: str, *, capacity: int, drop_oldest: bool = False) -> Channel:
+        """A pulled subscription of ``key``. ``capacity``: messages held; when full, the
+        oldest is dropped (``drop_oldest``, for 'newest wins' real-time consumers) or the
+        sender waits (lockstep: nothing may be lost)."""
+    def alive_channel(self, pattern: str) -> Channel:
+        """Liveliness changes of ``pattern`` as a pulled channel: ``try_recv_keyed`` gives
+        ``(key, b"+")`` when a token appears (also for tokens present at declaration) and
+        ``(key, b"-")`` when it goes."""
     def declare_alive(self, key: str) -> None: ...
     def watch_alive(self, pattern: str, callback: AliveCallback) -> None: ...
     def serve_latched(self, key: str, get: Callable[[], bytes | None]) -> None: ...
@@ -28,10 +61,27 @@ class Transport:
     def close(self) -> None: ...
 
 
-def zenoh_config(*, mode: str, connect: list[str] | None = None, listen: list[str] | None = None):
-    """A Zenoh config with multicast scouting off and explicit endpoints (see FACTS)."""
-    import json
+#: Zenoh's tokio runtimes for every kinopush process (RON, read once, when the process opens its
+#: first session; a ZENOH_RUNTIME set by the user wins). One RX worker instead of two: a service
+#: receives a few small messages per millisecond, and on 2 cores each extra thread woken per
+#: message is a context switch (services/kinopush/RESULTS-cosim.md). Handing every runtime to
+#: one worker was tried and stalled a router's links (lease expiry) in one start-up in ten.
+ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
 
+
+def configure_runtime() -> None:
+    """Set :data:`ZENOH_RUNTIME` for this process unless the user set one (call before the
+    first session opens; later calls have no effect on an initialised runtime)."""
+    if ZENOH_RUNTIME:
+        os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
+
+
+def zenoh_config(*, mode: str, connect: list[str] | None = None, listen: list[str] | None = None):
+    """A Zenoh config with multicast scouting off and explicit endpoints (see FACTS).
+
+    (Zenoh's low-latency unicast transport is not used: it lost subscriptions at start-up, see
+    services/kinopush/RESULTS-cosim.md.)
+    """
     import zenoh
 
     conf = zenoh.Config()
@@ -44,12 +94,57 @@ def zenoh_config(*, mode: str, connect: list[str] | None = None, listen: list[st
     return conf
 
 
+#: attachment of the wake-up sample (``Channel.wake``)
+WAKE = b"kinopush-wake"
+
+
+class _ZenohChannel(Channel):
+    def __init__(self, transport: "ZenohTransport", key: str, sub, *, local_key: str | None):
+        self.key = key
+        self._t = transport
+        self._sub = sub
+        self._local_key = local_key  # concrete key that wake() puts to (None: not wakeable)
+
+    def recv(self) -> bytes | None:
+        s = self._sub.recv()
+        if s.attachment is not None and s.attachment.to_bytes() == WAKE:
+            return None
+        return s.payload.to_bytes()
+
+    def try_recv(self) -> bytes | None:
+        while (s := self._sub.try_recv()) is not None:
+            if s.attachment is None or s.attachment.to_bytes() != WAKE:
+                return s.payload.to_bytes()
+        return None
+
+    def try_recv_keyed(self) -> tuple[str, bytes] | None:
+        s = self._sub.try_recv()
+        return None if s is None else (str(s.key_expr), s.payload.to_bytes())
+
+    def wake(self) -> None:
+        if self._local_key is None:
+            raise RuntimeError(f"channel {self.key!r} (a wildcard) cannot be woken")
+        self._t._wake(self._local_key)
+
+
+class _ZenohAliveChannel(Channel):
+    def __init__(self, pattern: str, sub, put_kind):
+        self.key = pattern
+        self._sub = sub
+        self._put = put_kind
+
+    def try_recv_keyed(self) -> tuple[str, bytes] | None:
+        s = self._sub.try_recv()
+        return None if s is None else (str(s.key_expr), b"+" if s.kind == self._put else b"-")
+
+
 class ZenohTransport(Transport):
     """Zenoh 1.x session (client of a router by default). Publishers are express + reliable +
     blocking congestion control, so lockstep never loses a tick to batching or dropping."""
 
     def __init__(self, *, connect: list[str] | None = None, mode: str = "client",
                  listen: list[str] | None = None):
+        configure_runtime()
         import zenoh
 
         self._z = zenoh
@@ -62,11 +157,31 @@ class ZenohTransport(Transport):
         pub = self._pubs.get(key)
         if pub is None:
             z = self._z
-            pub = self.session.declare_publisher(
-                key, express=True, congestion_control=z.CongestionControl.BLOCK,
-                reliability=z.Reliability.RELIABLE)
-            self._pubs[key] = pub
+            with self._lock:  # the main thread and the status thread both publish
+                pub = self._pubs.get(key) or self.session.declare_publisher(
+                    key, express=True, congestion_control=z.CongestionControl.BLOCK,
+                    reliability=z.Reliability.RELIABLE)
+                self._pubs[key] = pub
         pub.put(payload)
+
+    def channel(self, key: str, *, capacity: int, drop_oldest: bool = False) -> Channel:
+        h = self._z.handlers
+        sub = self.session.declare_subscriber(
+            key, h.RingChannel(capacity) if drop_oldest else h.FifoChannel(capacity))
+        self._keep.append(sub)
+        return _ZenohChannel(self, key, sub, local_key=None if "*" in key else key)
+
+    def _wake(self, key: str) -> None:
+        # an empty sample delivered to this session's own subscribers only
+        self.session.put(key, b"", attachment=WAKE,
+                         allowed_destination=self._z.Locality.SESSION_LOCAL)
+
+    def alive_channel(self, pattern: str) -> Channel:
+        z = self._z
+        sub = self.session.liveliness().declare_subscriber(pattern, z.handlers.FifoChannel(1024),
+                                                           history=True)
+        self._keep.append(sub)
+        return _ZenohAliveChannel(pattern, sub, z.SampleKind.PUT)
 
     def subscribe(self, key: str, callback: Callback) -> None:
         def _cb(sample):
@@ -120,6 +235,7 @@ class ZenohTransport(Transport):
 
 def open_router(*, listen: str):
     """A Zenoh router session in this process (no zenohd binary needed)."""
+    configure_runtime()
     import zenoh
 
     return zenoh.open(zenoh_config(mode="router", listen=[listen]))
@@ -151,10 +267,58 @@ class InMemoryBus:
         self.counts: dict[str, int] = defaultdict(int)
 
 
+class _MemChannel(Channel):
+    """In-memory pulled subscription: a deque and a condition (fake transport)."""
+
+    _WAKE = object()
+
+    def __init__(self, key: str, *, maxlen: int | None):
+        self.key = key
+        self._q: deque = deque(maxlen=maxlen)
+        self._cv = threading.Condition()
+
+    def push(self, key: str, payload) -> None:
+        with self._cv:
+            self._q.append((key, payload))
+            self._cv.notify()
+
+    def recv(self) -> bytes | None:
+        with self._cv:
+            while not self._q:
+                self._cv.wait()
+            p = self._q.popleft()[1]
+        return None if p is self._WAKE else p
+
+    def try_recv_keyed(self) -> tuple[str, bytes] | None:
+        with self._cv:
+            while self._q:
+                item = self._q.popleft()
+                if item[1] is not self._WAKE:
+                    return item
+        return None
+
+    def try_recv(self) -> bytes | None:
+        x = self.try_recv_keyed()
+        return None if x is None else x[1]
+
+    def wake(self) -> None:
+        self.push(self.key, self._WAKE)
+
+
 class InMemoryTransport(Transport):
     def __init__(self, bus: InMemoryBus):
         self.bus = bus
         self._tokens: list[str] = []
+
+    def channel(self, key: str, *, capacity: int, drop_oldest: bool = False) -> Channel:
+        ch = _MemChannel(key, maxlen=capacity if drop_oldest else None)
+        self.subscribe(key, ch.push)
+        return ch
+
+    def alive_channel(self, pattern: str) -> Channel:
+        ch = _MemChannel(pattern, maxlen=None)
+        self.watch_alive(pattern, lambda k, up: ch.push(k, b"+" if up else b"-"))
+        return ch
 
     def publish(self, key: str, payload: bytes) -> None:
         with self.bus.lock:

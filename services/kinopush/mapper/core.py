@@ -24,14 +24,11 @@ import numpy as np
 import pinocchio as pin
 
 from kinopush.controller.gait import SWING_TIME, clamp_foothold, foothold, swing_point
-from kinopush.models import TAU_MAX
-from kinopush.protocol import message_types
+from kinopush.mapper.motor import JointPD, torque_command
+from kinopush.models import NJ
 from kinopush.robot import PinRobot, Rz
 from kinopush.scenario import Scenario
 
-_T = message_types()
-_JointCommand = _T["JointCommand"]
-_TAU_LO = -TAU_MAX
 SIDES = ("left", "right")
 
 
@@ -44,11 +41,6 @@ def _R_from_quat_wxyz(quat):
         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
     ])
-
-
-def _clip_tau(tau):
-    """``np.clip(tau, -TAU_MAX, TAU_MAX)`` (same values) without np.clip's dispatch overhead."""
-    return np.minimum(np.maximum(tau, _TAU_LO), TAU_MAX)
 
 
 class MapperCore:
@@ -88,6 +80,9 @@ class MapperCore:
         self.p_lift = [None, None]
         self.LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         self.last = {}
+        #: motor-level command (joint targets and gains for the swing legs and hands), or None:
+        #: pure torques
+        self.joint_pd = JointPD() if scenario.mapper.command == "motor_pd" else None
 
     def step(self, *, state, wrench, plan=None):
         r = self.robot
@@ -101,7 +96,10 @@ class MapperCore:
         r.update(q_pin=q, v_pin=v)
         tau = r.gravity_torques()[6:]  # (a fresh copy)
         if wrench is None:
-            return _JointCommand.make_owned(tick=int(state.tick), tau=_clip_tau(tau))
+            return torque_command(int(state.tick), tau)
+        jpd = self.joint_pd
+        if jpd is not None:
+            jpd.reset()
         stance = [int(round(x)) for x in np.asarray(wrench.stance).tolist()]
         T = float(wrench.gait_period)
         if T > 0:
@@ -165,6 +163,9 @@ class MapperCore:
                 e = Rf @ pin.log3(Rf.T @ Rd)
                 M = self.kp_rot * e - self.kd_rot * vel.angular
                 tau[5 * m:5 * m + 5] += J.T @ np.concatenate([F, M])
+                if jpd is not None:
+                    jpd.add_swing(5 * m, J, pd - p, vd - vel.linear, e, vel.angular,
+                                  kp=self.kp_sw, kd=self.kd_sw, kp_rot=self.kp_rot, kd_rot=self.kd_rot)
                 self.last[f"swing_{s}"] = (pd, p.copy())
         self.prev_stance = stance
         p_hd = np.asarray(wrench.p_hand_des_W).reshape(2, 3)
@@ -187,5 +188,13 @@ class MapperCore:
                 Fpd = Fn + self.hand_tangential_pd * (Fpd - Fn)
             F = Ff + Fpd
             tau[10 + 3 * n:13 + 3 * n] += J.T @ F
+            if jpd is not None:
+                jpd.add_hand(10 + 3 * n, J, p_hd[n] - p, vh, kp=self.kp_h, kd=self.kd_h,
+                             scale=min(1.0, self.f_pd_max / npd) if npd else 1.0,
+                             normal=nrm if fn > 1.0 and self.hand_tangential_pd < 1.0 else None,
+                             tangential=self.hand_tangential_pd)
         tau[10:] -= 0.3 * np.asarray(state.qd)[10:]
-        return _JointCommand.make_owned(tick=int(state.tick), tau=_clip_tau(tau))
+        if jpd is not None:
+            jpd.add_joint_damping(slice(10, NJ), 0.3, state.qd)
+            return jpd.command(int(state.tick), tau, state.q, state.qd)
+        return torque_command(int(state.tick), tau)

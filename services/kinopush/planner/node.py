@@ -16,9 +16,11 @@ def run_planner(*, scenario: Scenario, transport, core=None) -> None:
     ctx.announce_ready()
     task = ctx.fetch_latched("supervisor", "task", task_in, timeout=scenario.run.startup_timeout)
     if task is None:
+        ctx.close()
         return
     plan = core.solve(task=task)
     latest["payload"] = ctx.publish("plan", plan)
     ctx.status(RUNNING if plan.ok else ERROR, plan.message)
     ctx.stop.wait()
     ctx.status(DONE)
+    ctx.close()

@@ -1,7 +1,8 @@
 """MuJoCo plant core: physics of HECTOR + box. No transport code here.
 
-Inputs: JointCommand (joint torques, N m). Outputs: PlantState (the measured state) and
-PlantDiag (ground truth for recording). Parameters: a :class:`~kinopush.scenario.Scenario`.
+Inputs: JointCommand (the motor command: feed-forward torque and a joint PD, evaluated at every
+physics step). Outputs: PlantState (the measured state) and PlantDiag (ground truth for
+recording). Parameters: a :class:`~kinopush.scenario.Scenario`.
 
 The robot moves only through joint torques, always clipped to the motor limits (the clip
 cannot be disabled); the box only through contact (hands, ground) and, when the scenario
@@ -16,13 +17,15 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from kinopush.models import (BOX_BODY, BOX_GEOM, FLOOR_GEOM, JOINT_NAMES, TAU_MAX, BoxGeometry,
+from kinopush.models import (BOX_BODY, BOX_GEOM, FLOOR_GEOM, JOINT_NAMES, NJ, TAU_MAX, BoxGeometry,
                              build_scene)
 from kinopush.protocol import message_types
 from kinopush.scenario import Scenario
 
 _T = message_types()
 _TAU_LO = -TAU_MAX
+_ZERO3 = np.zeros(3)
+_ZERO3.setflags(write=False)
 #: box part of the PlantState of a scene without a box: p, quat (identity), v, omega
 _NO_BOX = np.array([0.0, 0, 0, 1.0, 0, 0, 0, 0, 0, 0, 0, 0, 0])
 
@@ -49,6 +52,15 @@ def _quat_to_R(q):
     return R.reshape(3, 3)
 
 
+def validate_command(cmd) -> None:
+    """Reject a JointCommand the motor driver would not take (ValueError naming the field):
+    a negative gain would drive its joint away from the target. (The codec already rejects
+    wrong lengths and NaN/inf.)"""
+    for name in ("kp", "kd"):
+        if (np.asarray(getattr(cmd, name)) < 0).any():
+            raise ValueError(f"JointCommand.{name} must be >= 0")
+
+
 @dataclass
 class StepResult:
     state: object          # PlantState message
@@ -56,7 +68,7 @@ class StepResult:
 
 
 class PlantCore:
-    """Declared interface: ``inputs = {"tau": JointCommand}``, ``outputs = {"state", "diag"}``."""
+    """Declared interface: ``inputs = {"joint_cmd": JointCommand}``, ``outputs = {"state", "diag"}``."""
 
     inputs = {"joint_cmd": "JointCommand"}
     outputs = {"state": "PlantState", "diag": "PlantDiag"}
@@ -100,6 +112,8 @@ class PlantCore:
         if scenario.plant.friction == "fmu" and friction_model is None:
             raise ValueError("plant.friction = 'fmu' needs a friction model (see kinopush.plant.friction)")
         self.dist = [(np.array(d.force), d.start, d.start + d.duration) for d in scenario.disturbance]
+        #: external forces on the box each substep (scheduled disturbances, FMU friction)
+        self._box_forces = self.has_box and (bool(self.dist) or friction_model is not None)
         self.tick = 0
         self.tau_applied = np.zeros(len(JOINT_NAMES))
         self._f_fric_W = np.zeros(3)
@@ -127,35 +141,68 @@ class PlantCore:
         return StepResult(self._state(), self._diag(np.zeros(3), 0.0, 0.0))
 
     # -- step -----------------------------------------------------------------------------------
-    def step(self, *, tau) -> StepResult:
-        """Apply joint torques ``tau`` (N m, manifest joint order) for one tick and advance."""
+    def step_command(self, cmd) -> StepResult:
+        """Apply a JointCommand message (the motor command) for one tick and advance."""
+        kp, kd = cmd.kp, cmd.kd
+        if not (kp.any() or kd.any()):  # a pure torque command (the common case: fast path)
+            return self.step(tau=cmd.tau)
+        return self.step(tau=cmd.tau, q=cmd.q, qd=cmd.qd, kp=kp, kd=kd)
+
+    def step(self, *, tau, q=None, qd=None, kp=None, kd=None) -> StepResult:
+        """Advance one tick under the motor command (manifest joint order).
+
+        tau: feed-forward torques, N m. q (rad), qd (rad/s), kp (N m/rad), kd (N m s/rad): the
+        motor PD, as HECTOR's Unitree motor driver evaluates it: at every physics step (each
+        substep) the torque is ``tau + kp (q - q_meas) + kd (qd - qd_meas)`` from the state at
+        the start of that step, clipped to the motor limits. Without gains (None or all zero)
+        the command is a pure torque, clipped once.
+        """
         m, d = self.model, self.data
         tau = np.asarray(tau, dtype=np.float64)
-        if tau.shape != (len(JOINT_NAMES),):
-            raise ValueError(f"tau must be {len(JOINT_NAMES)} finite values")
-        # max |tau| / tau_max is NaN/inf exactly when some tau is (tau_max > 0 and finite)
-        ratio = float((np.abs(tau) / TAU_MAX).max())
-        if not math.isfinite(ratio):
-            raise ValueError(f"tau must be {len(JOINT_NAMES)} finite values")
-        # motor limits: never disabled (== np.clip(tau, -TAU_MAX, TAU_MAX), without its overhead)
-        self.tau_applied = np.minimum(np.maximum(tau, _TAU_LO), TAU_MAX)
-        d.ctrl[self._act] = self.tau_applied
+        if tau.shape != (NJ,):
+            raise ValueError(f"tau must be {NJ} finite values")
+        gains = None if kp is None and kd is None else self._gains(q, qd, kp, kd)
+        if gains is None:
+            # max |tau| / tau_max is NaN/inf exactly when some tau is (tau_max > 0 and finite)
+            ratio = float((np.abs(tau) / TAU_MAX).max())
+            if not math.isfinite(ratio):
+                raise ValueError(f"tau must be {NJ} finite values")
+            # motor limits: never disabled (== np.clip(tau, -TAU_MAX, TAU_MAX), without its overhead)
+            self.tau_applied = np.minimum(np.maximum(tau, _TAU_LO), TAU_MAX)
+            d.ctrl[self._act] = self.tau_applied
+        elif not np.isfinite(tau).all():
+            raise ValueError(f"tau must be {NJ} finite values")
+        else:
+            ratio = 0.0
+            applied_sum = np.zeros(NJ)
+        n_sub = self.sc.plant.substeps
+        f_dist = _ZERO3
         t0 = time.perf_counter()
-        f_dist = np.zeros(3)
-        for _ in range(self.sc.plant.substeps):
-            t = d.time
-            f_dist = np.zeros(3)
-            for f, t_on, t_off in self.dist:
-                if t_on <= t + 1e-12 < t_off:
-                    f_dist = f_dist + f
-            if self.has_box:
+        for _ in range(n_sub):
+            if gains is not None:
+                q_t, qd_t, kp_, kd_ = gains
+                tau_i = tau + kp_ * (q_t - d.qpos[self._jq]) + kd_ * (qd_t - d.qvel[self._jv])
+                ratio = max(ratio, float((np.abs(tau_i) / TAU_MAX).max()))
+                applied = np.minimum(np.maximum(tau_i, _TAU_LO), TAU_MAX)
+                d.ctrl[self._act] = applied
+                applied_sum += applied
+            if self.dist:
+                t = d.time
+                f_dist = np.zeros(3)
+                for f, t_on, t_off in self.dist:
+                    if t_on <= t + 1e-12 < t_off:
+                        f_dist = f_dist + f
+            if self._box_forces:  # (nothing else writes xfrc_applied: no reset needed without)
                 d.xfrc_applied[self.box_body, :] = 0.0
-                if self.dist:  # (+= zeros would leave the zeros unchanged)
+                if self.dist:
                     d.xfrc_applied[self.box_body, :3] += f_dist
                 if self.friction_model is not None:
-                    self._apply_fmu_friction(t)
+                    self._apply_fmu_friction(d.time)
             mujoco.mj_step(m, d)
         wall = time.perf_counter() - t0
+        if gains is not None:
+            # torques applied during the tick: their mean over the substeps (the one with one)
+            self.tau_applied = applied_sum if n_sub == 1 else applied_sum / n_sub
         if self.has_box and d.ncon:
             self._body_box_max = max(self._body_box_max, self._body_box_force())
         self.tick += 1
@@ -166,6 +213,23 @@ class PlantCore:
             self._ratio_max = 0.0
             self._body_box_max = 0.0
         return StepResult(self._state(), diag)
+
+    @staticmethod
+    def _gains(q, qd, kp, kd):
+        """(q, qd, kp, kd) as float64 arrays of the joints, or None when every gain is zero.
+        Raises ValueError naming the field when one is missing, of the wrong length, not
+        finite, or a gain is negative (a negative gain would drive the joint away)."""
+        out = []
+        for name, v in (("q", q), ("qd", qd), ("kp", kp), ("kd", kd)):
+            a = np.zeros(NJ) if v is None else np.asarray(v, dtype=np.float64)
+            if a.shape != (NJ,) or not np.isfinite(a).all():
+                raise ValueError(f"{name} must be {NJ} finite values")
+            out.append(a)
+        if (out[2] < 0).any() or (out[3] < 0).any():
+            raise ValueError("kp and kd must be >= 0")
+        if not (out[2].any() or out[3].any()):
+            return None
+        return tuple(out)
 
     def _body_box_force(self) -> float:
         """Sum (N) of the contact force magnitudes between the box and robot geoms other than

@@ -1,29 +1,41 @@
 """Plant service wiring: PlantCore <-> Zenoh keys (plant/state, plant/diag <- mapper/joint_cmd).
 
-Lockstep (default): publish state k, wait for joint_cmd k, step. Reproducible to the bit.
-Real-time: step on the wall clock with the latest command; count deadline misses.
+Lockstep (default): publish state k, wait for the command the coupling prescribes (Gauss-Seidel:
+the one computed from state k; Jacobi: from state k-1), step. Reproducible to the bit.
+Real time: tick k starts at wall time t0 + k dt; the plant applies the command the coupling
+prescribes if it has arrived by the latch time (Gauss-Seidel: 0.8 dt after state k went out;
+Jacobi: at once), else holds the newest earlier one and counts the tick as missed. It sleeps
+between ticks (no busy wait).
 """
 from __future__ import annotations
 
+import ctypes
 import json
 import time
 
 import numpy as np
 
+from kinopush.coupling import JACOBI, command_tick
 from kinopush.node import DONE, ERROR, READY, RUNNING, NodeContext, ServiceError
-from kinopush.plant.core import PlantCore
+from kinopush.plant.core import PlantCore, validate_command
 from kinopush.plant.friction import friction_model_for
 from kinopush.scenario import Scenario
 
 #: The plant starts ticking when these are alive (the supervisor publishes the task and records).
 REQUIRED = ("mapper", "controller", "planner", "supervisor")
+#: Real time, Gauss-Seidel: fraction of the tick the mapper has to answer a state (the rest is
+#: the plant's step and publish).
+RT_LATCH = 0.8
 
 
 def run_plant(*, scenario: Scenario, transport, core: PlantCore | None = None) -> dict:
     """Run the plant to the scenario's duration. Returns its statistics; raises ServiceError."""
     sc = scenario
     ctx = NodeContext(service="plant", run=sc.run.name, transport=transport)
-    cmd_in = ctx.inbox("mapper", "joint_cmd")
+    rt = sc.run.timing == "realtime"
+    # lockstep needs every command in order; in real time the newest wins
+    cmd_in = ctx.inbox("mapper", "joint_cmd", capacity=64 if rt else 1024, drop_oldest=rt,
+                       validate=validate_command)
     core = core or PlantCore(scenario=sc, friction_model=friction_model_for(sc))
     ctx.declare_alive()
     ctx.status(READY, "waiting for services")
@@ -35,17 +47,19 @@ def run_plant(*, scenario: Scenario, transport, core: PlantCore | None = None) -
         ctx.publish("diag", r.diag)
         ctx.status(RUNNING, "running", tick=0)
         ctx.start_heartbeat()
-        if sc.run.timing == "lockstep":
-            _lockstep(ctx, core, sc, r, cmd_in, stats)
+        if rt:
+            _realtime(ctx, core, sc, r, cmd_in, stats)
         else:
-            _realtime(ctx, core, sc, cmd_in, stats)
+            _lockstep(ctx, core, sc, r, cmd_in, stats)
     except ServiceError as exc:
         ctx.status(ERROR, f"{exc.service}: {exc}")
         ctx.stop.set()
+        ctx.close()
         raise
     except BaseException as exc:
         ctx.status(ERROR, f"plant: {type(exc).__name__}: {exc}")
         ctx.stop.set()
+        ctx.close()
         raise
     wait = np.asarray(stats.pop("wait_s")) * 1e3
     if wait.size:
@@ -53,6 +67,7 @@ def run_plant(*, scenario: Scenario, transport, core: PlantCore | None = None) -
     stats["dropped"] = ctx.dropped
     ctx.status(DONE, json.dumps(stats), tick=core.tick)
     ctx.stop.set()
+    ctx.close()
     return stats
 
 
@@ -62,54 +77,105 @@ def _check_lost(ctx: NodeContext) -> None:
         raise ServiceError(f"{svc} lost liveliness (process died or disconnected)", service=svc)
 
 
+def _wait_command(ctx, sc, r, cmd_in, k: int, need: int):
+    """The JointCommand of tick ``need`` (lockstep), re-publishing state 0 while tick 0 waits."""
+    limit = sc.run.startup_timeout if k == 0 else sc.run.timeout
+    deadline = time.monotonic() + limit
+    while True:
+        cmd = cmd_in.wait_tick(need, min(0.25, limit), stop=ctx.interrupt)
+        _check_lost(ctx)
+        if cmd is not None:
+            return cmd
+        if time.monotonic() > deadline:
+            missing = [s for s in REQUIRED if not ctx.alive.get(s)]
+            who = missing[0] if missing else "mapper"
+            raise ServiceError(f"no mapper/joint_cmd for tick {need} within {limit:.2f} s"
+                               + (f"; not alive: {', '.join(missing)}" if missing else ""),
+                               service=who)
+        if k == 0:  # the first state may have raced a subscription: publish it again (idempotent)
+            ctx.publish("state", r.state)
+
+
 def _lockstep(ctx, core, sc, r, cmd_in, stats) -> None:
-    timeout = sc.run.timeout
+    coupling = sc.run.coupling
+    waits = stats["wait_s"]
+    t_loop = None
     for k in range(sc.n_ticks):
         t_pub = time.perf_counter()
-        limit = sc.run.startup_timeout if k == 0 else timeout
-        deadline = time.monotonic() + limit
-        cmd = None
-        while cmd is None:
-            cmd = cmd_in.wait_tick(k, min(0.25, limit))
-            _check_lost(ctx)
-            if cmd is None:
-                if time.monotonic() > deadline:
-                    missing = [s for s in REQUIRED if not ctx.alive.get(s)]
-                    who = missing[0] if missing else "mapper"
-                    raise ServiceError(f"no mapper/joint_cmd for tick {k} within {limit:.2f} s"
-                                       + (f"; not alive: {', '.join(missing)}" if missing else ""),
-                                       service=who)
-                # the first state may have raced a subscription: publish it again (idempotent)
-                ctx.publish("state", r.state)
-        stats["wait_s"].append(time.perf_counter() - t_pub)
-        cmd_in.discard_upto(k)
-        r = core.step(tau=cmd.tau)
+        if k == 1:
+            t_loop = t_pub
+        need = command_tick(k, coupling)
+        cmd = _wait_command(ctx, sc, r, cmd_in, k, need)
+        waits.append(time.perf_counter() - t_pub)
+        cmd_in.discard_upto(need)
+        r = core.step_command(cmd)
         ctx.publish("state", r.state)
         if r.diag is not None:
             ctx.publish("diag", r.diag)
         if k % 1000 == 0:
             ctx.set_tick(k)
+    if t_loop is not None:  # ticks 1..N-1: the steady state (tick 0 waits for the plan)
+        stats["loop_s"] = time.perf_counter() - t_loop
 
 
-def _realtime(ctx, core, sc, cmd_in, stats) -> None:
+def _timer_slack(ns: int) -> None:
+    """Linux: this thread's timer slack (default 50 us: sleeps end up to that late)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(29, ns, 0, 0, 0)  # PR_SET_TIMERSLACK
+    except (OSError, AttributeError):
+        pass
+
+
+def _sleep_until(t: float) -> None:
+    left = t - time.perf_counter()
+    if left > 0:
+        time.sleep(left)
+
+
+def _realtime(ctx, core, sc, r, cmd_in, stats) -> None:
     dt = sc.plant.dt
+    coupling = sc.run.coupling
+    latch = 0.0 if coupling == JACOBI else RT_LATCH * dt
+    _timer_slack(1000)
+    # start-up: the first command (controller and mapper warm, the plan fetched) starts the clock
+    cmd = _wait_command(ctx, sc, r, cmd_in, 0, 0)
+    late = overrun = missed = 0
+    lateness = []  # s, how late each state went out
     t0 = time.perf_counter()
     for k in range(sc.n_ticks):
+        miss = False
+        if k:
+            _sleep_until(t0 + k * dt + latch)
+            need = command_tick(k, coupling)
+            got = cmd_in.wait_tick(need, 0.0)
+            if got is not None:
+                cmd = got
+            else:  # not in time: hold the newest command that did come (a motor driver holds too)
+                late += 1
+                miss = True
+                newest = cmd_in.latest
+                if newest is not None and newest.tick > cmd.tick:
+                    cmd = newest
+            cmd_in.discard_upto(need)
+        r = core.step_command(cmd)
         target = t0 + (k + 1) * dt
-        cmd = cmd_in.latest
-        tau = cmd.tau if cmd is not None else np.zeros(16)
-        r = core.step(tau=tau)
+        if time.perf_counter() > target + 0.5 * dt:
+            overrun += 1  # the plant itself fell behind the wall clock
+            miss = True
+        else:
+            _sleep_until(target)
         ctx.publish("state", r.state)
+        lateness.append(max(0.0, time.perf_counter() - target))
         if r.diag is not None:
             ctx.publish("diag", r.diag)
+        missed += miss
         _check_lost(ctx)
-        now = time.perf_counter()
-        if now > target:
-            stats["deadline_misses"] += 1
-        else:
-            time.sleep(max(0.0, target - now - 5e-5))
-            while time.perf_counter() < target:
-                pass
         if k % 1000 == 0:
             ctx.set_tick(k)
     stats["wall_s"] = time.perf_counter() - t0
+    stats["late_commands"] = late
+    stats["overruns"] = overrun
+    stats["deadline_misses"] = missed
+    a = np.asarray(lateness) * 1e3
+    stats["state_lateness_ms"] = {"median": float(np.median(a)), "p99": float(np.percentile(a, 99)),
+                                  "max": float(a.max())}

@@ -1,0 +1,61 @@
+"""The motor-level command (JointCommand v2: q, qd, kp, kd, tau per joint) and the couplings."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kinopush.mapper.core import MapperCore
+from kinopush.models import TAU_MAX
+from kinopush.runner import run_inprocess
+from kinopush.scenario import load_scenario
+from kinopush.summary import trajectory_arrays
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_motor_command_gives_the_torque_at_its_state_with_swing_and_hand_gains():
+    """mapper.command = motor_pd: at the state the command was computed from, the plant's motor
+    PD gives the pure-torque mapper's torque; the stance legs get no gains, the swing leg and
+    the arms get positive ones."""
+    sc = load_scenario(ROOT / "scenarios" / "push_10kg.toml").with_overrides(run={"duration": 3.5})
+    r = run_inprocess(sc)
+    torque = MapperCore(scenario=sc)
+    motor = MapperCore(scenario=sc.with_overrides(mapper={"command": "motor_pd"}))
+    dec = sc.decimation
+    swing_seen = 0
+    for k, st in enumerate(r.states[:-1]):
+        w = r.wrenches[k // dec]
+        ct, cm = torque.step(state=st, wrench=w), motor.step(state=st, wrench=w)
+        assert not (ct.kp.any() or ct.kd.any())
+        pd = np.clip(cm.tau + cm.kp * (cm.q - st.q) + cm.kd * (cm.qd - st.qd), -TAU_MAX, TAU_MAX)
+        np.testing.assert_allclose(pd, ct.tau, rtol=0, atol=1e-9)
+        assert np.all(cm.kp >= 0) and np.all(cm.kd >= 0)
+        for leg in (0, 1):
+            j = slice(5 * leg, 5 * leg + 5)
+            if w.stance[leg] > 0.5:
+                assert not (cm.kp[j].any() or cm.kd[j].any())
+            else:
+                assert np.all(cm.kp[j] > 0) and np.any(cm.kd[j] > 0)
+                swing_seen += 1
+        assert np.all(cm.kd[10:] > 0)  # the arms: hand PD and joint damping
+    assert swing_seen > 500
+
+
+@pytest.mark.slow
+def test_push_10kg_with_the_motor_command_in_jacobi_coupling():
+    """Both new settings together (one tick of delay, joint gains on the swing legs and hands):
+    the 10 kg push still moves the box >= 2 m straight, upright, torques within the limits,
+    only the hands touch the box."""
+    from kinopush.sweep import BODY_TOUCH_N
+
+    sc = load_scenario(ROOT / "scenarios" / "push_10kg.toml").with_overrides(
+        run={"coupling": "jacobi"}, mapper={"command": "motor_pd"})
+    r = run_inprocess(sc)
+    a = trajectory_arrays(r.states, r.diags)
+    d = a["p_WO"][-1, :2] - a["p_WO"][0, :2]
+    assert d[0] >= 2.0 and abs(d[1]) < 0.1
+    assert np.degrees(np.max(np.abs(a["yaw_WO"]))) < 5.0
+    z = a["p_WB"][:, 2]
+    assert np.max(np.abs(z - z[0])) < 0.05 and np.degrees(np.max(np.abs(a["rpy_WB"][:, :2]))) < 10.0
+    assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
+    assert np.max(a["f_body_box_N"]) < BODY_TOUCH_N
