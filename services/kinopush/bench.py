@@ -25,54 +25,318 @@ def _scenario(path, duration, **over):
     return sc.with_overrides(**o) if o else sc
 
 
+def _ms(a) -> dict:
+    a = np.asarray(a, dtype=float) * 1e3
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)),
+            "p99": float(np.percentile(a, 99)), "n": int(a.size)}
+
+
+# --------------------------------------------------------------------------- bare round trip
+#: bytes of the ping and the pong: a PlantState and a JointCommand (v2) frame
+PING_BYTES, PONG_BYTES = 640, 680
+
+
+def _pingpong_child(role: str, endpoint: str, n: int) -> None:
+    """One side of the bare round trip, a peer of the router at ``endpoint`` (as a service is):
+    Zenoh publisher (express, reliable, block) + pulled channel, nothing else. The ping's
+    sequence number leads each frame; the pong echoes it (-1 ends)."""
+    import struct
+    import time
+
+    from kinopush.transport import ZenohTransport
+
+    t = ZenohTransport(connect=[endpoint], mode="peer", listen=["tcp/127.0.0.1:0"])
+    me, other = ("ping", "pong") if role == "ping" else ("pong", "ping")
+    ch = t.channel(f"kinopush/_bench/{other}", capacity=256)
+    key = f"kinopush/_bench/{me}"
+    pad = bytes((PING_BYTES if role == "ping" else PONG_BYTES) - 8)
+    if role == "pong":
+        while True:
+            p = ch.recv()
+            if p is None:
+                continue
+            seq = struct.unpack_from("<q", p)[0]
+            if seq < 0:
+                break
+            t.publish(key, p[:8] + pad)
+    else:
+        # hand-shake: until the pong's subscription and ours are up, frames may be lost
+        deadline = time.monotonic() + 60.0
+        got = None
+        while got is None and time.monotonic() < deadline:
+            t.publish(key, struct.pack("<q", 0) + pad)
+            time.sleep(0.05)
+            while (p := ch.try_recv()) is not None:
+                got = p
+        warm, rtt = 500, []
+        for i in range(1, n + warm + 1):
+            a = time.perf_counter()
+            t.publish(key, struct.pack("<q", i) + pad)
+            while True:
+                p = ch.recv()
+                if p is not None and struct.unpack_from("<q", p)[0] == i:
+                    break
+            rtt.append(time.perf_counter() - a)
+        t.publish(key, struct.pack("<q", -1) + pad)
+        time.sleep(0.1)
+        print(json.dumps(_ms(rtt[warm:])), flush=True)
+    t.close()
+
+
+def bare_round_trip(*, n: int = 5000, timeout: float = 120.0) -> dict:
+    """Median/p95/p99 (ms) of a bare zenoh-python round trip between two processes, both peers
+    of a router in this process (the topology of ``kinopush run``), same transport settings."""
+    import subprocess
+    import sys
+
+    from kinopush.launcher import free_port
+    from kinopush.transport import ZenohTransport
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = ZenohTransport(mode="router", listen=[ep])
+    try:
+        cmd = [sys.executable, "-m", "kinopush.bench", "pingpong"]
+        pong = subprocess.Popen(cmd + ["pong", ep, str(n)], stdout=subprocess.DEVNULL)
+        ping = subprocess.run(cmd + ["ping", ep, str(n)], capture_output=True, text=True,
+                              timeout=timeout)
+        pong.wait(timeout=10)
+        if ping.returncode != 0:
+            raise RuntimeError(f"round-trip benchmark failed: {ping.stderr[-2000:]}")
+        return json.loads(ping.stdout.strip().splitlines()[-1])
+    finally:
+        router.close()
+
+
+# --------------------------------------------------------------------------- bench run
 def main_bench_run(argv=None) -> int:
-    """Real-time factor of a scenario through both runners + per-tick transport overhead."""
+    """Real-time factor through the in-process runner and the multi-process run per coupling,
+    the bare Zenoh round trip, and the per-tick overhead as a multiple of it (one run)."""
     from kinopush.launcher import run_multiprocess
     from kinopush.runner import run_inprocess
+    from kinopush.scenario import COUPLINGS
 
     ap = argparse.ArgumentParser(prog="kinopush bench run")
     ap.add_argument("--scenario", default=str(ROOT_SCENARIO))
     ap.add_argument("--duration", type=float, default=None, help="override run.duration, s")
-    ap.add_argument("--repeat", type=int, default=1)
+    ap.add_argument("--repeat", type=int, default=1, help="runs per runner (medians are printed)")
+    ap.add_argument("--couplings", default=",".join(COUPLINGS),
+                    help=f"comma-separated, of {', '.join(COUPLINGS)}")
+    ap.add_argument("--mapper-command", choices=("torque", "motor_pd"), default=None,
+                    help="override mapper.command")
+    ap.add_argument("--round-trips", type=int, default=5000)
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
-    sc = _scenario(a.scenario, a.duration)
-    rows = {"inprocess": [], "multiprocess": []}
-    overhead, waits = [], []
+    couplings = [c.strip() for c in a.couplings.split(",") if c.strip()]
+    for c in couplings:
+        if c not in COUPLINGS:
+            print(f"kinopush bench run: --couplings: {c!r} is not one of {list(COUPLINGS)}")
+            return 2
+    over = {"mapper": {"command": a.mapper_command}} if a.mapper_command else {}
+    base = _scenario(a.scenario, a.duration, **over)
+    rtt = [bare_round_trip(n=a.round_trips)]
+    ip_runs, mp_runs = [], {c: [] for c in couplings}
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(a.repeat):
-            ip = run_inprocess(sc, run_dir=Path(tmp) / f"ip{i}")
-            rows["inprocess"].append(ip.rtf)
-            s = run_multiprocess(sc, run_dir=Path(tmp) / f"mp{i}")
-            rows["multiprocess"].append(s["real_time_factor"])
-            if s.get("transport_overhead_ms"):
-                overhead.append(s["transport_overhead_ms"])
-                waits.append(s.get("plant_cmd_wait_ms"))
-            timings = ip.timings
+            ip = run_inprocess(base, run_dir=Path(tmp) / f"ip{i}")
+            ip_runs.append({"rtf": ip.rtf, "tick_ms": ip.loop_s / max(1, ip.ticks - 1) * 1e3,
+                            "timings": ip.timings})
+            for c in couplings:
+                sc = base.with_overrides(run={"coupling": c})
+                s = run_multiprocess(sc, run_dir=Path(tmp) / f"mp{i}{c}")
+                mp_runs[c].append({"rtf": s["real_time_factor"],
+                                   "tick_ms": s["plant_loop_s"] / max(1, s["ticks"] - 1) * 1e3,
+                                   "cmd_wait_ms": s.get("plant_cmd_wait_ms"),
+                                   "mapper_ms": s.get("mapper_compute_ms"),
+                                   "controller_ms": s.get("controller_compute_ms")})
+    rtt.append(bare_round_trip(n=a.round_trips))
+    rt_ms = float(np.median([r["median"] for r in rtt]))
+    ip_tick = float(np.median([r["tick_ms"] for r in ip_runs]))
+    dec = base.decimation
+    t = ip_runs[-1]["timings"]
     out = {
-        "scenario": sc.run.name, "sim_time_s": sc.run.duration, "repeat": a.repeat,
-        "rtf_inprocess": float(np.median(rows["inprocess"])),
-        "rtf_multiprocess_lockstep": float(np.median(rows["multiprocess"])),
-        "per_tick_transport_overhead_ms": {
-            "median": float(np.median([o["median"] for o in overhead])) if overhead else None,
-            "p99": float(np.median([o["p99"] for o in overhead])) if overhead else None},
-        "plant_cmd_wait_ms": waits[-1] if waits else None,
-        "inprocess_core_ms": timings,
-        "targets": {"rtf_multiprocess_lockstep": 2.0, "rtf_inprocess": 10.0},
+        "scenario": base.run.name, "sim_time_s": base.run.duration, "repeat": a.repeat,
+        "mapper_command": base.mapper.command,
+        "round_trip_ms": {"before": rtt[0], "after": rtt[1], "median": rt_ms},
+        "inprocess": {"rtf": float(np.median([r["rtf"] for r in ip_runs])), "tick_ms": ip_tick,
+                      "rtf_steady": base.plant.dt * 1e3 / ip_tick,
+                      "per_tick_ms": {"plant": t["plant"]["median_ms"], "mapper": t["mapper"]["median_ms"],
+                                      "controller": t["controller"]["median_ms"] / dec},
+                      "core_ms": t},
+        "multiprocess": {},
+        "targets": {"overhead_round_trips": {"gauss-seidel": 1.5, "jacobi": 1.0}, "rtf_inprocess": 6.0},
     }
+    for c, runs in mp_runs.items():
+        tick = float(np.median([r["tick_ms"] for r in runs]))
+        out["multiprocess"][c] = {
+            "rtf": float(np.median([r["rtf"] for r in runs])), "tick_ms": tick,
+            "rtf_steady": base.plant.dt * 1e3 / tick,
+            "overhead_ms": tick - ip_tick, "overhead_round_trips": (tick - ip_tick) / rt_ms,
+            "plant_cmd_wait_ms": runs[-1]["cmd_wait_ms"], "mapper_compute_ms": runs[-1]["mapper_ms"],
+            "controller_compute_ms": runs[-1]["controller_ms"]}
     if a.json:
         print(json.dumps(out, indent=2))
         return 0
-    print(f"benchmark: {sc.run.name}, {sc.run.duration:.1f} s simulated, {a.repeat} run(s) per runner")
-    print(f"  in-process runner        real-time factor {out['rtf_inprocess']:6.2f}x   (target >= 10x)")
-    print(f"  multi-process lockstep   real-time factor {out['rtf_multiprocess_lockstep']:6.2f}x   (target >= 2x)")
-    o = out["per_tick_transport_overhead_ms"]
-    if o["median"] is not None:
-        print(f"  per-tick transport overhead (plant's wait for joint_cmd minus mapper compute): "
-              f"median {o['median']:.3f} ms, p99 {o['p99']:.3f} ms")
-    for name, t in timings.items():
-        if t:
-            print(f"  in-process {name:<10s} step: median {t['median_ms']:.3f} ms, p99 {t['p99_ms']:.3f} ms (n={t['n']})")
+    print(f"benchmark: {base.run.name}, {base.run.duration:.1f} s simulated, {a.repeat} run(s) per "
+          f"runner, mapper.command = {base.mapper.command}")
+    r0, r1 = rtt
+    print(f"  bare Zenoh round trip (2 processes)   median {rt_ms:.3f} ms   (before {r0['median']:.3f} / "
+          f"after {r1['median']:.3f}; p99 {r0['p99']:.3f} / {r1['p99']:.3f} ms)")
+    ipo = out["inprocess"]
+    print(f"  in-process runner        RTF {ipo['rtf']:6.2f}x   steady {ipo['rtf_steady']:6.2f}x   "
+          f"tick {ip_tick:.4f} ms   (target >= 6x)")
+    pt = ipo["per_tick_ms"]
+    print(f"      per tick: plant {pt['plant']:.4f} ms, mapper {pt['mapper']:.4f} ms, controller "
+          f"{pt['controller']:.4f} ms ({t['controller']['median_ms']:.3f} ms at 1/{dec})")
+    for c, m in out["multiprocess"].items():
+        tgt = out["targets"]["overhead_round_trips"][c]
+        print(f"  multi-process {c:<12s} RTF {m['rtf']:6.2f}x   steady {m['rtf_steady']:6.2f}x   "
+              f"tick {m['tick_ms']:.4f} ms   overhead {m['overhead_ms']:.4f} ms = "
+              f"{m['overhead_round_trips']:.2f} round trips (target <= {tgt})")
+    print("  docker compose: pending (issue 12's compose script has not landed)")
+    return 0
+
+
+def _thread_stats(pid: int) -> dict:
+    """{tid: (name, cpu_s, run-queue wait_s, voluntary switches, involuntary switches)} of a
+    process's threads (Linux /proc)."""
+    import os
+
+    out = {}
+    try:
+        tids = os.listdir(f"/proc/{pid}/task")
+    except FileNotFoundError:
+        return out
+    for tid in tids:
+        base = f"/proc/{pid}/task/{tid}"
+        try:
+            name = "main" if int(tid) == pid else open(f"{base}/comm").read().strip()
+            run_ns, wait_ns, _ = map(int, open(f"{base}/schedstat").read().split())
+            st = open(f"{base}/status").read()
+            vol = int(st.split("\nvoluntary_ctxt_switches:")[1].split()[0])
+            inv = int(st.split("\nnonvoluntary_ctxt_switches:")[1].split()[0])
+        except (FileNotFoundError, ProcessLookupError, IndexError, ValueError):
+            continue
+        out[tid] = (name, run_ns * 1e-9, wait_ns * 1e-9, vol, inv)
+    return out
+
+
+def trace_run(sc, *, window: float = 3.0, warmup_bytes: int = 3_000_000) -> dict:
+    """Per process and thread of a multi-process run: CPU, run-queue wait and wake-ups (voluntary
+    context switches) per tick over a steady-state window (Linux /proc)."""
+    import os
+    import threading
+    import time
+
+    from kinopush.launcher import run_multiprocess
+
+    res = {}
+
+    def on_start(procs):
+        def go():
+            mcap = run_dir / "run.mcap"
+            while not (mcap.exists() and mcap.stat().st_size > warmup_bytes):
+                if any(p.poll() is not None for p in procs.values()):
+                    return
+                time.sleep(0.05)
+            pids = {n: p.pid for n, p in procs.items()}
+            pids["supervisor"] = os.getpid()
+            a = {n: _thread_stats(p) for n, p in pids.items()}
+            t0 = time.monotonic()
+            time.sleep(window)
+            b = {n: _thread_stats(p) for n, p in pids.items()}
+            res["window_s"] = time.monotonic() - t0
+            res["procs"] = {n: {"threads": len(b[n]), "rows": [
+                (v[0],) + tuple(x - y for x, y in zip(v[1:], a[n][tid][1:]))
+                for tid, v in b[n].items() if tid in a[n]]} for n in pids}
+        threading.Thread(target=go, daemon=True).start()
+
+    with tempfile.TemporaryDirectory() as tmp:
+        run_dir = Path(tmp)
+        s = run_multiprocess(sc, run_dir=run_dir, on_start=on_start)
+    res["ticks_per_s"] = s["ticks"] / s["wall_time_s"]
+    res["summary"] = s
+    return res
+
+
+def main_bench_trace(argv=None) -> int:
+    """Where a tick's time goes across the processes: CPU, run-queue wait and wake-ups per tick."""
+    ap = argparse.ArgumentParser(prog="kinopush bench trace")
+    ap.add_argument("--scenario", default=str(SHARE_DIR / "scenarios" / "push_10kg.toml"))
+    ap.add_argument("--duration", type=float, default=6.0)
+    ap.add_argument("--coupling", choices=("gauss-seidel", "jacobi"), default="gauss-seidel")
+    ap.add_argument("--timing", choices=("lockstep", "realtime"), default="lockstep")
+    ap.add_argument("--window", type=float, default=3.0, help="s of the steady state traced")
+    a = ap.parse_args(argv)
+    sc = _scenario(a.scenario, a.duration, run={"duration": a.duration, "coupling": a.coupling,
+                                                "timing": a.timing})
+    r = trace_run(sc, window=a.window)
+    if "procs" not in r:
+        print("kinopush bench trace: the run ended before the trace window")
+        return 1
+    s = r["summary"]
+    ticks = r["ticks_per_s"] * r["window_s"]
+    print(f"trace: {sc.run.name}, {a.coupling}, {a.timing}: {s['ticks']} ticks at {r['ticks_per_s']:.0f}"
+          f" ticks/s (RTF {s['real_time_factor']:.2f}); window {r['window_s']:.2f} s = {ticks:.0f} ticks")
+    print("  per tick: CPU us, run-queue wait us, wake-ups (voluntary switches), preemptions")
+    tot = [0.0, 0.0, 0.0, 0.0]
+    for name, p in r["procs"].items():
+        rows = p["rows"]
+        sums = [sum(x[i] for x in rows) for i in range(1, 5)]
+        tot = [x + y for x, y in zip(tot, sums)]
+        print(f"  {name:<11s} {p['threads']:3d} threads  CPU {sums[0] / ticks * 1e6:7.1f}  wait "
+              f"{sums[1] / ticks * 1e6:7.1f}  wake-ups {sums[2] / ticks:5.2f}  preempted {sums[3] / ticks:5.2f}"
+              f"   ({sums[0] / r['window_s'] * 100:4.1f} % of a core)")
+        agg = {}
+        for row in rows:
+            g = agg.setdefault(row[0], [0, 0.0, 0.0, 0, 0])
+            g[0] += 1
+            for i in range(1, 5):
+                g[i] += row[i]
+        for tname, g in sorted(agg.items(), key=lambda x: -x[1][1]):
+            if g[1] / ticks * 1e6 >= 0.5 or g[3] / ticks >= 0.01:
+                print(f"      {tname:<18s} x{g[0]:<2d} CPU {g[1] / ticks * 1e6:7.1f}  wait {g[2] / ticks * 1e6:7.1f}"
+                      f"  wake-ups {g[3] / ticks:5.2f}  preempted {g[4] / ticks:5.2f}")
+    print(f"  all         CPU {tot[0] / ticks * 1e6:7.1f} us/tick ({tot[0] / r['window_s']:.2f} cores), "
+          f"wake-ups {tot[2] / ticks:.2f}/tick")
+    return 0
+
+
+def main_bench_soak(argv=None) -> int:
+    """Real-time soak: walking in place for minutes in real time; deadline misses, no fall."""
+    from kinopush.launcher import run_multiprocess
+
+    ap = argparse.ArgumentParser(prog="kinopush bench soak")
+    ap.add_argument("--scenario", default=str(SHARE_DIR / "scenarios" / "walk_in_place.toml"))
+    ap.add_argument("--minutes", type=float, default=10.0)
+    ap.add_argument("--coupling", choices=("gauss-seidel", "jacobi"), default="gauss-seidel")
+    ap.add_argument("--out", default=None, help="keep the run here (default: a temporary directory)")
+    a = ap.parse_args(argv)
+    sc = _scenario(a.scenario, a.minutes * 60.0, run={"duration": a.minutes * 60.0,
+                                                       "timing": "realtime", "coupling": a.coupling})
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(a.out) if a.out else Path(tmp)
+        s = run_multiprocess(sc, run_dir=out / sc.run.name)
+    miss = s.get("deadline_misses") or 0
+    ratio = miss / max(1, s["ticks"])
+    print(f"soak: {sc.run.name}, {a.minutes:g} min real time ({a.coupling}): {s['ticks']} ticks, "
+          f"RTF {s['real_time_factor']:.3f}")
+    print(f"  deadline misses {miss} ({ratio * 100:.3f} % of ticks; target < 1 %): late commands "
+          f"{s.get('late_commands')}, plant overruns {s.get('overruns')}")
+    if s.get("state_lateness_ms"):
+        lt = s["state_lateness_ms"]
+        print(f"  state publication lateness: median {lt['median']:.3f} ms, p99 {lt['p99']:.3f} ms, max {lt['max']:.3f} ms")
+    for n in ("controller", "mapper"):
+        c = s.get(f"{n}_compute_ms")
+        if c:
+            print(f"  {n} compute: median {c['median_ms']:.3f} ms, p99 {c['p99_ms']:.3f} ms")
+    print(f"  fell: {s['fell']}   trunk height max |dz| {s['trunk_height_max_dev_m']:.3f} m   roll/pitch max "
+          f"{s['trunk_roll_max_deg']:.2f} / {s['trunk_pitch_max_deg']:.2f} deg")
+    return 0 if ratio < 0.01 and not s["fell"] else 1
+
+
+def _pingpong_main(argv) -> int:
+    role, endpoint, n = argv[0], argv[1], int(argv[2])
+    _pingpong_child(role, endpoint, n)
     return 0
 
 
@@ -95,3 +359,10 @@ def main_bench_fmu(argv=None) -> int:
     b = bench_friction(20000)
     print(f"  FMU call alone: {json.dumps(b)}")
     return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    if len(sys.argv) > 1 and sys.argv[1] == "pingpong":
+        sys.exit(_pingpong_main(sys.argv[2:]))
