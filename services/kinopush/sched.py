@@ -20,6 +20,17 @@ RT_PRIORITY = {"plant": 30, "mapper": 29, "controller": 28}
 RT_NICE = -5
 
 
+def _pin(service: str) -> str:
+    """The plant and the mapper share one CPU, the controller gets another (at least 2 CPUs)."""
+    import os as _os
+    cpus = sorted(_os.sched_getaffinity(0))
+    if len(cpus) < 2 or service not in ("plant", "mapper", "controller"):
+        return ""
+    cpu = cpus[0] if service in ("plant", "mapper") else cpus[1]
+    _os.sched_setaffinity(0, {cpu})
+    return f", CPU {cpu}"
+
+
 def realtime_scheduling(service: str) -> str:
     """Give this thread (and the threads it starts afterwards) the service's real-time
     scheduling; returns what was applied: "SCHED_FIFO N", "nice N" or "default"."""
@@ -28,7 +39,7 @@ def realtime_scheduling(service: str) -> str:
         return "default"
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-        return f"SCHED_FIFO {prio}"
+        return f"SCHED_FIFO {prio}" + (_pin(service) if os.environ.get("KP_PIN") == "1" else "")
     except (OSError, AttributeError):
         pass
     try:

@@ -151,12 +151,18 @@ def main_report(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="4 s per run (smoke test)")
     ap.add_argument("--only", nargs="*", default=None, help="run names containing these strings")
     ap.add_argument("--scenarios", default=str(SHARE_DIR / "scenarios"))
+    ap.add_argument("--coupling", choices=("gauss-seidel", "jacobi"), help="override run.coupling")
+    ap.add_argument("--mapper-command", choices=("torque", "motor_pd"), help="override mapper.command")
     a = ap.parse_args(argv)
+    variant = {k: v for k, v in (("run", {"coupling": a.coupling}),
+                                 ("mapper", {"command": a.mapper_command})) if next(iter(v.values()))}
     rows = []
     for name, fn, ov in _runs(a.quick):
         if a.only and not any(s in name for s in a.only):
             continue
         sc = load_scenario(Path(a.scenarios) / fn)
+        if variant:
+            sc = sc.with_overrides(**variant)
         if ov:
             sc = sc.with_overrides(**ov)
         r = run_inprocess(sc)

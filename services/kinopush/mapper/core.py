@@ -82,7 +82,8 @@ class MapperCore:
         self.last = {}
         #: motor-level command (joint targets and gains for the swing legs and hands), or None:
         #: pure torques
-        self.joint_pd = JointPD() if scenario.mapper.command == "motor_pd" else None
+        self.joint_pd = JointPD(kp_swing=self.kp_sw, kd_swing=self.kd_sw, kp_rot=kp_rot, kd_rot=kd_rot,
+                                kp_hand=kp_hand, kd_hand=kd_hand) if scenario.mapper.command == "motor_pd" else None
 
     def step(self, *, state, wrench, plan=None):
         r = self.robot
@@ -103,8 +104,17 @@ class MapperCore:
         stance = [int(round(x)) for x in np.asarray(wrench.stance).tolist()]
         T = float(wrench.gait_period)
         if T > 0:
-            phase = (float(wrench.phase) + (state.tick - wrench.tick) * self.dt / T) % 1.0
-            s_sw = (phase % 0.5) / 0.5
+            phase0 = float(wrench.phase)
+            phase = phase0 + (state.tick - wrench.tick) * self.dt / T
+            if phase >= (math.floor(phase0 * 2.0) + 1) * 0.5:
+                # past the end of the wrench's half gait cycle: its stance flags are stale (a
+                # wrench one tick old in Jacobi coupling, a late one in real time). Hold the
+                # swing at its end (the touchdown target) until a wrench with the new stance
+                # comes; restarting the swing from the lift-off point kicked the leg back.
+                s_sw = 1.0
+            else:
+                phase %= 1.0
+                s_sw = (phase % 0.5) / 0.5
         else:
             phase, s_sw = 0.0, 0.0
         need_com = 0 in stance
@@ -164,8 +174,7 @@ class MapperCore:
                 M = self.kp_rot * e - self.kd_rot * vel.angular
                 tau[5 * m:5 * m + 5] += J.T @ np.concatenate([F, M])
                 if jpd is not None:
-                    jpd.add_swing(5 * m, J, pd - p, vd - vel.linear, e, vel.angular,
-                                  kp=self.kp_sw, kd=self.kd_sw, kp_rot=self.kp_rot, kd_rot=self.kd_rot)
+                    jpd.add_swing(5 * m, J, pd - p, vd - vel.linear, e, vel.angular)
                 self.last[f"swing_{s}"] = (pd, p.copy())
         self.prev_stance = stance
         p_hd = np.asarray(wrench.p_hand_des_W).reshape(2, 3)
@@ -189,12 +198,12 @@ class MapperCore:
             F = Ff + Fpd
             tau[10 + 3 * n:13 + 3 * n] += J.T @ F
             if jpd is not None:
-                jpd.add_hand(10 + 3 * n, J, p_hd[n] - p, vh, kp=self.kp_h, kd=self.kd_h,
+                jpd.add_hand(10 + 3 * n, J, p_hd[n] - p, vh,
                              scale=min(1.0, self.f_pd_max / npd) if npd else 1.0,
                              normal=nrm if fn > 1.0 and self.hand_tangential_pd < 1.0 else None,
                              tangential=self.hand_tangential_pd)
         tau[10:] -= 0.3 * np.asarray(state.qd)[10:]
         if jpd is not None:
-            jpd.add_joint_damping(slice(10, NJ), 0.3, state.qd)
+            jpd.add_joint_damping(slice(10, NJ), 0.3, np.asarray(state.qd))
             return jpd.command(int(state.tick), tau, state.q, state.qd)
         return torque_command(int(state.tick), tau)

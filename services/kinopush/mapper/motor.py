@@ -30,83 +30,86 @@ def torque_command(tick: int, tau) -> object:
 
 
 class JointPD:
-    """Turns Cartesian PD terms of the swing feet and the hands into the motor command's joint
+    """Turns the Cartesian PD terms of the swing feet and the hands into the motor command's joint
     targets and gains (``MapperConfig.command = "motor_pd"``).
 
     For a limb with Jacobian ``J`` (its joint columns) and a Cartesian law whose stiffness part
-    is ``F_P = K_P e`` and damping part ``F_D = K_D e_dot`` (diagonal or projected gains), the
-    joint gains are the diagonals of ``J^T K_P J`` and ``J^T K_D J`` (what a motor PD can
-    represent of the joint-space stiffness), and the targets are where those diagonal springs
-    give the same torques: ``q* = q + (J^T F_P) / kp``, ``qd* = qd + (J^T F_D) / kd``. The
-    feed-forward torque is the rest. So the plant's motor PD, evaluated at the state the command
-    was computed from, gives the Cartesian law's torque; evaluated later (a Jacobi tick, a late
-    command in real time) it keeps pulling the limb toward the target with the limb's own
-    stiffness instead of holding a stale torque.
+    is ``F_P = K_P e`` and damping part ``F_D = K_D e_dot``, the joint gains are the diagonals of
+    ``J^T K_P J`` and ``J^T K_D J`` (what a motor PD can represent of the joint-space stiffness),
+    and the targets are where those diagonal springs give the same torques:
+    ``q* = q + (J^T F_P) / kp``, ``qd* = qd + (J^T F_D) / kd``. The feed-forward torque is the
+    rest. So the plant's motor PD, evaluated at the state the command was computed from, gives
+    the Cartesian law's torque; evaluated later (a Jacobi tick, a late command in real time) it
+    keeps pulling the limb toward its target with the limb's own stiffness instead of holding a
+    stale torque.
+
+    Gains: swing foot position kp_swing, kd_swing (3,), orientation kp_rot, kd_rot; hand kp_hand,
+    kd_hand (scaled by the PD force clip and projected like the hybrid force/position control).
     """
 
     #: N m/rad, N m s/rad: below this a joint gets no gain (its torque stays feed-forward)
     MIN_GAIN = 1e-6
 
-    def __init__(self):
+    def __init__(self, *, kp_swing, kd_swing, kp_rot: float, kd_rot: float, kp_hand: float,
+                 kd_hand: float):
+        self._Kp_sw = np.concatenate([np.asarray(kp_swing, float), np.full(3, float(kp_rot))])
+        self._Kd_sw = np.concatenate([np.asarray(kd_swing, float), np.full(3, float(kd_rot))])
+        self.kp_h, self.kd_h = float(kp_hand), float(kd_hand)
         self.reset()
 
     def reset(self) -> None:
-        self.kp = np.zeros(NJ)
-        self.kd = np.zeros(NJ)
-        self.tau_p = np.zeros(NJ)  # J^T F_P per joint
-        self.tau_d = np.zeros(NJ)  # J^T F_D per joint
+        #: rows: kp, kd, J^T F_P, J^T F_D per joint
+        self.acc = np.zeros((4, NJ))
 
-    def add(self, cols: slice, J, F_P, F_D, K_P, K_D) -> None:
-        """Limb on joints ``cols``: J (k, n) Jacobian rows of the Cartesian terms, F_P / F_D (k,)
-        the law's stiffness / damping forces (N, N m), K_P / K_D (k, k) or (k,) their gains."""
-        J = np.asarray(J)
-        KJ_P = (K_P @ J) if np.ndim(K_P) == 2 else np.asarray(K_P)[:, None] * J
-        KJ_D = (K_D @ J) if np.ndim(K_D) == 2 else np.asarray(K_D)[:, None] * J
-        self.kp[cols] += (J * KJ_P).sum(0)
-        self.kd[cols] += (J * KJ_D).sum(0)
-        self.tau_p[cols] += J.T @ F_P
-        self.tau_d[cols] += J.T @ F_D
+    def add_swing(self, j0: int, J, e_p, e_v, e_R, omega) -> None:
+        """Swing leg on joints j0..j0+4; J (6, 5) its foot Jacobian (linear rows, then angular);
+        e_p, e_v: foot position and velocity errors (W), e_R: orientation error, omega: the
+        foot's angular velocity (its target is 0)."""
+        acc, j = self.acc, slice(j0, j0 + 5)
+        JJ = J * J
+        acc[0, j] += self._Kp_sw @ JJ
+        acc[1, j] += self._Kd_sw @ JJ
+        acc[2, j] += J.T @ (self._Kp_sw * np.concatenate((e_p, e_R)))
+        acc[3, j] += J.T @ (self._Kd_sw * np.concatenate((e_v, -omega)))
+
+    def add_hand(self, j0: int, J, e_p, v, *, scale: float, normal, tangential: float) -> None:
+        """Arm on joints j0..j0+2; J (3, 3) its hand Jacobian; e_p the hand position error, v its
+        velocity (target 0), ``scale`` the PD force clip factor; in contact (``normal`` given)
+        the PD acts along the face normal and ``tangential`` times along the face."""
+        acc, j = self.acc, slice(j0, j0 + 3)
+        if normal is None:
+            g = (J * J).sum(0)  # diag(J^T J)
+            Fp, Fd = e_p, v
+        else:  # P = n n^T + t (I - n n^T): diag(J^T P J) and P e, P v
+            n = normal
+            nJ = n @ J
+            if tangential:
+                g = (1.0 - tangential) * (nJ * nJ) + tangential * (J * J).sum(0)
+                Fp = (1.0 - tangential) * float(n @ e_p) * n + tangential * e_p
+                Fd = (1.0 - tangential) * float(n @ v) * n + tangential * v
+            else:
+                g = nJ * nJ
+                Fp, Fd = float(n @ e_p) * n, float(n @ v) * n
+        sp, sd = scale * self.kp_h, scale * self.kd_h
+        acc[0, j] += sp * g
+        acc[1, j] += sd * g
+        acc[2, j] += J.T @ (sp * Fp)
+        acc[3, j] -= J.T @ (sd * Fd)
 
     def add_joint_damping(self, cols: slice, kd: float, qd) -> None:
         """A joint damping torque ``-kd qd`` on ``cols``, as motor damping."""
-        self.kd[cols] += kd
-        self.tau_d[cols] -= kd * np.asarray(qd)[cols]
+        self.acc[1, cols] += kd
+        self.acc[3, cols] -= kd * qd[cols]
 
     def command(self, tick: int, tau, q, qd) -> object:
         """JointCommand whose PD at (q, qd) reproduces ``tau`` (clipped to the motor limits)."""
-        tau = _clip_tau(tau)
-        kp = np.where(self.kp > self.MIN_GAIN, self.kp, 0.0)
-        kd = np.where(self.kd > self.MIN_GAIN, self.kd, 0.0)
-        tau_p = np.where(kp > 0.0, self.tau_p, 0.0)
-        tau_d = np.where(kd > 0.0, self.tau_d, 0.0)
-        q = np.asarray(q, dtype=np.float64)
-        qd = np.asarray(qd, dtype=np.float64)
-        q_t = q + np.divide(tau_p, kp, out=np.zeros(NJ), where=kp > 0.0)
-        qd_t = qd + np.divide(tau_d, kd, out=np.zeros(NJ), where=kd > 0.0)
+        acc = self.acc
+        on = acc[:2] > self.MIN_GAIN
+        gains = np.where(on, acc[:2], 0.0)       # kp, kd
+        pull = np.where(on, acc[2:], 0.0)        # the torques the PD gives at (q, qd)
+        offset = pull / np.where(on, acc[:2], 1.0)
+        kp, kd = gains
+        q_t, qd_t = q + offset[0], qd + offset[1]
         # the feed-forward is what the PD does not give at (q, qd)
-        tau_ff = tau - kp * (q_t - q) - kd * (qd_t - qd)
+        tau_ff = _clip_tau(tau) - kp * (q_t - q) - kd * (qd_t - qd)
         return _JointCommand.make_owned(tick=tick, q=q_t, qd=qd_t, kp=kp, kd=kd, tau=tau_ff)
-
-    def add_swing(self, j0: int, J, e_p, e_v, e_R, omega, *, kp, kd, kp_rot: float,
-                  kd_rot: float) -> None:
-        """Swing leg on joints j0..j0+4, J (6, 5) its foot Jacobian (linear rows, then angular):
-        the foot's position PD (kp, kd: (3,), on the position error e_p and velocity error e_v)
-        and orientation PD (kp_rot on the rotation error e_R, kd_rot on the angular velocity)."""
-        K_P = np.concatenate([kp, np.full(3, kp_rot)])
-        K_D = np.concatenate([kd, np.full(3, kd_rot)])
-        F_P = K_P * np.concatenate([e_p, e_R])
-        F_D = K_D * np.concatenate([e_v, -np.asarray(omega)])
-        self.add(slice(j0, j0 + 5), J, F_P, F_D, K_P, K_D)
-
-    def add_hand(self, j0: int, J, e_p, v, *, kp: float, kd: float, scale: float, normal,
-                 tangential: float) -> None:
-        """Arm on joints j0..j0+2, J (3, 3) its hand Jacobian: the hand PD (kp on the position
-        error e_p, kd on the velocity v), times ``scale`` (the PD force clip), projected like the
-        hybrid force/position control: in contact (``normal`` given) along the face normal, and
-        ``tangential`` times along the face."""
-        P = np.eye(3)
-        if normal is not None:
-            nn = np.outer(normal, normal)
-            P = nn + tangential * (P - nn)
-        K_P, K_D = scale * kp * P, scale * kd * P
-        self.add(slice(j0, j0 + 3), J, K_P @ e_p, -(K_D @ v), K_P, K_D)
