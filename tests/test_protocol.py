@@ -17,6 +17,8 @@ def _random_message(mt, rng):
     for f in mt.fields:
         if f.kind == "array":
             kw[f.name] = rng.normal(size=f.count) * 10
+        elif f.kind == "str" and f.fmt == "b":  # a bytes field
+            kw[f.name] = bytes(rng.integers(0, 256, size=int(rng.integers(0, 50)), dtype=np.uint8))
         elif f.kind == "str":
             kw[f.name] = "hé/" + str(rng.integers(1e6))
         elif f.is_float:
@@ -166,3 +168,20 @@ def test_inbox_drops_and_counts_commands_the_motor_driver_would_not_take():
     ib.on_payload(ib.key, _frame())
     assert ib.dropped == 1 and ib.received == 1
     assert ib.wait_tick(3, 0.0) is None and ib.wait_tick(7, 0.0).tick == 7
+
+
+def test_frame_log_bundles_frames_and_rejects_a_cut():
+    from kinopush.protocol import pack_frames, unpack_frames
+
+    frames = [TYPES["PlantState"].make(tick=k).encode() for k in range(3)] + [_frame()]
+    log = TYPES["FrameLog"].make(frames=pack_frames(frames))
+    back = decode(log.encode(), expected="FrameLog")
+    assert unpack_frames(back.frames) == frames
+    assert [decode(f).TYPE.name for f in unpack_frames(back.frames)] == ["PlantState"] * 3 + ["JointCommand"]
+    with pytest.raises(DecodeError):
+        unpack_frames(back.frames[:-5])
+    man = load_manifest()
+    assert man.logged_key("kinopush/{run}/plant/log", "PlantDiag").signal == "diag"
+    assert man.logged_key("kinopush/{run}/mapper/log", "JointCommand").signal == "joint_cmd"
+    recorded = {k.signal for k in man.recorded_keys()}
+    assert not recorded & {"state", "state_ctrl", "diag", "joint_cmd"} and {"log", "wrench"} <= recorded

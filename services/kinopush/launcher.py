@@ -20,7 +20,7 @@ import time
 from pathlib import Path
 
 from kinopush.node import DONE, ERROR, STATE_NAMES
-from kinopush.protocol import DecodeError, decode, load_manifest, peek_tick
+from kinopush.protocol import DecodeError, decode, load_manifest, peek_schema, peek_tick, unpack_frames
 from kinopush.recording import Recorder
 from kinopush.scenario import Scenario
 from kinopush.tasks import task_from_scenario
@@ -118,22 +118,47 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
         elif key == diag_key:
             diags.append(payload)
 
-    # The recorder is off the critical path: Zenoh queues every sample of the run (a Rust
-    # channel: no Python runs per message on the network thread), and this thread takes them
-    # in batches RECORD_PERIOD s apart, at a lower CPU priority than the services.
-    channel = sup.channel(f"kinopush/{run}/**", capacity=RECORD_QUEUE)
-    rec_stop = threading.Event()
+    # The recorder is off the critical path: it subscribes every recorded key but the 1 kHz ones,
+    # whose frames come in FrameLogs (bundles, 50 Hz; see the manifest's recorded_in); Zenoh
+    # queues the samples (Rust channels: no Python runs per message on the network thread) and
+    # this thread takes them in batches RECORD_PERIOD s apart, at a lower CPU priority.
+    channels = [sup.channel(k.expr(run), capacity=RECORD_QUEUE) for k in man.recorded_keys()]
+    frame_logs = {k.expr(run): k.key for k in man.recorded_keys() if k.type == "FrameLog"}
+    log_keys: dict[tuple[str, str], str] = {}
+
+    def on_log(key: str, payload: bytes):
+        try:
+            frames = unpack_frames(decode(payload, expected="FrameLog").frames)
+        except DecodeError as exc:
+            log.warning("recorder: undecodable frame log on %s: %s", key, exc)
+            return
+        for f in frames:
+            try:
+                t = peek_schema(f)[0].removeprefix("kinopush.")
+            except DecodeError as exc:
+                log.warning("recorder: undecodable frame in %s: %s", key, exc)
+                continue
+            k = log_keys.get((key, t))
+            if k is None:
+                try:
+                    k = log_keys[(key, t)] = man.logged_key(frame_logs[key], t).expr(run)
+                except KeyError:
+                    log.warning("recorder: frame of type %s in %s belongs to no key", t, key)
+                    continue
+            on_msg(k, f)
 
     def record_loop():
         _lower_priority(RECORDER_NICE)
         while True:
             last = rec_stop.is_set()  # one more drain after the stop: nothing is left behind
-            while (item := channel.try_recv_keyed()) is not None:
-                on_msg(*item)
+            for ch in channels:
+                while (item := ch.try_recv_keyed()) is not None:
+                    (on_log if item[0] in frame_logs else on_msg)(*item)
             if last:
                 return
             rec_stop.wait(RECORD_PERIOD)
 
+    rec_stop = threading.Event()
     recorder = threading.Thread(target=record_loop, name="recorder", daemon=True)
     recorder.start()
     alive: dict[str, bool] = {}

@@ -12,7 +12,8 @@ import threading
 import time
 from collections import deque
 
-from kinopush.protocol import DecodeError, decode, load_manifest, message_types, peek_tick
+from kinopush.protocol import (DecodeError, decode, load_manifest, message_types, pack_frames,
+                               peek_tick)
 
 STARTING, READY, RUNNING, DONE, ERROR = range(5)
 STATE_NAMES = ("starting", "ready", "running", "done", "error")
@@ -177,6 +178,7 @@ class NodeContext:
         self._final = False
         self._beat_period: float | None = None
         self._closed = threading.Event()
+        self._pub_keys: dict[str, str] = {}
         self._alive_ch = self.t.alive_channel(self.man.liveliness.format(run=run, service="*"))
         self._status_ch = self.t.channel(self.man.expr("plant", "status", run=run), capacity=256)
         self._thread = threading.Thread(target=self._housekeeping, name=f"{service}-status",
@@ -192,8 +194,11 @@ class NodeContext:
         return self.man.expr(service, signal, run=self.run)
 
     def publish(self, signal: str, msg) -> bytes:
+        key = self._pub_keys.get(signal)
+        if key is None:
+            key = self._pub_keys[signal] = self.key(self.service, signal)
         payload = msg.encode()
-        self.t.publish(self.key(self.service, signal), payload)
+        self.t.publish(key, payload)
         return payload
 
     def inbox(self, service: str, signal: str, *, tick_filter=None, capacity: int = 1024,
@@ -318,6 +323,34 @@ class NodeContext:
 
     def set_tick(self, tick: int) -> None:
         self._tick = tick
+
+
+class FrameLog:
+    """A service's frames on its 1 kHz keys, published to recorders in bundles (FrameLog on its
+    ``log`` key, see the manifest's ``recorded_in``): a recorder is then woken 50 times a second
+    instead of 1,000 times per key, off the tick's path."""
+
+    #: frames per FrameLog
+    EVERY = 20
+
+    def __init__(self, ctx: "NodeContext"):
+        self.ctx = ctx
+        self.frames: list[bytes] = []
+        self._msg = ctx.types["FrameLog"]
+
+    def add(self, payload: bytes) -> None:
+        self.frames.append(payload)
+        if len(self.frames) >= self.EVERY:
+            self.flush()
+
+    def flush(self) -> None:
+        """Publish what was collected (call before the final status too)."""
+        if self.frames:
+            frames, self.frames = self.frames, []
+            try:
+                self.ctx.publish("log", self._msg.make_owned(frames=pack_frames(frames)))
+            except Exception:  # the record is best effort; never take the service down
+                self.ctx.log.exception("frame log publish failed")
 
 
 def stats_json(values_s) -> str:

@@ -16,9 +16,9 @@ def run_controller(*, scenario: Scenario, transport, core: ControllerCore | None
     ctx = NodeContext(service="controller", run=sc.run.name, transport=transport)
     dec = sc.decimation
     lockstep = sc.run.timing == "lockstep"
-    # only every dec-th state is used: skip the others before decoding them (real time: the
-    # newest wins, older ones are dropped)
-    state_in = ctx.inbox("plant", "state", tick_filter=lambda t: t % dec == 0, drop_oldest=not lockstep)
+    # only every dec-th state is used: plant/state_ctrl carries just those (real time: the newest
+    # wins, older ones are dropped)
+    state_in = ctx.inbox("plant", "state_ctrl", tick_filter=lambda t: t % dec == 0, drop_oldest=not lockstep)
     plan_in = ctx.inbox("planner", "plan")
     task_in = ctx.inbox("supervisor", "task")
     core = core or ControllerCore(scenario=sc)

@@ -11,7 +11,7 @@ import time
 
 from kinopush.coupling import wrench_tick
 from kinopush.mapper.core import MapperCore
-from kinopush.node import DONE, RUNNING, NodeContext, ServiceError, stats_json
+from kinopush.node import DONE, RUNNING, FrameLog, NodeContext, ServiceError, stats_json
 from kinopush.scenario import Scenario
 
 
@@ -29,6 +29,7 @@ def run_mapper(*, scenario: Scenario, transport, core: MapperCore | None = None)
     coupling = sc.run.coupling
     last_tick, last_payload = -1, None
     compute = []
+    log = FrameLog(ctx)
     try:
         plan = ctx.fetch_latched("planner", "plan", plan_in, timeout=sc.run.startup_timeout)
         ctx.status(RUNNING)
@@ -65,10 +66,13 @@ def run_mapper(*, scenario: Scenario, transport, core: MapperCore | None = None)
             cmd = core.step(state=state, wrench=wrench, plan=plan)
             compute.append(time.perf_counter() - a)
             last_payload = ctx.publish("joint_cmd", cmd)
+            log.add(last_payload)
             last_tick = k
             state_in.discard_upto(k + 1)
             if k % 1000 == 0:
                 ctx.set_tick(k)
+        log.flush()
         ctx.status(DONE, stats_json(compute))
     finally:
+        log.flush()
         ctx.close()

@@ -56,9 +56,8 @@ def validate_command(cmd) -> None:
     """Reject a JointCommand the motor driver would not take (ValueError naming the field):
     a negative gain would drive its joint away from the target. (The codec already rejects
     wrong lengths and NaN/inf.)"""
-    for name in ("kp", "kd"):
-        if (np.asarray(getattr(cmd, name)) < 0).any():
-            raise ValueError(f"JointCommand.{name} must be >= 0")
+    if cmd.kp.min() < 0.0 or cmd.kd.min() < 0.0:
+        raise ValueError(f"JointCommand.{'kp' if cmd.kp.min() < 0.0 else 'kd'} must be >= 0")
 
 
 @dataclass

@@ -16,7 +16,7 @@ import time
 import numpy as np
 
 from kinopush.coupling import JACOBI, command_tick
-from kinopush.node import DONE, ERROR, READY, RUNNING, NodeContext, ServiceError
+from kinopush.node import DONE, ERROR, READY, RUNNING, FrameLog, NodeContext, ServiceError
 from kinopush.plant.core import PlantCore, validate_command
 from kinopush.plant.friction import friction_model_for
 from kinopush.scenario import Scenario
@@ -28,6 +28,27 @@ REQUIRED = ("mapper", "controller", "planner", "supervisor")
 RT_LATCH = 0.8
 
 
+class _Outputs:
+    """The plant's publications: state (and, at the controller's ticks, state_ctrl), diag, and
+    the FrameLog that carries both to recorders."""
+
+    def __init__(self, ctx: NodeContext, sc: Scenario):
+        self.ctx = ctx
+        self.dec = sc.decimation
+        self.log = FrameLog(ctx)
+        self._ctrl_key = ctx.key("plant", "state_ctrl")
+
+    def state(self, msg, *, again: bool = False) -> None:
+        payload = self.ctx.publish("state", msg)
+        if msg.tick % self.dec == 0:  # the controller's ticks: the same frame again
+            self.ctx.t.publish(self._ctrl_key, payload)
+        if not again:
+            self.log.add(payload)
+
+    def diag(self, msg) -> None:
+        self.log.add(self.ctx.publish("diag", msg))
+
+
 def run_plant(*, scenario: Scenario, transport, core: PlantCore | None = None) -> dict:
     """Run the plant to the scenario's duration. Returns its statistics; raises ServiceError."""
     sc = scenario
@@ -37,26 +58,29 @@ def run_plant(*, scenario: Scenario, transport, core: PlantCore | None = None) -
     cmd_in = ctx.inbox("mapper", "joint_cmd", capacity=64 if rt else 1024, drop_oldest=rt,
                        validate=validate_command)
     core = core or PlantCore(scenario=sc, friction_model=friction_model_for(sc))
+    out = _Outputs(ctx, sc)
     ctx.declare_alive()
     ctx.status(READY, "waiting for services")
     stats = {"deadline_misses": 0, "wait_s": []}
     try:
         ctx.wait_alive(REQUIRED, timeout=sc.run.startup_timeout)
         r = core.reset()
-        ctx.publish("state", r.state)
-        ctx.publish("diag", r.diag)
+        out.state(r.state)
+        out.diag(r.diag)
         ctx.status(RUNNING, "running", tick=0)
         ctx.start_heartbeat()
         if rt:
-            _realtime(ctx, core, sc, r, cmd_in, stats)
+            _realtime(ctx, out, core, sc, r, cmd_in, stats)
         else:
-            _lockstep(ctx, core, sc, r, cmd_in, stats)
+            _lockstep(ctx, out, core, sc, r, cmd_in, stats)
     except ServiceError as exc:
+        out.log.flush()
         ctx.status(ERROR, f"{exc.service}: {exc}")
         ctx.stop.set()
         ctx.close()
         raise
     except BaseException as exc:
+        out.log.flush()
         ctx.status(ERROR, f"plant: {type(exc).__name__}: {exc}")
         ctx.stop.set()
         ctx.close()
@@ -65,6 +89,7 @@ def run_plant(*, scenario: Scenario, transport, core: PlantCore | None = None) -
     if wait.size:
         stats["cmd_wait_ms"] = {"median": float(np.median(wait)), "p99": float(np.percentile(wait, 99))}
     stats["dropped"] = ctx.dropped
+    out.log.flush()
     ctx.status(DONE, json.dumps(stats), tick=core.tick)
     ctx.stop.set()
     ctx.close()
@@ -77,7 +102,7 @@ def _check_lost(ctx: NodeContext) -> None:
         raise ServiceError(f"{svc} lost liveliness (process died or disconnected)", service=svc)
 
 
-def _wait_command(ctx, sc, r, cmd_in, k: int, need: int):
+def _wait_command(ctx, out, sc, r, cmd_in, k: int, need: int):
     """The JointCommand of tick ``need`` (lockstep), re-publishing state 0 while tick 0 waits."""
     limit = sc.run.startup_timeout if k == 0 else sc.run.timeout
     deadline = time.monotonic() + limit
@@ -93,10 +118,10 @@ def _wait_command(ctx, sc, r, cmd_in, k: int, need: int):
                                + (f"; not alive: {', '.join(missing)}" if missing else ""),
                                service=who)
         if k == 0:  # the first state may have raced a subscription: publish it again (idempotent)
-            ctx.publish("state", r.state)
+            out.state(r.state, again=True)
 
 
-def _lockstep(ctx, core, sc, r, cmd_in, stats) -> None:
+def _lockstep(ctx, out, core, sc, r, cmd_in, stats) -> None:
     coupling = sc.run.coupling
     waits = stats["wait_s"]
     t_loop = None
@@ -105,13 +130,13 @@ def _lockstep(ctx, core, sc, r, cmd_in, stats) -> None:
         if k == 1:
             t_loop = t_pub
         need = command_tick(k, coupling)
-        cmd = _wait_command(ctx, sc, r, cmd_in, k, need)
+        cmd = _wait_command(ctx, out, sc, r, cmd_in, k, need)
         waits.append(time.perf_counter() - t_pub)
         cmd_in.discard_upto(need)
         r = core.step_command(cmd)
-        ctx.publish("state", r.state)
+        out.state(r.state)
         if r.diag is not None:
-            ctx.publish("diag", r.diag)
+            out.diag(r.diag)
         if k % 1000 == 0:
             ctx.set_tick(k)
     if t_loop is not None:  # ticks 1..N-1: the steady state (tick 0 waits for the plan)
@@ -132,13 +157,13 @@ def _sleep_until(t: float) -> None:
         time.sleep(left)
 
 
-def _realtime(ctx, core, sc, r, cmd_in, stats) -> None:
+def _realtime(ctx, out, core, sc, r, cmd_in, stats) -> None:
     dt = sc.plant.dt
     coupling = sc.run.coupling
     latch = 0.0 if coupling == JACOBI else RT_LATCH * dt
     _timer_slack(1000)
     # start-up: the first command (controller and mapper warm, the plan fetched) starts the clock
-    cmd = _wait_command(ctx, sc, r, cmd_in, 0, 0)
+    cmd = _wait_command(ctx, out, sc, r, cmd_in, 0, 0)
     late = overrun = missed = 0
     lateness = []  # s, how late each state went out
     t0 = time.perf_counter()
@@ -164,10 +189,10 @@ def _realtime(ctx, core, sc, r, cmd_in, stats) -> None:
             miss = True
         else:
             _sleep_until(target)
-        ctx.publish("state", r.state)
+        out.state(r.state)
         lateness.append(max(0.0, time.perf_counter() - target))
         if r.diag is not None:
-            ctx.publish("diag", r.diag)
+            out.diag(r.diag)
         missed += miss
         _check_lost(ctx)
         if k % 1000 == 0:

@@ -10,12 +10,14 @@ Frame layout, little-endian, no padding::
     body_len   u32      number of body bytes that follow
     body       fields in manifest order
 
+Field types: see the manifest (``bytes``: a u32 byte count and the raw bytes, like ``str``).
 A frame is rejected (``DecodeError``) when truncated or longer than declared, when the magic,
 wire version, schema name or schema version is not the expected one, or when any f64 is not
 finite (NaN/inf). Receivers count and log rejected frames and carry on.
 """
 from __future__ import annotations
 
+import base64
 import math
 import struct
 from dataclasses import dataclass, field, make_dataclass
@@ -43,8 +45,8 @@ class DecodeError(ValueError):
 @dataclass(frozen=True)
 class _Field:
     name: str
-    kind: str        # "scalar", "array", "str"
-    fmt: str         # struct code for scalar/array element
+    kind: str        # "scalar", "array", "str" (also "bytes" fields: fmt "b")
+    fmt: str         # struct code for scalar/array element; "b" for a bytes field
     count: int       # array length (1 for scalar)
     is_float: bool
 
@@ -70,8 +72,8 @@ class MessageType:
         self.fields: list[_Field] = []
         self.rows = spec["fields"]
         for fname, ftype, _unit, _desc in spec["fields"]:
-            if ftype == "str":
-                self.fields.append(_Field(fname, "str", "", 1, False))
+            if ftype in ("str", "bytes"):  # both: u32 byte count + the bytes (UTF-8 for str)
+                self.fields.append(_Field(fname, "str", "b" if ftype == "bytes" else "", 1, False))
             elif ftype.startswith("f64[") and ftype.endswith("]"):
                 self.fields.append(_Field(fname, "array", "d", int(ftype[4:-1]), True))
             elif ftype in _SCALAR:
@@ -103,10 +105,10 @@ class MessageType:
         self.cls.TYPE = self
         self.cls.__doc__ = self.doc
         self._names = frozenset(f.name for f in self.fields)
-        self._make_plan = [(f.name, f.kind, f.count, f.is_float) for f in self.fields]
+        self._make_plan = [(f.name, f.kind, f.count, f.is_float, f.fmt) for f in self.fields]
         self._header_len = len(self.header)
         self._plans = [self._plan(kind, st, flist) for kind, st, flist in self._segments]
-        self._dplans = [(k, st.size if st is not None else 0, dec if k == "fixed" else enc)
+        self._dplans = [(k, st.size if st is not None else 0, dec if k == "fixed" else (enc, dec))
                         for (k, enc, dec), (_k, st, _f) in zip(self._plans, self._segments)]
 
     @staticmethod
@@ -115,7 +117,7 @@ class MessageType:
         little-endian float64 block, scalars with a 1-item struct). Decoding: runs of f64
         fields (one numpy block each) and integer scalars (struct)."""
         if kind == "str":
-            return ("str", flist[0].name, None)
+            return ("str", flist[0].name, flist[0].fmt == "b")
         enc = []  # (name, count of an array or 0 for a scalar, struct of a scalar, is_float)
         dec = []  # ("f64", n_values, [(name, count or 0 for a scalar, start)]) | ("int", Struct, name)
         for f in flist:
@@ -146,7 +148,7 @@ class MessageType:
             raise TypeError(f"{self.name}: unknown field(s) {sorted(unknown)}")
         out = {}
         get = values.get
-        for name, kind, count, is_float in self._make_plan:
+        for name, kind, count, is_float, fmt in self._make_plan:
             v = get(name)
             if kind == "array":
                 # always a copy: callers pass views into simulator buffers that change later
@@ -160,7 +162,7 @@ class MessageType:
                     raise ValueError(f"{self.name}.{name}: expected {count} values, got {a.size}")
                 out[name] = a
             elif kind == "str":
-                out[name] = "" if v is None else str(v)
+                out[name] = ("" if v is None else str(v)) if not fmt else (b"" if v is None else bytes(v))
             else:
                 out[name] = (0.0 if is_float else 0) if v is None else (
                     float(v) if is_float else int(v))
@@ -180,9 +182,9 @@ class MessageType:
     def encode(self, msg: Message) -> bytes:
         parts = [self.header, b""]
         d = msg.__dict__
-        for kind, enc, _dec in self._plans:
+        for kind, enc, dec in self._plans:
             if kind == "str":
-                b = d[enc].encode("utf-8")
+                b = d[enc] if dec else d[enc].encode("utf-8")  # (dec: a bytes field)
                 parts.append(struct.pack("<I", len(b)))
                 parts.append(b)
                 continue
@@ -214,7 +216,7 @@ class MessageType:
         out = {}
         for kind, st_size, dec in self._dplans:
             if kind == "str":
-                name = dec
+                name, is_bytes = dec
                 if off + 4 > len(data):
                     raise DecodeError("truncated", f"string {name} cut short", schema=self.schema)
                 (n,) = struct.unpack_from("<I", data, off)
@@ -222,7 +224,7 @@ class MessageType:
                 if off + n > len(data):
                     raise DecodeError("truncated", f"string {name} cut short", schema=self.schema)
                 try:
-                    out[name] = data[off:off + n].decode("utf-8")
+                    out[name] = data[off:off + n] if is_bytes else data[off:off + n].decode("utf-8")
                 except UnicodeDecodeError as exc:
                     raise DecodeError("bad_string", f"{name}: {exc}", schema=self.schema) from None
                 off += n
@@ -267,8 +269,12 @@ class MessageType:
         raise DecodeError("bad_header", "malformed header", schema=schema)  # not reached
 
     def to_dict(self, msg: Message) -> dict:
-        return {f.name: (getattr(msg, f.name).tolist() if f.kind == "array" else getattr(msg, f.name))
-                for f in self.fields}
+        def value(f):
+            v = getattr(msg, f.name)
+            if f.kind == "array":
+                return v.tolist()
+            return base64.b64encode(v).decode("ascii") if f.fmt == "b" else v  # (bytes: base64)
+        return {f.name: value(f) for f in self.fields}
 
     def json_schema(self) -> dict:
         props = {}
@@ -278,6 +284,8 @@ class MessageType:
                 d.update(type="array", items={"type": "number"}, minItems=f.count, maxItems=f.count)
             elif f.kind == "str":
                 d["type"] = "string"
+                if f.fmt == "b":
+                    d["contentEncoding"] = "base64"
             else:
                 d["type"] = "number" if f.is_float else "integer"
             props[fname] = d
@@ -339,3 +347,23 @@ def peek_tick(data: bytes) -> int | None:
     if mt is None or not mt.fields or mt.fields[0].name != "tick" or mt.fields[0].fmt != "Q":
         return None
     return struct.unpack_from("<Q", data, off)[0]
+
+
+def pack_frames(frames) -> bytes:
+    """A FrameLog's ``frames`` field: each frame as a u32 byte length + the frame."""
+    return b"".join(struct.pack("<I", len(f)) + f for f in frames)
+
+
+def unpack_frames(blob: bytes) -> list[bytes]:
+    """The frames of a FrameLog's ``frames`` field (DecodeError when the lengths do not add up)."""
+    out, off, n = [], 0, len(blob)
+    while off < n:
+        if off + 4 > n:
+            raise DecodeError("truncated", "frame length cut short", schema=f"{NAMESPACE}.FrameLog")
+        (m,) = struct.unpack_from("<I", blob, off)
+        off += 4
+        if off + m > n:
+            raise DecodeError("truncated", "frame cut short", schema=f"{NAMESPACE}.FrameLog")
+        out.append(blob[off:off + m])
+        off += m
+    return out

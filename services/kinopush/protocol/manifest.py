@@ -18,6 +18,11 @@ class KeySpec:
     publisher: str    #: service name, "supervisor" (the launcher) or "any"
     rate_hz: float    #: nominal rate; 0 for latched one-shot messages
     latched: bool     #: also served by a queryable so late joiners can fetch it
+    #: key expression template of the FrameLog that carries this key's frames to recorders
+    #: (recorders do not subscribe this key), or None
+    recorded_in: str | None = None
+    #: False: a copy of another key's frames (recorders skip it)
+    recorded: bool = True
 
     @property
     def service(self) -> str:
@@ -68,11 +73,24 @@ class Manifest:
         return None
 
 
+    def recorded_keys(self) -> tuple[KeySpec, ...]:
+        """Keys a recorder subscribes: recorded, and not carried by a FrameLog."""
+        return tuple(k for k in self.keys if k.recorded and k.recorded_in is None)
+
+    def logged_key(self, log_key: str, type_name: str) -> KeySpec:
+        """The key whose ``type_name`` frames the FrameLog ``log_key`` (template) carries."""
+        for k in self.keys:
+            if k.recorded_in == log_key and k.type == type_name and k.recorded:
+                return k
+        raise KeyError(f"no key of type {type_name} recorded in {log_key}")
+
+
 @lru_cache(maxsize=4)
 def load_manifest(path: Path = MANIFEST_PATH) -> Manifest:
     data = tomllib.loads(Path(path).read_text())
     keys = tuple(KeySpec(key=k["key"], type=k["type"], publisher=k["publisher"],
-                         rate_hz=float(k["rate_hz"]), latched=bool(k.get("latched", False)))
+                         rate_hz=float(k["rate_hz"]), latched=bool(k.get("latched", False)),
+                         recorded_in=k.get("recorded_in"), recorded=bool(k.get("recorded", True)))
                  for k in data["keys"])
     return Manifest(wire_version=int(data["wire_version"]), key_prefix=data["key_prefix"],
                     liveliness=data["liveliness"], services=tuple(data["services"]),
