@@ -93,7 +93,7 @@ def cmd_service(args) -> int:
     if sc.run.timing == "realtime":  # before Zenoh starts its threads: they inherit it
         from kinopush.sched import realtime_scheduling
 
-        logging.info("real-time scheduling: %s", realtime_scheduling(args.name))
+        logging.info("real-time scheduling: %s", realtime_scheduling(args.name, sc.run.coupling))
     t = ZenohTransport(connect=[args.connect], mode=args.zenoh_mode,
                        listen=[args.listen] if args.zenoh_mode == "peer" else None)
     import signal

@@ -147,15 +147,15 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                     continue
             on_msg(k, f)
 
+    def record_drain():
+        for ch in channels:
+            while (item := ch.try_recv_keyed()) is not None:
+                (on_log if item[0] in frame_logs else on_msg)(*item)
+
     def record_loop():
         _lower_priority(RECORDER_NICE)
-        while True:
-            last = rec_stop.is_set()  # one more drain after the stop: nothing is left behind
-            for ch in channels:
-                while (item := ch.try_recv_keyed()) is not None:
-                    (on_log if item[0] in frame_logs else on_msg)(*item)
-            if last:
-                return
+        while not rec_stop.is_set():
+            record_drain()
             rec_stop.wait(RECORD_PERIOD)
 
     rec_stop = threading.Event()
@@ -239,7 +239,8 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
             f.close()
         wall = time.perf_counter() - (t_start or t_wall0)
         rec_stop.set()
-        recorder.join(timeout=30.0)
+        recorder.join()
+        record_drain()  # what is left, at the supervisor's own priority: nothing is left behind
         sup.close()
         # a state re-sent at start-up (subscription race) is recorded twice: keep one per tick
         states[:] = sorted({s.tick: s for s in map(decode, states)}.values(), key=lambda s: s.tick)

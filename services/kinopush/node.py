@@ -6,6 +6,8 @@ in-memory in tests). Keys come from the manifest only.
 """
 from __future__ import annotations
 
+import contextlib
+import gc
 import json
 import logging
 import threading
@@ -351,6 +353,32 @@ class FrameLog:
                 self.ctx.publish("log", self._msg.make_owned(frames=pack_frames(frames)))
             except Exception:  # the record is best effort; never take the service down
                 self.ctx.log.exception("frame log publish failed")
+
+
+def pause_free_gc():
+    """For a tick loop: no cyclic garbage collection from here on (a full collection of a
+    service's objects took up to 150 ms; the tick code creates no reference cycles: 0 unreachable
+    objects after 4000 ticks). The objects alive now are frozen out of later collections (garbage
+    among them waits for the restore). Returns a function that restores the collector's state."""
+    was = gc.isenabled()
+    gc.freeze()
+    gc.disable()
+
+    def restore() -> None:
+        gc.unfreeze()
+        if was:
+            gc.enable()
+    return restore
+
+
+@contextlib.contextmanager
+def no_gc_pauses():
+    """:func:`pause_free_gc` for the duration of a ``with`` block."""
+    restore = pause_free_gc()
+    try:
+        yield
+    finally:
+        restore()
 
 
 def stats_json(values_s) -> str:

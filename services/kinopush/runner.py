@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from kinopush.coupling import JACOBI
+from kinopush.node import pause_free_gc
 from kinopush.protocol import decode, load_manifest, message_types
 from kinopush.scenario import Scenario
 from kinopush.tasks import task_from_scenario
@@ -89,6 +90,7 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
         return msg
 
     t0 = time.perf_counter()
+    restore_gc = None
     try:
         task = emit("supervisor/task", task_from_scenario(sc), 0)
         plan = emit("planner/plan", planner.solve(task=task), 0)
@@ -101,6 +103,7 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
         used = None  # Jacobi: the wrench the mapper uses (computed before the current tick)
         pending = None  # Jacobi: the mapper's answer to the previous state
         t_loop = None
+        restore_gc = pause_free_gc()
         for k in range(sc.n_ticks):
             if k == 1:
                 t_loop = time.perf_counter()
@@ -140,6 +143,8 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
         res.error = f"{type(exc).__name__}: {exc}"
         raise
     finally:
+        if restore_gc is not None:
+            restore_gc()
         res.wall_s = time.perf_counter() - t0
         res.sim_s = res.ticks * sc.plant.dt
         res.timings = {n: _stats(v) for n, v in (("controller", t_ctrl), ("mapper", t_map),

@@ -6,9 +6,15 @@ them asks for the Linux real-time policy SCHED_FIFO (the plant above the mapper 
 controller: the 1 kHz loop before the 25 Hz MPC), which needs CAP_SYS_NICE (root, or
 ``docker run --cap-add SYS_NICE``); failing that, a lower nice value; failing that, nothing.
 None of them spins: each blocks until its input arrives, and the kernel's real-time throttle
-(``sched_rt_runtime_us``, 95 % by default) leaves the rest of the machine its share. Lockstep runs
-keep the default scheduling (their result does not depend on it). The recorder thread runs at a
-higher nice value in every run (``kinopush.launcher``).
+(``sched_rt_runtime_us``, 95 % by default) leaves the rest of the machine its share.
+
+With SCHED_FIFO they are also placed on CPUs (when there are at least two): in Gauss-Seidel the
+plant and the mapper take turns, so they share one CPU (a hand-over then needs no wake-up of an
+idle CPU, which costs hundreds of microseconds in a virtual machine) and the controller gets the
+other; in Jacobi the plant and the mapper compute at the same time, so they get one CPU each (the
+controller shares the plant's, which is idle most of the tick). Measured in RESULTS-cosim.md.
+Lockstep runs keep the default scheduling (their result does not depend on it). The recorder
+thread runs at a higher nice value in every run (``kinopush.launcher``).
 """
 from __future__ import annotations
 
@@ -18,32 +24,32 @@ import os
 RT_PRIORITY = {"plant": 30, "mapper": 29, "controller": 28}
 #: nice value asked for when SCHED_FIFO is not permitted
 RT_NICE = -5
+#: CPU slot (index into the CPUs this process may use) per coupling and service
+RT_CPU = {"gauss-seidel": {"plant": 0, "mapper": 0, "controller": 1},
+          "jacobi": {"plant": 0, "mapper": 1, "controller": 0}}
 
 
-def _pin(service: str) -> str:
-    """The plant and the mapper share one CPU, the controller gets another (at least 2 CPUs)."""
-    import os as _os
-    cpus = sorted(_os.sched_getaffinity(0))
-    if len(cpus) < 2 or service not in ("plant", "mapper", "controller"):
-        return ""
-    cpu = cpus[0] if service in ("plant", "mapper") else cpus[1]
-    _os.sched_setaffinity(0, {cpu})
-    return f", CPU {cpu}"
-
-
-def realtime_scheduling(service: str) -> str:
+def realtime_scheduling(service: str, coupling: str) -> str:
     """Give this thread (and the threads it starts afterwards) the service's real-time
-    scheduling; returns what was applied: "SCHED_FIFO N", "nice N" or "default"."""
+    scheduling; returns what was applied, e.g. "SCHED_FIFO 30, CPU 0", "nice -5" or "default"."""
     prio = RT_PRIORITY.get(service)
     if prio is None:
         return "default"
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-        return f"SCHED_FIFO {prio}" + (_pin(service) if os.environ.get("KP_PIN") == "1" else "")
     except (OSError, AttributeError):
-        pass
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, RT_NICE)
+            return f"nice {RT_NICE}"
+        except (OSError, AttributeError):
+            return "default"
+    applied = f"SCHED_FIFO {prio}"
     try:
-        os.setpriority(os.PRIO_PROCESS, 0, RT_NICE)
-        return f"nice {RT_NICE}"
-    except (OSError, AttributeError):
-        return "default"
+        cpus = sorted(os.sched_getaffinity(0))
+        if len(cpus) >= 2:
+            cpu = cpus[RT_CPU[coupling][service]]
+            os.sched_setaffinity(0, {cpu})
+            applied += f", CPU {cpu}"
+    except (OSError, AttributeError, KeyError):
+        pass
+    return applied

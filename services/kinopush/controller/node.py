@@ -7,7 +7,7 @@ from __future__ import annotations
 import time
 
 from kinopush.controller.core import ControllerCore
-from kinopush.node import DONE, RUNNING, NodeContext, stats_json
+from kinopush.node import DONE, RUNNING, NodeContext, pause_free_gc, stats_json
 from kinopush.scenario import Scenario
 
 
@@ -26,6 +26,7 @@ def run_controller(*, scenario: Scenario, transport, core: ControllerCore | None
     task = ctx.fetch_latched("supervisor", "task", task_in, timeout=sc.run.startup_timeout)
     plan = ctx.fetch_latched("planner", "plan", plan_in, timeout=sc.run.startup_timeout)
     ctx.status(RUNNING)
+    pause_free_gc()  # no collector pauses in the loop (the process ends with it)
     last_tick, last_payload, compute = -1, None, []
     while not ctx.stop.is_set():
         state = state_in.wait_newer(last_tick - 1 if lockstep else last_tick, 0.25, stop=ctx.stop)

@@ -11,7 +11,7 @@ import time
 
 from kinopush.coupling import wrench_tick
 from kinopush.mapper.core import MapperCore
-from kinopush.node import DONE, RUNNING, FrameLog, NodeContext, ServiceError, stats_json
+from kinopush.node import DONE, RUNNING, FrameLog, NodeContext, ServiceError, pause_free_gc, stats_json
 from kinopush.scenario import Scenario
 
 
@@ -33,6 +33,7 @@ def run_mapper(*, scenario: Scenario, transport, core: MapperCore | None = None)
     try:
         plan = ctx.fetch_latched("planner", "plan", plan_in, timeout=sc.run.startup_timeout)
         ctx.status(RUNNING)
+        pause_free_gc()  # (the process ends with the loop)
         while not ctx.stop.is_set():
             if lockstep:
                 state = state_in.wait_newer(last_tick - 1, 0.25, stop=ctx.stop)

@@ -16,7 +16,8 @@ import time
 import numpy as np
 
 from kinopush.coupling import JACOBI, command_tick
-from kinopush.node import DONE, ERROR, READY, RUNNING, FrameLog, NodeContext, ServiceError
+from kinopush.node import (DONE, ERROR, READY, RUNNING, FrameLog, NodeContext, ServiceError,
+                           no_gc_pauses)
 from kinopush.plant.core import PlantCore, validate_command
 from kinopush.plant.friction import friction_model_for
 from kinopush.scenario import Scenario
@@ -69,10 +70,11 @@ def run_plant(*, scenario: Scenario, transport, core: PlantCore | None = None) -
         out.diag(r.diag)
         ctx.status(RUNNING, "running", tick=0)
         ctx.start_heartbeat()
-        if rt:
-            _realtime(ctx, out, core, sc, r, cmd_in, stats)
-        else:
-            _lockstep(ctx, out, core, sc, r, cmd_in, stats)
+        with no_gc_pauses():
+            if rt:
+                _realtime(ctx, out, core, sc, r, cmd_in, stats)
+            else:
+                _lockstep(ctx, out, core, sc, r, cmd_in, stats)
     except ServiceError as exc:
         out.log.flush()
         ctx.status(ERROR, f"{exc.service}: {exc}")
