@@ -125,6 +125,8 @@ def main_bench_run(argv=None) -> int:
                     help="override mapper.command")
     ap.add_argument("--round-trips", type=int, default=5000)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--realtime", action="store_true",
+                    help="also run the scenario in real-time mode: its real-time factor and deadline misses")
     a = ap.parse_args(argv)
     couplings = [c.strip() for c in a.couplings.split(",") if c.strip()]
     for c in couplings:
@@ -148,6 +150,11 @@ def main_bench_run(argv=None) -> int:
                                    "cmd_wait_ms": s.get("plant_cmd_wait_ms"),
                                    "mapper_ms": s.get("mapper_compute_ms"),
                                    "controller_ms": s.get("controller_compute_ms")})
+        rt = None
+        if a.realtime:  # the figures a real-time test must not assert (kinopush.verdict judges the misses)
+            s = run_multiprocess(base.with_overrides(run={"timing": "realtime"}), run_dir=Path(tmp) / "rt")
+            rt = {"rtf": s["real_time_factor"], "deadline_misses": s.get("deadline_misses"),
+                  "ticks": s.get("ticks"), "ok": s["ok"]}
     rtt.append(bare_round_trip(n=a.round_trips))
     rt_ms = float(np.median([r["median"] for r in rtt]))
     ip_tick = float(np.median([r["tick_ms"] for r in ip_runs]))
@@ -164,6 +171,7 @@ def main_bench_run(argv=None) -> int:
                       "core_ms": t},
         "multiprocess": {},
         "targets": {"overhead_round_trips": {"gauss-seidel": 1.5, "jacobi": 1.0}, "rtf_inprocess": 6.0},
+        "realtime": rt,
     }
     for c, runs in mp_runs.items():
         tick = float(np.median([r["tick_ms"] for r in runs]))
@@ -192,7 +200,9 @@ def main_bench_run(argv=None) -> int:
         print(f"  multi-process {c:<12s} RTF {m['rtf']:6.2f}x   steady {m['rtf_steady']:6.2f}x   "
               f"tick {m['tick_ms']:.4f} ms   overhead {m['overhead_ms']:.4f} ms = "
               f"{m['overhead_round_trips']:.2f} round trips (target <= {tgt})")
-    print("  docker compose: pending (issue 12's compose script has not landed)")
+    if rt is not None:
+        print(f"  multi-process real time  RTF {rt['rtf']:6.2f}x   deadline misses "
+              f"{rt['deadline_misses']} of {rt['ticks']} ticks (verdict: {'ok' if rt['ok'] else 'not ok'})")
     return 0
 
 

@@ -8,39 +8,55 @@ from __future__ import annotations
 
 import contextlib
 import gc
-import json
 import logging
 import threading
 import time
 from collections import deque
 
-from kinopush.protocol import (DecodeError, decode, load_manifest, message_types, pack_frames,
-                               peek_tick)
+from kinopush.protocol import DecodeError, decode, load_manifest, message_types, pack_frames
 
 STARTING, READY, RUNNING, DONE, ERROR = range(5)
-STATE_NAMES = ("starting", "ready", "running", "done", "error")
+STATE_NAMES = message_types()["ServiceStatus"].enums["state"]
 
 
 class ServiceError(RuntimeError):
     """A service cannot go on; ``service`` names the culprit (may be another service)."""
+
+    code = "service_failed"
 
     def __init__(self, message: str, *, service: str):
         super().__init__(message)
         self.service = service
 
 
+class DidNotJoin(ServiceError):
+    """Services a service waits for did not join its run (the message names the run ids seen)."""
+
+    code = "did_not_join"
+
+
+def other_runs_text(seen: dict[str, set], run: str, wanted=None) -> str:
+    """The text ``; seen on other run ids: 'X' (a, b)`` for tokens of the ``wanted`` services
+    seen on run ids other than ``run``: it names a run-id mismatch between two sides."""
+    others = {r: sorted(s if wanted is None else set(s) & set(wanted)) for r, s in seen.items() if r != run}
+    others = {r: s for r, s in others.items() if s}
+    if not others:
+        return ""
+    return "; seen on other run ids: " + ", ".join(f"'{r}' ({', '.join(s)})" for r, s in sorted(others.items()))
+
+
 class Inbox:
     """Decoded messages of one key, pulled from a transport channel by the service's own thread.
 
     Malformed payloads (and those ``validate`` rejects) are dropped, counted and logged. Messages
-    are decoded only when the consumer asks for them (a frame ``tick_filter`` rejects is skipped
-    before decoding). One consumer thread; the node's status thread only wakes it (timeouts,
+    are decoded only when the consumer asks for them (every frame is checked; ``tick_filter``
+    then keeps those it needs). One consumer thread; the node's status thread only wakes it (timeouts,
     stop). Without a channel (tests) the inbox holds what :meth:`on_payload` was given.
     """
 
     def __init__(self, *, type_name: str, key: str, log: logging.Logger, maxlen: int = 4096,
                  tick_filter=None, channel=None, validate=None):
-        self.tick_filter = tick_filter  # skip (without decoding) frames whose tick fails it
+        self.tick_filter = tick_filter  # keep only (valid) frames whose tick passes it
         self.validate = validate        # msg -> None, or raises ValueError: dropped and counted
         self.type_name = type_name
         self.key = key
@@ -55,10 +71,6 @@ class Inbox:
         self.deadline: float | None = None
 
     def on_payload(self, key: str, payload: bytes) -> None:
-        if self.tick_filter is not None:
-            tick = peek_tick(payload)
-            if tick is not None and not self.tick_filter(tick):
-                return
         try:
             msg = decode(payload, expected=self.type_name)
             if self.validate is not None:
@@ -69,6 +81,8 @@ class Inbox:
             if n <= 10 or n % 1000 == 0:
                 self.log.warning("dropped malformed message #%d on %s: %s", n, key, exc)
             return
+        if self.tick_filter is not None and not self.tick_filter(msg.tick):
+            return  # checked (a bad frame is counted) but not needed
         self.received += 1
         self._latest = msg
         tick = getattr(msg, "tick", None)
@@ -150,11 +164,15 @@ class Inbox:
 class NodeContext:
     """Keys, publishing, inboxes, status and liveliness of one service of one run.
 
+    ``stop`` is set when the run ends for this service: the plant's or the supervisor's final
+    status (done/error), or - for every service but the plant, which fails the run itself - the
+    plant's or the supervisor's liveliness token disappearing.
+
     Two threads per service: the service's own loop, and this context's status thread, which
-    every :data:`PERIOD` s takes in liveliness changes and the plant's status (pulled channels:
-    no Python callback runs in Zenoh's threads), publishes the 1 Hz heartbeat, and wakes an
-    inbox wait whose deadline passed, or every blocked wait once the run stops or a service is
-    lost (``interrupt``).
+    every :data:`PERIOD` s takes in liveliness changes and the plant's and the supervisor's
+    status (pulled channels: no Python callback runs in Zenoh's threads), publishes the 1 Hz
+    heartbeat, and wakes an inbox wait whose deadline passed, or every blocked wait once the run
+    stops or a service is lost (``interrupt``).
     """
 
     #: s, period of the status thread (timeout resolution of the inbox waits)
@@ -175,21 +193,36 @@ class NodeContext:
         self.lost: list[str] = []
         self._alive_cv = threading.Condition()
         self.plant_status = None
+        self.supervisor_status = None
         self._state = STARTING
         self._tick = 0
         self._final = False
         self._beat_period: float | None = None
         self._closed = threading.Event()
+        self._restore_sched = None
         self._pub_keys: dict[str, str] = {}
-        self._alive_ch = self.t.alive_channel(self.man.liveliness.format(run=run, service="*"))
-        self._status_ch = self.t.channel(self.man.expr("plant", "status", run=run), capacity=256)
+        #: typed health fields of ServiceStatus (deadline_misses, steps, compute_*, wait_*)
+        self.stats: dict[str, float] = {}
+        #: run id -> services whose liveliness token was seen (all runs: names a run-id mismatch)
+        self.seen_runs: dict[str, set] = {}
+        self._status_dropped = 0
+        self._alive_chs = [(self.t.alive_channel(self.man.liveliness.format(run=run, service="*")), self._on_alive),
+                           (self.t.alive_channel(self.man.liveliness.format(run="*", service="*")), self._on_any_alive),
+                           (self.t.alive_channel(self.man.waiting_expr("*", run="*")), self._on_any_alive)]
+        self._status_chs = [(self.t.channel(self.man.expr(svc, "status", run=run), capacity=256), on)
+                            for svc, on in (("plant", self._on_plant_status),
+                                            ("supervisor", self._on_supervisor_status))]
         self._thread = threading.Thread(target=self._housekeeping, name=f"{service}-status",
                                         daemon=True)
         self._thread.start()
 
     def close(self) -> None:
-        """End the status thread (the service is leaving)."""
+        """End the status thread (the service is leaving the run) and put back the process's
+        scheduling if the run changed it."""
         self._closed.set()
+        restore, self._restore_sched = self._restore_sched, None
+        if restore is not None:
+            restore()
 
     # -- keys / publishing ------------------------------------------------------------
     def key(self, service: str, signal: str) -> str:
@@ -232,19 +265,50 @@ class NodeContext:
                                    service=service)
         return None
 
+    def join_run(self, *, expect=None, timeout: float = 30.0):
+        """The run description from the wire: ``(scenario, run_spec, task)``, or None if the
+        run ended first. ``expect`` (a Scenario from a file): any field where it and the wire
+        differ is a ServiceError naming this service and the fields."""
+        from kinopush.runspec import scenario_from_wire, scenario_mismatch
+        from kinopush.scenario import ScenarioError
+
+        run_in, task_in = self.inbox("supervisor", "run"), self.inbox("supervisor", "task")
+        spec = self.fetch_latched("supervisor", "run", run_in, timeout=timeout)
+        task = self.fetch_latched("supervisor", "task", task_in, timeout=timeout) if spec else None
+        if spec is None or task is None:
+            return None
+        try:
+            sc = scenario_from_wire(run=self.run, spec=spec, task=task)
+        except ScenarioError as exc:
+            raise ServiceError(f"the run description on the wire is invalid: {exc}",
+                               service="supervisor") from None
+        if expect is not None:
+            diff = scenario_mismatch(expect, sc)
+            if diff:
+                src = expect.source or "the scenario file"
+                raise ServiceError(f"{src} does not match the run on the wire: " + "; ".join(diff),
+                                   service=self.service)
+        if sc.run.timing == "realtime":  # until close(): see kinopush.sched
+            from kinopush.sched import realtime_scheduling
+
+            what, self._restore_sched = realtime_scheduling(self.service, sc.run.coupling)
+            self.log.info("real-time scheduling: %s", what)
+        return sc, spec, task
+
     # -- liveliness ----------------------------------------------------------------------
     def declare_alive(self) -> None:
         self.t.declare_alive(self.man.alive_expr(self.service, run=self.run))
 
     def _on_alive(self, key: str, up: bool) -> None:
         svc = key.rsplit("/", 1)[-1]
-        self.log.info("liveliness: %s %s", svc, "up" if up else "gone")
         with self._alive_cv:
             was = self.alive.get(svc, False)
             self.alive[svc] = up
             if was and not up:
                 self.lost.append(svc)
                 self.interrupt.set()
+                if self.service != "plant" and svc in ("plant", "supervisor"):
+                    self.stop.set()  # the run is over for us: nothing will come any more
             self._alive_cv.notify_all()
 
     def wait_alive(self, services, *, timeout: float) -> None:
@@ -256,19 +320,33 @@ class NodeContext:
                     return
                 left = deadline - time.monotonic()
                 if left <= 0 or self.stop.is_set():
-                    raise ServiceError(f"{self.service}: {', '.join(missing)} did not join within "
-                                       f"{timeout:.1f} s", service=missing[0])
+                    raise DidNotJoin(f"{self.service}: {', '.join(missing)} did not join run "
+                                     f"'{self.run}' within {timeout:.1f} s"
+                                     + other_runs_text(self.seen_runs, self.run, services),
+                                     service=missing[0])
                 self._alive_cv.wait(min(left, 0.1))
+
+    def _on_any_alive(self, key: str, up: bool) -> None:
+        parts = key.split("/")
+        if len(parts) < 4:
+            return
+        if up:  # ever seen while waiting: a token that came and went still names the mismatch
+            with self._alive_cv:
+                self.seen_runs.setdefault(parts[1], set()).add(parts[-1])
 
     # -- status thread --------------------------------------------------------------------
     def _housekeeping(self) -> None:
         next_beat = 0.0
         while not self._closed.wait(self.PERIOD):
+            if getattr(self.t, "closed", False):  # the run's session is gone: so is this thread
+                return
             try:
-                while (ev := self._alive_ch.try_recv_keyed()) is not None:
-                    self._on_alive(ev[0], ev[1] == b"+")
-                while (p := self._status_ch.try_recv()) is not None:
-                    self._on_plant_status(p)
+                for ch, on in self._alive_chs:
+                    while (ev := ch.try_recv_keyed()) is not None:
+                        on(ev[0], ev[1] == b"+")
+                for ch, on in self._status_chs:
+                    while (p := ch.try_recv()) is not None:
+                        on(ch.key, p)
                 if self.stop.is_set():
                     self.interrupt.set()
                 now = time.monotonic()
@@ -284,19 +362,36 @@ class NodeContext:
             except Exception:  # the status thread must outlive any one bad event
                 self.log.exception("status thread")
 
-    def _on_plant_status(self, payload: bytes) -> None:
+    # -- status --------------------------------------------------------------------------
+    def _status_of(self, key: str, payload: bytes):
+        """A ServiceStatus frame decoded, or None (a bad frame: dropped, counted, logged)."""
         try:
-            st = decode(payload, expected="ServiceStatus")
-        except DecodeError:
+            return decode(payload, expected="ServiceStatus")
+        except DecodeError as exc:
+            self._status_dropped += 1
+            if self._status_dropped <= 10:
+                self.log.warning("dropped malformed message on %s: %s", key, exc)
+            return None
+
+    def _on_plant_status(self, key: str, payload: bytes) -> None:
+        st = self._status_of(key, payload)
+        if st is None:
             return
         self.plant_status = st
         if st.state in (DONE, ERROR) and self.service != "plant":
             self.stop.set()
             self.interrupt.set()
 
+    def _on_supervisor_status(self, key: str, payload: bytes) -> None:
+        st = self._status_of(key, payload)
+        if st is not None and st.state in (DONE, ERROR):
+            self.supervisor_status = st
+            self.stop.set()
+            self.interrupt.set()
+
     @property
     def dropped(self) -> int:
-        return sum(ib.dropped for ib in self.inboxes)
+        return sum(ib.dropped for ib in self.inboxes) + self._status_dropped
 
     def status(self, state: int, message: str = "", *, tick: int | None = None) -> None:
         if state in (DONE, ERROR):
@@ -307,7 +402,7 @@ class NodeContext:
         if tick is not None:
             self._tick = tick
         msg = self.types["ServiceStatus"].make(service=self.service, state=state, tick=self._tick,
-                                                dropped=self.dropped, message=message)
+                                                dropped=self.dropped, message=message, **self.stats)
         try:
             self.publish("status", msg)
         except Exception:  # status is best effort; never take the service down
@@ -329,11 +424,11 @@ class NodeContext:
 
 class FrameLog:
     """A service's frames on its 1 kHz keys, published to recorders in bundles (FrameLog on its
-    ``log`` key, see the manifest's ``recorded_in``): a recorder is then woken 50 times a second
+    ``log`` key, see the manifest's ``recorded_in``): a recorder is then woken 100 times a second
     instead of 1,000 times per key, off the tick's path."""
 
     #: frames per FrameLog
-    EVERY = 20
+    EVERY = 10
 
     def __init__(self, ctx: "NodeContext"):
         self.ctx = ctx
@@ -381,11 +476,11 @@ def no_gc_pauses():
         restore()
 
 
-def stats_json(values_s) -> str:
+def timing_stats(values_s, prefix: str) -> dict:
+    """ServiceStatus fields ``{prefix}_median_s``, ``{prefix}_p99_s`` of durations (s)."""
     import numpy as np
 
     if not len(values_s):
-        return "{}"
-    a = np.asarray(values_s) * 1e3
-    return json.dumps({"median_ms": float(np.median(a)), "p99_ms": float(np.percentile(a, 99)),
-                       "n": int(a.size)})
+        return {}
+    a = np.asarray(values_s)
+    return {f"{prefix}_median_s": float(np.median(a)), f"{prefix}_p99_s": float(np.percentile(a, 99))}

@@ -29,27 +29,51 @@ RT_CPU = {"gauss-seidel": {"plant": 0, "mapper": 0, "controller": 1},
           "jacobi": {"plant": 0, "mapper": 1, "controller": 0}}
 
 
-def realtime_scheduling(service: str, coupling: str) -> str:
-    """Give this thread (and the threads it starts afterwards) the service's real-time
-    scheduling; returns what was applied, e.g. "SCHED_FIFO 30, CPU 0", "nice -5" or "default"."""
+def _threads() -> list[int]:
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return [0]
+
+
+def realtime_scheduling(service: str, coupling: str):
+    """Give every thread of this process (its Zenoh threads too; threads started later inherit
+    the caller's) the service's real-time scheduling. Returns ``(what, restore)``: what was
+    applied ("SCHED_FIFO 30, CPU 0", "nice -5" or "default") and a function that puts the
+    previous scheduling back (a long-lived service serves a lockstep run next)."""
     prio = RT_PRIORITY.get(service)
     if prio is None:
-        return "default"
+        return "default", lambda: None
+    tids = _threads()
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        before = {t: (os.sched_getscheduler(t), os.sched_getparam(t), os.sched_getaffinity(t)) for t in tids}
+        for t in tids:
+            os.sched_setscheduler(t, os.SCHED_FIFO, os.sched_param(prio))
     except (OSError, AttributeError):
         try:
+            nice0 = os.getpriority(os.PRIO_PROCESS, 0)
             os.setpriority(os.PRIO_PROCESS, 0, RT_NICE)
-            return f"nice {RT_NICE}"
+            return f"nice {RT_NICE}", lambda: _try(os.setpriority, os.PRIO_PROCESS, 0, nice0)
         except (OSError, AttributeError):
-            return "default"
+            return "default", lambda: None
     applied = f"SCHED_FIFO {prio}"
+    cpus = sorted(before[tids[0]][2])
+    if len(cpus) >= 2 and coupling in RT_CPU:
+        cpu = cpus[RT_CPU[coupling][service]]
+        for t in tids:
+            _try(os.sched_setaffinity, t, {cpu})
+        applied += f", CPU {cpu}"
+
+    def restore() -> None:
+        for t in _threads():
+            policy, param, cpus_t = before.get(t, (os.SCHED_OTHER, os.sched_param(0), set(cpus)))
+            _try(os.sched_setscheduler, t, policy, param)
+            _try(os.sched_setaffinity, t, cpus_t)
+    return applied, restore
+
+
+def _try(fn, *args) -> None:
     try:
-        cpus = sorted(os.sched_getaffinity(0))
-        if len(cpus) >= 2:
-            cpu = cpus[RT_CPU[coupling][service]]
-            os.sched_setaffinity(0, {cpu})
-            applied += f", CPU {cpu}"
-    except (OSError, AttributeError, KeyError):
+        fn(*args)
+    except (OSError, AttributeError):
         pass
-    return applied

@@ -8,6 +8,7 @@ import numpy as np
 from kinopush.models import TAU_MAX
 from kinopush.robot import R_from_quat_wxyz, rpy_from_R
 from kinopush.scenario import Scenario
+from kinopush.verdict import fell
 
 
 def trajectory_arrays(states, diags=None) -> dict[str, np.ndarray]:
@@ -49,6 +50,7 @@ def summarize_states(states, diags, *, scenario: Scenario, wall_s: float, extra:
         "trunk_height_start_m": float(z[0]),
         "trunk_height_final_m": float(z[-1]),
         "trunk_height_max_dev_m": float(np.max(np.abs(dz))),
+        "trunk_height_min_m": float(np.min(z)),
         "trunk_roll_max_deg": float(np.degrees(np.max(np.abs(a["rpy_WB"][:, 0])))),
         "trunk_pitch_max_deg": float(np.degrees(np.max(np.abs(a["rpy_WB"][:, 1])))),
         "robot_xy_final_m": a["p_WB"][-1, :2].tolist(),
@@ -58,28 +60,10 @@ def summarize_states(states, diags, *, scenario: Scenario, wall_s: float, extra:
         "box_yaw_final_deg": float(np.degrees(a["yaw_WO"][-1])),
         "tau_applied_max_ratio": float(np.max(np.abs(a["tau"]) / TAU_MAX)),
         "tau_cmd_max_ratio": float(np.max(a["tau_cmd_ratio"])) if "tau_cmd_ratio" in a else None,
-        "fell": bool(np.min(z) < 0.3 or np.max(np.abs(a["rpy_WB"][:, :2])) > math.radians(45)),
+        "fell": fell(a["p_WB"], a["rpy_WB"]),
     }
     out.update(extra or {})
     return out
-
-
-#: a real-time run that misses more than this fraction of its ticks' deadlines did not keep up
-REALTIME_MISS_LIMIT = 0.01
-
-
-def realtime_reasons(s: dict) -> list[str]:
-    """Why a real-time run's result is not a real-time result ([] when it is, or not real time)."""
-    if s.get("timing") != "realtime" or not s.get("ticks"):
-        return []
-    miss = s.get("deadline_misses")
-    if miss is None:
-        return ["real time: the plant reported no deadline count"]
-    ratio = miss / s["ticks"]
-    if ratio > REALTIME_MISS_LIMIT:
-        return [f"real time not kept: {miss} of {s['ticks']} ticks missed their deadline "
-                f"({ratio * 100:.2f} %, limit {REALTIME_MISS_LIMIT * 100:g} %)"]
-    return []
 
 
 def format_summary(s: dict) -> str:
@@ -92,7 +76,7 @@ def format_summary(s: dict) -> str:
         f"    real-time factor {g('real_time_factor', '{:.2f}')}x",
         f"  deadline misses {g('deadline_misses', '{}')}    ticks {g('ticks', '{}')}"
         + (f"    (late commands {s['late_commands']}, plant overruns {s['overruns']})"
-           if s.get("late_commands") is not None else ""),
+           if s.get("timing") == "realtime" and s.get("late_commands") is not None else ""),
         f"  trunk height   start {g('trunk_height_start_m')} m  final {g('trunk_height_final_m')} m"
         f"  max |dz| {g('trunk_height_max_dev_m')} m",
         f"  trunk roll/pitch max {g('trunk_roll_max_deg', '{:.2f}')} / {g('trunk_pitch_max_deg', '{:.2f}')} deg"
@@ -107,8 +91,11 @@ def format_summary(s: dict) -> str:
         c = s.get(f"{n}_compute_ms")
         if c and s.get("timing") == "realtime":
             lines.append(f"  {n} compute: median {c['median_ms']:.3f} ms  p99 {c['p99_ms']:.3f} ms")
-    for r in s.get("realtime_reasons") or ():
-        lines.append(f"  NOT A REAL-TIME RESULT: {r}")
+    if s.get("dropped"):
+        lines.append("  dropped bad frames: " + ", ".join(f"{k} {v}" for k, v in s["dropped"].items()))
     if s.get("error"):
         lines.append(f"  ERROR: {s['error']}")
+    if "ok" in s:
+        lines.append("  verdict: ok" if s["ok"] else "  verdict: NOT OK: " + "; ".join(
+            r["message"] for r in s.get("reasons", [])))
     return "\n".join(lines)

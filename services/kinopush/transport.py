@@ -39,6 +39,8 @@ class Channel:
     def try_recv(self) -> bytes | None: ...
     def try_recv_keyed(self) -> tuple[str, bytes] | None: ...
     def wake(self) -> None: ...
+    def close(self) -> None:
+        """Undeclare the subscription (nothing may be blocked in ``recv`` on it)."""
 
 
 class Transport:
@@ -58,6 +60,8 @@ class Transport:
     def watch_alive(self, pattern: str, callback: AliveCallback) -> None: ...
     def serve_latched(self, key: str, get: Callable[[], bytes | None]) -> None: ...
     def fetch_latched(self, key: str, *, timeout: float) -> bytes | None: ...
+    def fetch_all(self, selector: str, *, timeout: float) -> list[tuple[str, bytes]]: ...
+    def alive_tokens(self, pattern: str, *, timeout: float) -> list[str]: ...
     def close(self) -> None: ...
 
 
@@ -68,6 +72,33 @@ class Transport:
 #: one worker was tried and stalled a router's links (lease expiry) in one start-up in ten.
 ZENOH_RUNTIME = "(rx: (worker_threads: 1))"
 
+#: how long a session tries to reach its router before it gives up, ms (then the command
+#: fails naming the endpoint: "router unreachable", exit 7)
+CONNECT_TIMEOUT_MS = 3000
+
+
+class TransportError(RuntimeError):
+    """A session that cannot be opened. ``kind``: "listen" (e.g. the port is in use) or
+    "connect" (no router at the endpoint, or it refused the credentials); ``endpoint``."""
+
+    def __init__(self, message: str, *, kind: str, endpoint: str | None):
+        super().__init__(message)
+        self.kind = kind
+        self.endpoint = endpoint
+
+
+def is_loopback(endpoint: str) -> bool:
+    """Whether a Zenoh endpoint (``tcp/HOST:PORT``) is reachable from this machine only."""
+    import ipaddress
+
+    host = endpoint.split("/", 1)[-1].split("#", 1)[0].rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
 
 def configure_runtime() -> None:
     """Set :data:`ZENOH_RUNTIME` for this process unless the user set one (call before the
@@ -76,8 +107,12 @@ def configure_runtime() -> None:
         os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
 
 
-def zenoh_config(*, mode: str, connect: list[str] | None = None, listen: list[str] | None = None):
-    """A Zenoh config with multicast scouting off and explicit endpoints (see FACTS).
+def zenoh_config(*, mode: str, connect: list[str] | None = None, listen: list[str] | None = None,
+                 extra: dict | None = None):
+    """A Zenoh config with multicast scouting off and explicit endpoints (see FACTS); a peer or
+    router listens on loopback unless told otherwise. A session that connects tries for
+    CONNECT_TIMEOUT_MS, then fails. ``extra``: more settings, config
+    path -> value (e.g. the credentials of kinopush.security).
 
     (Zenoh's low-latency unicast transport is not used: it lost subscriptions at start-up, see
     services/kinopush/RESULTS-cosim.md.)
@@ -89,8 +124,14 @@ def zenoh_config(*, mode: str, connect: list[str] | None = None, listen: list[st
     conf.insert_json5("scouting/multicast/enabled", "false")
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
+        conf.insert_json5("connect/timeout_ms", str(CONNECT_TIMEOUT_MS))
+        conf.insert_json5("connect/exit_on_failure", "true")
+    if listen is None and mode != "client":
+        listen = ["tcp/127.0.0.1:0"]  # Zenoh's own default is every interface (tcp/[::]:0)
     if listen is not None:
         conf.insert_json5("listen/endpoints", json.dumps(listen))
+    for path, value in (extra or {}).items():
+        conf.insert_json5(path, json.dumps(value))
     return conf
 
 
@@ -126,6 +167,12 @@ class _ZenohChannel(Channel):
             raise RuntimeError(f"channel {self.key!r} (a wildcard) cannot be woken")
         self._t._wake(self._local_key)
 
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        except Exception:  # already gone with its session
+            pass
+
 
 class _ZenohAliveChannel(Channel):
     def __init__(self, pattern: str, sub, put_kind):
@@ -138,20 +185,45 @@ class _ZenohAliveChannel(Channel):
         return None if s is None else (str(s.key_expr), b"+" if s.kind == self._put else b"-")
 
 
+def open_session(*, mode: str, connect: list[str] | None = None, listen: list[str] | None = None,
+                 extra: dict | None = None):
+    """``zenoh.open`` that fails with a :class:`TransportError` naming the endpoint."""
+    configure_runtime()
+    import zenoh
+
+    try:
+        return zenoh.open(zenoh_config(mode=mode, connect=connect, listen=listen, extra=extra))
+    except zenoh.ZError as exc:
+        text = str(exc)
+        if "already in use" in text or "listener" in text:
+            ep = ", ".join(listen or [])
+            why = "address already in use" if "already in use" in text else text.split(" at /")[0]
+            raise TransportError(f"cannot listen on {ep}: {why}", kind="listen", endpoint=ep) from None
+        if "connect" in text.lower():
+            ep = ", ".join(connect or [])
+            hint = ("is it running, and are the credentials right?" if extra and any("auth" in k for k in extra)
+                    else "is it running? a secure router also refuses sessions without --secure DIR")
+            raise TransportError(f"cannot reach the Zenoh router at {ep} within "
+                                 f"{CONNECT_TIMEOUT_MS / 1000:g} s ({hint})",
+                                 kind="connect", endpoint=ep) from None
+        raise TransportError(f"cannot open a Zenoh session: {text.split(' at /')[0]}",
+                             kind="connect", endpoint=None) from None
+
+
 class ZenohTransport(Transport):
     """Zenoh 1.x session (client of a router by default). Publishers are express + reliable +
     blocking congestion control, so lockstep never loses a tick to batching or dropping."""
 
     def __init__(self, *, connect: list[str] | None = None, mode: str = "client",
-                 listen: list[str] | None = None):
-        configure_runtime()
+                 listen: list[str] | None = None, extra: dict | None = None):
         import zenoh
 
         self._z = zenoh
-        self.session = zenoh.open(zenoh_config(mode=mode, connect=connect, listen=listen))
+        self.session = open_session(mode=mode, connect=connect, listen=listen, extra=extra)
         self._pubs: dict[str, object] = {}
         self._keep: list[object] = []  # subscribers, tokens, queryables must stay referenced
         self._lock = threading.Lock()
+        self.closed = False
 
     def publish(self, key: str, payload: bytes) -> None:
         pub = self._pubs.get(key)
@@ -214,7 +286,18 @@ class ZenohTransport(Transport):
                 return reply.ok.payload.to_bytes()
         return None
 
+    def fetch_all(self, selector: str, *, timeout: float) -> list[tuple[str, bytes]]:
+        """Every latched message matching ``selector`` (one reply per queryable)."""
+        return [(str(r.ok.key_expr), r.ok.payload.to_bytes())
+                for r in self.session.get(selector, timeout=timeout) if r.ok is not None]
+
+    def alive_tokens(self, pattern: str, *, timeout: float) -> list[str]:
+        """Keys of the liveliness tokens alive now that match ``pattern``."""
+        return sorted(str(r.ok.key_expr) for r in self.session.liveliness().get(pattern, timeout=timeout)
+                      if r.ok is not None)
+
     def close(self) -> None:
+        self.closed = True
         for obj in self._keep:
             try:
                 obj.undeclare()
@@ -233,12 +316,9 @@ class ZenohTransport(Transport):
             pass
 
 
-def open_router(*, listen: str):
+def open_router(*, listen: str, extra: dict | None = None):
     """A Zenoh router session in this process (no zenohd binary needed)."""
-    configure_runtime()
-    import zenoh
-
-    return zenoh.open(zenoh_config(mode="router", listen=[listen]))
+    return open_session(mode="router", listen=[listen], extra=extra)
 
 
 def _match(pattern: str, key: str) -> bool:
@@ -304,6 +384,9 @@ class _MemChannel(Channel):
     def wake(self) -> None:
         self.push(self.key, self._WAKE)
 
+    def close(self) -> None:
+        self.closed = True  # (InMemoryTransport.channel stops delivering to it)
+
 
 class InMemoryTransport(Transport):
     def __init__(self, bus: InMemoryBus):
@@ -312,7 +395,7 @@ class InMemoryTransport(Transport):
 
     def channel(self, key: str, *, capacity: int, drop_oldest: bool = False) -> Channel:
         ch = _MemChannel(key, maxlen=capacity if drop_oldest else None)
-        self.subscribe(key, ch.push)
+        self.subscribe(key, lambda k, p: None if getattr(ch, "closed", False) else ch.push(k, p))
         return ch
 
     def alive_channel(self, pattern: str) -> Channel:
@@ -354,6 +437,15 @@ class InMemoryTransport(Transport):
         with self.bus.lock:
             get = self.bus.latched.get(key)
         return get() if get else None
+
+    def fetch_all(self, selector: str, *, timeout: float) -> list[tuple[str, bytes]]:
+        with self.bus.lock:
+            gets = [(k, g) for k, g in self.bus.latched.items() if _match(selector, k)]
+        return [(k, p) for k, g in gets for p in [g()] if p is not None]
+
+    def alive_tokens(self, pattern: str, *, timeout: float) -> list[str]:
+        with self.bus.lock:
+            return sorted(k for k in self.bus.alive if _match(pattern, k))
 
     def close(self) -> None:
         with self.bus.lock:

@@ -1,5 +1,6 @@
 """Plant service wiring: PlantCore <-> Zenoh keys (plant/state, plant/diag <- mapper/joint_cmd).
 
+The plant is built from the run description on the wire (supervisor/run + supervisor/task).
 Lockstep (default): publish state k, wait for the command the coupling prescribes (Gauss-Seidel:
 the one computed from state k; Jacobi: from state k-1), step. Reproducible to the bit.
 Real time: tick k starts at wall time t0 + k dt; the plant applies the command the coupling
@@ -10,17 +11,17 @@ between ticks (no busy wait).
 from __future__ import annotations
 
 import ctypes
-import json
 import time
 
 import numpy as np
 
 from kinopush.coupling import JACOBI, command_tick
 from kinopush.node import (DONE, ERROR, READY, RUNNING, FrameLog, NodeContext, ServiceError,
-                           no_gc_pauses)
+                           no_gc_pauses, timing_stats)
 from kinopush.plant.core import PlantCore, validate_command
 from kinopush.plant.friction import friction_model_for
-from kinopush.scenario import Scenario
+from kinopush.runspec import initial_qpos_from_wire
+from kinopush.scenario import Scenario, ScenarioError
 
 #: The plant starts ticking when these are alive (the supervisor publishes the task and records).
 REQUIRED = ("mapper", "controller", "planner", "supervisor")
@@ -50,20 +51,32 @@ class _Outputs:
         self.log.add(self.ctx.publish("diag", msg))
 
 
-def run_plant(*, scenario: Scenario, transport, core: PlantCore | None = None) -> dict:
-    """Run the plant to the scenario's duration. Returns its statistics; raises ServiceError."""
-    sc = scenario
-    ctx = NodeContext(service="plant", run=sc.run.name, transport=transport)
-    rt = sc.run.timing == "realtime"
-    # lockstep needs every command in order; in real time the newest wins
-    cmd_in = ctx.inbox("mapper", "joint_cmd", capacity=64 if rt else 1024, drop_oldest=rt,
-                       validate=validate_command)
-    core = core or PlantCore(scenario=sc, friction_model=friction_model_for(sc))
-    out = _Outputs(ctx, sc)
-    ctx.declare_alive()
-    ctx.status(READY, "waiting for services")
-    stats = {"deadline_misses": 0, "wait_s": []}
+def run_plant(*, transport, run: str, expect: Scenario | None = None,
+              core: PlantCore | None = None) -> dict:
+    """Serve run ``run`` to its last tick. Returns the plant's statistics ({} if the run ended
+    before it began); raises ServiceError. ``expect``: a scenario file to check the wire against."""
+    ctx = NodeContext(service="plant", run=run, transport=transport)
+    stats = {"deadline_misses": 0, "wait_s": [], "step_s": []}
+    out = None
     try:
+        joined = ctx.join_run(expect=expect)
+        if joined is None:
+            ctx.close()
+            return {}
+        sc, spec, _task = joined
+        rt = sc.run.timing == "realtime"
+        # lockstep needs every command in order; in real time the newest wins
+        cmd_in = ctx.inbox("mapper", "joint_cmd", capacity=64 if rt else 1024, drop_oldest=rt,
+                           validate=validate_command)
+        if core is None:
+            try:
+                core = PlantCore(scenario=sc, friction_model=friction_model_for(sc),
+                                 initial_qpos=initial_qpos_from_wire(spec))
+            except (ScenarioError, ValueError) as exc:
+                raise ServiceError(f"cannot build the plant for this run: {exc}", service="plant") from None
+        out = _Outputs(ctx, sc)
+        ctx.declare_alive()
+        ctx.status(READY, "waiting for services")
         ctx.wait_alive(REQUIRED, timeout=sc.run.startup_timeout)
         r = core.reset()
         out.state(r.state)
@@ -76,23 +89,27 @@ def run_plant(*, scenario: Scenario, transport, core: PlantCore | None = None) -
             else:
                 _lockstep(ctx, out, core, sc, r, cmd_in, stats)
     except ServiceError as exc:
-        out.log.flush()
+        if out is not None:
+            out.log.flush()
         ctx.status(ERROR, f"{exc.service}: {exc}")
         ctx.stop.set()
         ctx.close()
         raise
     except BaseException as exc:
-        out.log.flush()
+        if out is not None:
+            out.log.flush()
         ctx.status(ERROR, f"plant: {type(exc).__name__}: {exc}")
         ctx.stop.set()
         ctx.close()
         raise
-    wait = np.asarray(stats.pop("wait_s")) * 1e3
-    if wait.size:
-        stats["cmd_wait_ms"] = {"median": float(np.median(wait)), "p99": float(np.percentile(wait, 99))}
+    ctx.stats.update(deadline_misses=stats["deadline_misses"], steps=len(stats["step_s"]),
+                     late_commands=stats.get("late_commands", 0), overruns=stats.get("overruns", 0),
+                     loop_s=stats.get("loop_s", 0.0),
+                     **timing_stats(stats.pop("wait_s"), "wait"),
+                     **timing_stats(stats.pop("step_s"), "compute"))
     stats["dropped"] = ctx.dropped
     out.log.flush()
-    ctx.status(DONE, json.dumps(stats), tick=core.tick)
+    ctx.status(DONE, "done", tick=core.tick)
     ctx.stop.set()
     ctx.close()
     return stats
@@ -102,6 +119,9 @@ def _check_lost(ctx: NodeContext) -> None:
     if ctx.lost:
         svc = ctx.lost[0]
         raise ServiceError(f"{svc} lost liveliness (process died or disconnected)", service=svc)
+    st = ctx.supervisor_status
+    if st is not None:  # the supervisor ended the run (another service failed)
+        raise ServiceError(f"the supervisor ended the run: {st.message}", service="supervisor")
 
 
 def _wait_command(ctx, out, sc, r, cmd_in, k: int, need: int):
@@ -125,7 +145,7 @@ def _wait_command(ctx, out, sc, r, cmd_in, k: int, need: int):
 
 def _lockstep(ctx, out, core, sc, r, cmd_in, stats) -> None:
     coupling = sc.run.coupling
-    waits = stats["wait_s"]
+    waits, steps = stats["wait_s"], stats["step_s"]
     t_loop = None
     for k in range(sc.n_ticks):
         t_pub = time.perf_counter()
@@ -133,9 +153,11 @@ def _lockstep(ctx, out, core, sc, r, cmd_in, stats) -> None:
             t_loop = t_pub
         need = command_tick(k, coupling)
         cmd = _wait_command(ctx, out, sc, r, cmd_in, k, need)
-        waits.append(time.perf_counter() - t_pub)
+        t_step = time.perf_counter()
+        waits.append(t_step - t_pub)
         cmd_in.discard_upto(need)
         r = core.step_command(cmd)
+        steps.append(time.perf_counter() - t_step)
         out.state(r.state)
         if r.diag is not None:
             out.diag(r.diag)
@@ -168,6 +190,7 @@ def _realtime(ctx, out, core, sc, r, cmd_in, stats) -> None:
     cmd = _wait_command(ctx, out, sc, r, cmd_in, 0, 0)
     late = overrun = missed = 0
     lateness = []  # s, how late each state went out
+    steps = stats["step_s"]
     t0 = time.perf_counter()
     for k in range(sc.n_ticks):
         miss = False
@@ -184,7 +207,9 @@ def _realtime(ctx, out, core, sc, r, cmd_in, stats) -> None:
                 if newest is not None and newest.tick > cmd.tick:
                     cmd = newest
             cmd_in.discard_upto(need)
+        t_step = time.perf_counter()
         r = core.step_command(cmd)
+        steps.append(time.perf_counter() - t_step)
         target = t0 + (k + 1) * dt
         if time.perf_counter() > target + 0.5 * dt:
             overrun += 1  # the plant itself fell behind the wall clock
@@ -199,7 +224,7 @@ def _realtime(ctx, out, core, sc, r, cmd_in, stats) -> None:
         _check_lost(ctx)
         if k % 1000 == 0:
             ctx.set_tick(k)
-    stats["wall_s"] = time.perf_counter() - t0
+    stats["loop_s"] = time.perf_counter() - t0
     stats["late_commands"] = late
     stats["overruns"] = overrun
     stats["deadline_misses"] = missed

@@ -29,6 +29,7 @@ def key_table() -> str:
             rate = "1 Hz and on change"
         rows.append(f"| `{k.key}` | `{k.type}` | {k.publisher} | {rate} |")
     rows.append(f"| `{man.liveliness}` | liveliness token | each service and the supervisor | while alive |")
+    rows.append(f"| `{man.waiting}` | liveliness token | a service started for one run id (`--run`) | from its start until it has served that run |")
     return "\n".join(rows)
 
 
@@ -39,7 +40,7 @@ def message_tables() -> str:
         out.append(f"### {name} (schema `{mt.schema}`, version {mt.version})\n\n{mt.doc}\n")
         out.append("| # | field | type | unit / frame | meaning |\n| --- | --- | --- | --- | --- |")
         for i, (f, t, u, d) in enumerate(mt.rows):
-            out.append(f"| {i} | `{f}` | `{t}` | {u} | {d} |")
+            out.append(f"| {i} | `{f}` | `{t}` | {u} | {mt.describe(f, d)} |")
         out.append(f"\nBody size: {size}.\n")
     return "\n".join(out)
 
