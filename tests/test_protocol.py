@@ -17,8 +17,10 @@ def _random_message(mt, rng):
     for f in mt.fields:
         if f.kind == "array":
             kw[f.name] = rng.normal(size=f.count) * 10
-        elif f.kind == "str" and f.fmt == "b":  # a bytes field
-            kw[f.name] = bytes(rng.integers(0, 256, size=int(rng.integers(0, 50)), dtype=np.uint8))
+        elif f.kind == "str" and f.fmt == "b":  # a bytes field (FrameLog.frames: u32-length framed)
+            from kinopush.protocol import pack_frames
+            kw[f.name] = pack_frames([bytes(rng.integers(0, 256, size=int(rng.integers(0, 30)), dtype=np.uint8))
+                                      for _ in range(int(rng.integers(0, 4)))])
         elif f.kind == "str":
             kw[f.name] = "hé/" + str(rng.integers(1e6))
         elif f.is_float:
