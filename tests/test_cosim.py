@@ -239,8 +239,10 @@ def test_echo_and_malformed_messages_during_a_run(tmp_path):
     summary = run_multiprocess(sc, run_dir=tmp_path, endpoint=ep, on_start=on_start)
     assert summary["error"] is None and summary["ok"] is True
     assert out.get("spammed")
-    # the subscribers dropped (and counted) every bad frame; the recorder wrote none of them
-    assert summary["dropped"] == {"controller": 20, "mapper": 20, "planner": 0, "plant": 20, "recorder": 40}
+    # the subscribers dropped (and counted) every bad frame; the recorder wrote none of them (it
+    # does not subscribe these 1 kHz keys: their frames come in FrameLogs; the controller
+    # subscribes plant/state_ctrl)
+    assert summary["dropped"] == {"controller": 0, "mapper": 20, "planner": 0, "plant": 20, "recorder": 0}
     assert summary["ticks"] == sc.n_ticks
     lines = out.get("echo", "").splitlines()
     good = [l for l in lines if l.startswith("{")]

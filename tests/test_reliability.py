@@ -417,7 +417,7 @@ def test_sigkill_of_the_supervisor_loses_under_1_percent(tmp_path):
 _JOIN = ("supervisor/run", "supervisor/task", "plant/status")
 SUBSCRIBED = {"plant": ("mapper/joint_cmd", *_JOIN),
               "planner": _JOIN,
-              "controller": ("plant/state", "planner/plan", *_JOIN),
+              "controller": ("plant/state_ctrl", "planner/plan", *_JOIN),
               "mapper": ("plant/state", "controller/wrench", "planner/plan", *_JOIN)}
 
 
@@ -451,9 +451,11 @@ def test_fault_injection_on_every_key_during_a_push(tmp_path):
     n = {k.split("/", 2)[2]: v for k, v in sent.items()}
     assert set(n.values()) == {6} and len(n) == len(load_manifest().keys)
     # every dropped frame counted, per service, and by the recorder per key
+    # (the recorder subscribes the recorded keys: the 1 kHz ones come in FrameLogs)
+    recorded = {k.key.replace("*", "plant").format(run=run) for k in load_manifest().recorded_keys()}
     assert summary["dropped"] == {**{svc: sum(n[k] for k in ks) for svc, ks in SUBSCRIBED.items()},
-                                  "recorder": sum(n.values())}
-    assert summary["recorder_dropped_by_key"] == sent
+                                  "recorder": sum(v for k, v in sent.items() if k in recorded)}
+    assert summary["recorder_dropped_by_key"] == {k: v for k, v in sent.items() if k in recorded}
     rec = read_recording(tmp_path)
     assert rec.complete and rec.unreadable == 0  # only valid frames were written
     got = _states(rec, run)
@@ -479,7 +481,8 @@ def test_the_acl_follows_the_manifest():
             assert set(putters) == set(identities(man)) - {"observer"}
         else:
             assert putters == [k.publisher], (k.key, putters)
-    assert rules["mapper-put"]["key_exprs"] == ["kinopush/*/mapper/joint_cmd", "kinopush/*/mapper/status"]
+    assert rules["mapper-put"]["key_exprs"] == ["kinopush/*/mapper/joint_cmd", "kinopush/*/mapper/log",
+                                                "kinopush/*/mapper/status"]
     assert "observer" not in policies  # read only
 
 

@@ -1,6 +1,6 @@
 """Pulled channels and inbox waits: wake-ups, timeouts, stop, malformed frames (no timing)."""
+import os
 import threading
-import time
 
 import numpy as np
 import pytest
@@ -15,7 +15,7 @@ T = message_types()
 def _blocked(ib):
     """Wait (on the inbox's own state, not on a clock) until its consumer blocks in recv."""
     while ib.deadline is None:
-        time.sleep(0.001)
+        os.sched_yield()
 
 
 def test_memory_channel_wake_and_try_recv():

@@ -197,7 +197,7 @@ def main_bench_run(argv=None) -> int:
           f"{pt['controller']:.4f} ms ({t['controller']['median_ms']:.3f} ms at 1/{dec})")
     for c, m in out["multiprocess"].items():
         tgt = out["targets"]["overhead_round_trips"][c]
-        print(f"  multi-process {c:<12s} RTF {m['rtf']:6.2f}x   steady {m['rtf_steady']:6.2f}x   "
+        print(f"  multi-process lockstep {c:<12s} RTF {m['rtf']:6.2f}x   steady {m['rtf_steady']:6.2f}x   "
               f"tick {m['tick_ms']:.4f} ms   overhead {m['overhead_ms']:.4f} ms = "
               f"{m['overhead_round_trips']:.2f} round trips (target <= {tgt})")
     if rt is not None:

@@ -190,16 +190,16 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
         direct[lk] = {"chs": {k: sup.channel(k, capacity=RECORD_QUEUE) for k in keys}, "held": []}
 
     def on_log(key: str, payload: bytes):
+        try:
+            frames = unpack_frames(decode(payload, expected="FrameLog").frames)
+        except DecodeError as exc:
+            rec.drop(key, str(exc))
+            return
         d = direct.get(key)
         if isinstance(d, dict):  # the first FrameLog: its keys are recorded from it alone
             for ch in d["chs"].values():
                 ch.close()
             direct[key] = None
-        try:
-            frames = unpack_frames(decode(payload, expected="FrameLog").frames)
-        except DecodeError as exc:
-            log.warning("recorder: undecodable frame log on %s: %s", key, exc)
-            return
         for f in frames:
             try:
                 t = peek_schema(f)[0].removeprefix("kinopush.")
@@ -207,7 +207,7 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                 if k is None:
                     k = log_keys[(key, t)] = man.logged_key(frame_logs[key], t).expr(run)
             except (DecodeError, KeyError) as exc:
-                log.warning("recorder: a frame in %s belongs to no key: %s", key, exc)
+                rec.drop(key, f"a frame that belongs to no key: {exc}")
                 continue
             on_msg(k, f)
 

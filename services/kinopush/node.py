@@ -69,6 +69,9 @@ class Inbox:
         self._latest = None
         #: monotonic time after which the status thread wakes a blocked wait (None: not waiting)
         self.deadline: float | None = None
+        #: set once the service has what it needed from this (latched) key: the status thread
+        #: then takes in, and checks, what still comes (bad frames are counted)
+        self.background = False
 
     def on_payload(self, key: str, payload: bytes) -> None:
         try:
@@ -209,7 +212,8 @@ class NodeContext:
         self._alive_chs = [(self.t.alive_channel(self.man.liveliness.format(run=run, service="*")), self._on_alive),
                            (self.t.alive_channel(self.man.liveliness.format(run="*", service="*")), self._on_any_alive),
                            (self.t.alive_channel(self.man.waiting_expr("*", run="*")), self._on_any_alive)]
-        self._status_chs = [(self.t.channel(self.man.expr(svc, "status", run=run), capacity=256), on)
+        self._status_chs = [(self.t.channel(self.man.expr(svc, "status", run=run), capacity=256,
+                                            drop_oldest=True), on)
                             for svc, on in (("plant", self._on_plant_status),
                                             ("supervisor", self._on_supervisor_status))]
         self._thread = threading.Thread(target=self._housekeeping, name=f"{service}-status",
@@ -236,9 +240,15 @@ class NodeContext:
         self.t.publish(key, payload)
         return payload
 
-    def inbox(self, service: str, signal: str, *, tick_filter=None, capacity: int = 1024,
-              drop_oldest: bool = False, validate=None) -> Inbox:
-        """Inbox of another service's key (a pulled channel; see :class:`Inbox`)."""
+    def inbox(self, service: str, signal: str, *, tick_filter=None, capacity: int = 16,
+              drop_oldest: bool = True, validate=None) -> Inbox:
+        """Inbox of another service's key (a pulled channel; see :class:`Inbox`).
+
+        By default the oldest message goes when ``capacity`` are waiting: a queue that is
+        full would hold up Zenoh's receiving thread, and with it every other key of this
+        process (a latched key read once, flooded with bad frames, stalled a run). Lockstep
+        inboxes that need every message and are drained every tick pass ``drop_oldest=False``
+        and a larger capacity."""
         spec = self.man.key(service, signal)
         key = self.key(service, signal)
         ib = Inbox(type_name=spec.type, key=key, log=self.log, tick_filter=tick_filter,
@@ -248,7 +258,13 @@ class NodeContext:
         return ib
 
     def fetch_latched(self, service: str, signal: str, inbox: Inbox, *, timeout: float):
-        """A latched message: from the subscription if it came, else by querying for it."""
+        """A latched message: from the subscription if it came, else by querying for it. The
+        inbox is then left to the status thread (see :attr:`Inbox.background`)."""
+        msg = self._fetch_latched(service, signal, inbox, timeout=timeout)
+        inbox.background = True
+        return msg
+
+    def _fetch_latched(self, service: str, signal: str, inbox: Inbox, *, timeout: float):
         deadline = time.monotonic() + timeout
         while not self.stop.is_set():
             if inbox.latest is not None:
@@ -352,6 +368,9 @@ class NodeContext:
                 now = time.monotonic()
                 wake_all = self.interrupt.is_set()
                 for ib in self.inboxes:
+                    if ib.background:  # (the service's thread is done with it)
+                        ib.poll()
+                        continue
                     d = ib.deadline
                     if d is not None and (wake_all or now >= d):
                         ib.channel.wake()

@@ -305,6 +305,12 @@ class Recorder:
         self._channels[key] = (ch, tname)
         return self._channels[key]
 
+    def drop(self, key: str, why: str) -> None:
+        """Count (and log) a bad frame received on ``key`` that is not written (e.g. a FrameLog
+        that does not split into frames)."""
+        with self._lock:
+            self._drop(key, why)
+
     def _drop(self, key: str, why: str) -> None:
         n = self.dropped.get(key, 0) + 1
         self.dropped[key] = n

@@ -24,7 +24,8 @@ def run_controller(*, transport, run: str, expect: Scenario | None = None,
     lockstep = sc.run.timing == "lockstep"
     # only every dec-th state is used: plant/state_ctrl carries just those (real time: the newest
     # wins, older ones are dropped)
-    state_in = ctx.inbox("plant", "state_ctrl", tick_filter=lambda t: t % dec == 0, drop_oldest=not lockstep)
+    state_in = ctx.inbox("plant", "state_ctrl", tick_filter=lambda t: t % dec == 0, drop_oldest=not lockstep,
+                         capacity=1024 if lockstep else 16)
     plan_in = ctx.inbox("planner", "plan")
     core = core or ControllerCore(scenario=sc)
     ctx.announce_ready()

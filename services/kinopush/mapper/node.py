@@ -25,7 +25,7 @@ def run_mapper(*, transport, run: str, expect: Scenario | None = None,
 
 
 def _serve(ctx: NodeContext, *, expect, core) -> None:
-    plan_in = ctx.inbox("planner", "plan", capacity=4)
+    plan_in = ctx.inbox("planner", "plan")
     joined = ctx.join_run(expect=expect)
     if joined is None:
         return
@@ -33,7 +33,7 @@ def _serve(ctx: NodeContext, *, expect, core) -> None:
     lockstep = sc.run.timing == "lockstep"
     # real time: only the newest state matters (older ones are dropped, never answered late)
     state_in = ctx.inbox("plant", "state", capacity=1024 if lockstep else 4, drop_oldest=not lockstep)
-    wrench_in = ctx.inbox("controller", "wrench", capacity=256, drop_oldest=not lockstep)
+    wrench_in = ctx.inbox("controller", "wrench", capacity=1024 if lockstep else 16, drop_oldest=not lockstep)
     core = core or MapperCore(scenario=sc)
     ctx.announce_ready()
     dec = sc.decimation
