@@ -318,7 +318,8 @@ def main_bench_soak(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="kinopush bench soak")
     ap.add_argument("--scenario", default=str(SHARE_DIR / "scenarios" / "walk_in_place.toml"))
     ap.add_argument("--minutes", type=float, default=10.0)
-    ap.add_argument("--coupling", choices=("gauss-seidel", "jacobi"), default="gauss-seidel")
+    ap.add_argument("--coupling", choices=("gauss-seidel", "jacobi"), default="jacobi",
+                    help="default jacobi: the real robot's bus (the mapper has 1.8 ticks, not 0.8)")
     ap.add_argument("--out", default=None, help="keep the run here (default: a temporary directory)")
     a = ap.parse_args(argv)
     sc = _scenario(a.scenario, a.minutes * 60.0, run={"duration": a.minutes * 60.0,

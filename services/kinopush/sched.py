@@ -8,11 +8,11 @@ controller: the 1 kHz loop before the 25 Hz MPC), which needs CAP_SYS_NICE (root
 None of them spins: each blocks until its input arrives, and the kernel's real-time throttle
 (``sched_rt_runtime_us``, 95 % by default) leaves the rest of the machine its share.
 
-With SCHED_FIFO they are also placed on CPUs (when there are at least two): in Gauss-Seidel the
+With SCHED_FIFO, in Gauss-Seidel they are also placed on CPUs (when there are at least two): the
 plant and the mapper take turns, so they share one CPU (a hand-over then needs no wake-up of an
 idle CPU, which costs hundreds of microseconds in a virtual machine) and the controller gets the
-other; in Jacobi the plant and the mapper compute at the same time, so they get one CPU each (the
-controller shares the plant's, which is idle most of the tick). Measured in RESULTS-cosim.md.
+other. In Jacobi the kernel places them (pinned like Gauss-Seidel, or the plant and the mapper on
+a CPU each, missed more deadlines). Measured in services/kinopush/RESULTS-cosim.md.
 Lockstep runs keep the default scheduling (their result does not depend on it). The recorder
 thread runs at a higher nice value in every run (``kinopush.launcher``).
 """
@@ -24,9 +24,8 @@ import os
 RT_PRIORITY = {"plant": 30, "mapper": 29, "controller": 28}
 #: nice value asked for when SCHED_FIFO is not permitted
 RT_NICE = -5
-#: CPU slot (index into the CPUs this process may use) per coupling and service
-RT_CPU = {"gauss-seidel": {"plant": 0, "mapper": 0, "controller": 1},
-          "jacobi": {"plant": 0, "mapper": 1, "controller": 0}}
+#: CPU slot (index into the CPUs this process may use) per coupling and service (none: not pinned)
+RT_CPU = {"gauss-seidel": {"plant": 0, "mapper": 0, "controller": 1}}
 
 
 def _threads() -> list[int]:

@@ -4,9 +4,9 @@ The plant is built from the run description on the wire (supervisor/run + superv
 Lockstep (default): publish state k, wait for the command the coupling prescribes (Gauss-Seidel:
 the one computed from state k; Jacobi: from state k-1), step. Reproducible to the bit.
 Real time: tick k starts at wall time t0 + k dt; the plant applies the command the coupling
-prescribes if it has arrived by the latch time (Gauss-Seidel: 0.8 dt after state k went out;
-Jacobi: at once), else holds the newest earlier one and counts the tick as missed. It sleeps
-between ticks (no busy wait).
+prescribes if it has arrived by the latch time, 0.8 dt after state k went out (Gauss-Seidel: the
+mapper's answer to state k; Jacobi: to state k-1, so the mapper had 1.8 dt), else holds the
+newest earlier one and counts the tick as missed. It sleeps between ticks (no busy wait).
 """
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from kinopush.coupling import JACOBI, command_tick
+from kinopush.coupling import command_tick
 from kinopush.node import (DONE, ERROR, READY, RUNNING, FrameLog, NodeContext, ServiceError,
                            no_gc_pauses, timing_stats)
 from kinopush.plant.core import PlantCore, validate_command
@@ -25,8 +25,8 @@ from kinopush.scenario import Scenario, ScenarioError
 
 #: The plant starts ticking when these are alive (the supervisor publishes the task and records).
 REQUIRED = ("mapper", "controller", "planner", "supervisor")
-#: Real time, Gauss-Seidel: fraction of the tick the mapper has to answer a state (the rest is
-#: the plant's step and publish).
+#: Real time: the latch time, as a fraction of the tick after its state went out (the rest is the
+#: plant's step and publish).
 RT_LATCH = 0.8
 
 
@@ -184,7 +184,7 @@ def _sleep_until(t: float) -> None:
 def _realtime(ctx, out, core, sc, r, cmd_in, stats) -> None:
     dt = sc.plant.dt
     coupling = sc.run.coupling
-    latch = 0.0 if coupling == JACOBI else RT_LATCH * dt
+    latch = RT_LATCH * dt
     _timer_slack(1000)
     # start-up: the first command (controller and mapper warm, the plan fetched) starts the clock
     cmd = _wait_command(ctx, out, sc, r, cmd_in, 0, 0)
@@ -195,9 +195,11 @@ def _realtime(ctx, out, core, sc, r, cmd_in, stats) -> None:
     for k in range(sc.n_ticks):
         miss = False
         if k:
-            _sleep_until(t0 + k * dt + latch)
             need = command_tick(k, coupling)
-            got = cmd_in.wait_tick(need, 0.0)
+            got = cmd_in.wait_tick(need, 0.0)  # (Jacobi: usually here already, step at once)
+            if got is None:
+                _sleep_until(t0 + k * dt + latch)
+                got = cmd_in.wait_tick(need, 0.0)
             if got is not None:
                 cmd = got
             else:  # not in time: hold the newest command that did come (a motor driver holds too)
