@@ -36,10 +36,21 @@ def _ms(a) -> dict:
 PING_BYTES, PONG_BYTES = 640, 680
 
 
-def _pingpong_child(role: str, endpoint: str, n: int) -> None:
+def _spin(s: float) -> None:
+    """Compute (busy) for ``s`` seconds: a stand-in for a service's step."""
+    import time
+
+    end = time.perf_counter() + s
+    while time.perf_counter() < end:
+        pass
+
+
+def _pingpong_child(role: str, endpoint: str, n: int, spin_s: float = 0.0) -> None:
     """One side of the bare round trip, a peer of the router at ``endpoint`` (as a service is):
     Zenoh publisher (express, reliable, block) + pulled channel, nothing else. The ping's
-    sequence number leads each frame; the pong echoes it (-1 ends)."""
+    sequence number leads each frame; the pong echoes it (-1 ends). ``spin_s``: each side
+    computes that long before it sends (the plant's and the mapper's steps: the other process
+    then idles, as in a tick); the printed times are without it."""
     import struct
     import time
 
@@ -58,6 +69,8 @@ def _pingpong_child(role: str, endpoint: str, n: int) -> None:
             seq = struct.unpack_from("<q", p)[0]
             if seq < 0:
                 break
+            if spin_s and seq > 0:
+                _spin(spin_s)
             t.publish(key, p[:8] + pad)
     else:
         # hand-shake: until the pong's subscription and ours are up, frames may be lost
@@ -70,22 +83,25 @@ def _pingpong_child(role: str, endpoint: str, n: int) -> None:
                 got = p
         warm, rtt = 500, []
         for i in range(1, n + warm + 1):
+            if spin_s:
+                _spin(spin_s)
             a = time.perf_counter()
             t.publish(key, struct.pack("<q", i) + pad)
             while True:
                 p = ch.recv()
                 if p is not None and struct.unpack_from("<q", p)[0] == i:
                     break
-            rtt.append(time.perf_counter() - a)
+            rtt.append(time.perf_counter() - a - spin_s)
         t.publish(key, struct.pack("<q", -1) + pad)
         time.sleep(0.1)
         print(json.dumps(_ms(rtt[warm:])), flush=True)
     t.close()
 
 
-def bare_round_trip(*, n: int = 5000, timeout: float = 120.0) -> dict:
+def bare_round_trip(*, n: int = 5000, spin_s: float = 0.0, timeout: float = 120.0) -> dict:
     """Median/p95/p99 (ms) of a bare zenoh-python round trip between two processes, both peers
-    of a router in this process (the topology of ``kinopush run``), same transport settings."""
+    of a router in this process (the topology of ``kinopush run``), same transport settings.
+    ``spin_s``: each side computes that long before it sends (not counted)."""
     import subprocess
     import sys
 
@@ -96,8 +112,8 @@ def bare_round_trip(*, n: int = 5000, timeout: float = 120.0) -> dict:
     router = ZenohTransport(mode="router", listen=[ep])
     try:
         cmd = [sys.executable, "-m", "kinopush.bench", "pingpong"]
-        pong = subprocess.Popen(cmd + ["pong", ep, str(n)], stdout=subprocess.DEVNULL)
-        ping = subprocess.run(cmd + ["ping", ep, str(n)], capture_output=True, text=True,
+        pong = subprocess.Popen(cmd + ["pong", ep, str(n), str(spin_s)], stdout=subprocess.DEVNULL)
+        ping = subprocess.run(cmd + ["ping", ep, str(n), str(spin_s)], capture_output=True, text=True,
                               timeout=timeout)
         pong.wait(timeout=10)
         if ping.returncode != 0:
@@ -158,12 +174,16 @@ def main_bench_run(argv=None) -> int:
     rtt.append(bare_round_trip(n=a.round_trips))
     rt_ms = float(np.median([r["median"] for r in rtt]))
     ip_tick = float(np.median([r["tick_ms"] for r in ip_runs]))
+    # the same round trip with each side computing half the in-process tick before it sends: the
+    # other process idles meanwhile, as in a lockstep tick (a virtual CPU then halts; waking it
+    # costs more than a busy hand-over)
+    rt_gap = bare_round_trip(n=min(a.round_trips, 2000), spin_s=ip_tick * 1e-3 / 2)
     dec = base.decimation
     t = ip_runs[-1]["timings"]
     out = {
         "scenario": base.run.name, "sim_time_s": base.run.duration, "repeat": a.repeat,
         "mapper_command": base.mapper.command,
-        "round_trip_ms": {"before": rtt[0], "after": rtt[1], "median": rt_ms},
+        "round_trip_ms": {"before": rtt[0], "after": rtt[1], "median": rt_ms, "with_tick_gaps": rt_gap},
         "inprocess": {"rtf": float(np.median([r["rtf"] for r in ip_runs])), "tick_ms": ip_tick,
                       "rtf_steady": base.plant.dt * 1e3 / ip_tick,
                       "per_tick_ms": {"plant": t["plant"]["median_ms"], "mapper": t["mapper"]["median_ms"],
@@ -179,6 +199,7 @@ def main_bench_run(argv=None) -> int:
             "rtf": float(np.median([r["rtf"] for r in runs])), "tick_ms": tick,
             "rtf_steady": base.plant.dt * 1e3 / tick,
             "overhead_ms": tick - ip_tick, "overhead_round_trips": (tick - ip_tick) / rt_ms,
+            "overhead_round_trips_with_gaps": (tick - ip_tick) / rt_gap["median"],
             "plant_cmd_wait_ms": runs[-1]["cmd_wait_ms"], "mapper_compute_ms": runs[-1]["mapper_ms"],
             "controller_compute_ms": runs[-1]["controller_ms"]}
     if a.json:
@@ -189,6 +210,8 @@ def main_bench_run(argv=None) -> int:
     r0, r1 = rtt
     print(f"  bare Zenoh round trip (2 processes)   median {rt_ms:.3f} ms   (before {r0['median']:.3f} / "
           f"after {r1['median']:.3f}; p99 {r0['p99']:.3f} / {r1['p99']:.3f} ms)")
+    print(f"  the same with the tick's compute gaps median {rt_gap['median']:.3f} ms   (each side computes "
+          f"{ip_tick / 2:.3f} ms first, not counted; p99 {rt_gap['p99']:.3f} ms)")
     ipo = out["inprocess"]
     print(f"  in-process runner        RTF {ipo['rtf']:6.2f}x   steady {ipo['rtf_steady']:6.2f}x   "
           f"tick {ip_tick:.4f} ms   (target >= 6x)")
@@ -199,7 +222,8 @@ def main_bench_run(argv=None) -> int:
         tgt = out["targets"]["overhead_round_trips"][c]
         print(f"  multi-process lockstep {c:<12s} RTF {m['rtf']:6.2f}x   steady {m['rtf_steady']:6.2f}x   "
               f"tick {m['tick_ms']:.4f} ms   overhead {m['overhead_ms']:.4f} ms = "
-              f"{m['overhead_round_trips']:.2f} round trips (target <= {tgt})")
+              f"{m['overhead_round_trips']:.2f} round trips (target <= {tgt}), "
+              f"{m['overhead_round_trips_with_gaps']:.2f} with gaps")
     if rt is not None:
         print(f"  multi-process real time  RTF {rt['rtf']:6.2f}x   deadline misses "
               f"{rt['deadline_misses']} of {rt['ticks']} ticks (verdict: {'ok' if rt['ok'] else 'not ok'})")
@@ -347,7 +371,7 @@ def main_bench_soak(argv=None) -> int:
 
 def _pingpong_main(argv) -> int:
     role, endpoint, n = argv[0], argv[1], int(argv[2])
-    _pingpong_child(role, endpoint, n)
+    _pingpong_child(role, endpoint, n, float(argv[3]) if len(argv) > 3 else 0.0)
     return 0
 
 
