@@ -21,6 +21,8 @@ def _random_message(mt, rng):
             from kinopush.protocol import pack_frames
             kw[f.name] = pack_frames([bytes(rng.integers(0, 256, size=int(rng.integers(0, 30)), dtype=np.uint8))
                                       for _ in range(int(rng.integers(0, 4)))])
+        elif f.kind == "varray":
+            kw[f.name] = rng.normal(size=int(rng.integers(0, 40))) * 10
         elif f.kind == "str":
             kw[f.name] = "hé/" + str(rng.integers(1e6))
         elif f.is_float:
@@ -41,7 +43,7 @@ def test_round_trip_every_type(name):
         assert type(back) is mt.cls
         for f in mt.fields:
             a, b = getattr(msg, f.name), getattr(back, f.name)
-            if f.kind == "array":
+            if f.kind in ("array", "varray"):
                 np.testing.assert_array_equal(a, b)  # bit exact
             else:
                 assert a == b
@@ -187,3 +189,30 @@ def test_frame_log_bundles_frames_and_rejects_a_cut():
     assert man.logged_key("kinopush/{run}/mapper/log", "JointCommand").signal == "joint_cmd"
     recorded = {k.signal for k in man.recorded_keys()}
     assert not recorded & {"state", "state_ctrl", "diag", "joint_cmd"} and {"log", "wrench"} <= recorded
+
+
+@pytest.mark.parametrize("name", sorted(TYPES))
+def test_protobuf_form_is_exact(name):
+    """Recordings' protobuf encoding (generated from the manifest): wire -> protobuf -> wire is
+    the same bytes, for every type."""
+    from kinopush.protocol.proto import from_protobuf, to_protobuf
+
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        msg = _random_message(TYPES[name], rng)
+        assert from_protobuf(name, to_protobuf(msg)).encode() == msg.encode()
+
+
+def test_protobuf_schema_follows_the_manifest():
+    from google.protobuf import descriptor_pb2
+
+    from kinopush.protocol.proto import file_descriptor_set, proto_file
+
+    fds = descriptor_pb2.FileDescriptorSet.FromString(file_descriptor_set())
+    (f,) = fds.file
+    assert f.package == "kinopush"
+    by_name = {m.name: m for m in f.message_type}
+    assert set(by_name) == set(TYPES)
+    for name, mt in TYPES.items():
+        assert [fd.name for fd in by_name[name].field] == [x.name for x in mt.fields]
+    assert "repeated double tau = 6;" in proto_file() and "bytes frames = 1;" in proto_file()

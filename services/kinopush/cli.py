@@ -113,6 +113,13 @@ def _finish(cmd: str, summary: dict, out: Path) -> int:
     return rc
 
 
+def _progress(sc, args):
+    """The live line of a run (kinopush.progress), unless --quiet."""
+    from kinopush.progress import RunProgress
+
+    return None if getattr(args, "quiet", False) else RunProgress(name=sc.run.name, duration_s=sc.run.duration)
+
+
 def cmd_run(args) -> int:
     import shutil
     import tempfile
@@ -125,7 +132,7 @@ def cmd_run(args) -> int:
             from kinopush.runner import run_inprocess
 
             print(f"run {rd.run_id} (in process): {out}", flush=True)
-            run_inprocess(sc, run_dir=out)
+            run_inprocess(sc, run_dir=out, progress=_progress(sc, args))
             return _finish("run", json.loads((out / "summary.json").read_text()), out)
         from kinopush.launcher import RunFailed, run_multiprocess
         from kinopush.security import init
@@ -142,7 +149,8 @@ def cmd_run(args) -> int:
             summary = run_multiprocess(sc, run_dir=out, endpoint=args.listen or DEFAULT_ENDPOINT,
                                        endpoint_fallback=args.listen is None,
                                        on_router=_announce("run", rd.run_id, out, secure=bool(secure)),
-                                       secure=Path(secure) if secure else None)
+                                       secure=Path(secure) if secure else None,
+                                       progress=_progress(sc, args))
         except RunFailed as exc:
             summary = exc.summary or {"reasons": [{"message": str(exc), "exit_code": EXIT_FAIL}]}
         finally:
@@ -165,7 +173,8 @@ def cmd_supervise(args) -> int:
         summary = run_multiprocess(sc, run_dir=rd.path, spawn=False, connect=args.connect,
                                    secure=Path(secure) if secure else None,
                                    on_router=_announce("supervise", sc.run.name, rd.path,
-                                                       secure=bool(secure)))
+                                                       secure=bool(secure)),
+                                   progress=_progress(sc, args))
     except RunFailed as exc:
         summary = exc.summary or {"reasons": [{"message": str(exc), "exit_code": EXIT_FAIL}]}
     finally:
@@ -183,6 +192,8 @@ def cmd_service(args) -> int:
 
     expect = _load(args.scenario) if args.scenario else None
     logging.basicConfig(level=logging.INFO, format=f"%(asctime)s {args.name} %(levelname)s %(message)s")
+    logging.getLogger("OpenGL").setLevel(logging.WARNING)   # PyOpenGL's import notice
+    slog = logging.getLogger(f"kinopush.{args.name}")
     secure = secure_dir(args.secure)
     mode = args.zenoh_mode
     if secure and mode == "peer":
@@ -202,8 +213,11 @@ def cmd_service(args) -> int:
 
     first: list = []
 
-    def open_transport():
-        return first.pop() if first else open_retrying(**conn, stop=stop)
+    def open_transport():   # one session per run
+        t = first.pop() if first else open_retrying(**conn, stop=stop)
+        if t is not None:
+            slog.info("connected to %s (zenoh %s)", args.connect, mode)
+        return t
     try:
         # the first session fails in one line (exit 7) if no router answers within 3 s; the
         # sessions of later runs retry (a router restarted between runs)
@@ -414,6 +428,9 @@ def cmd_bench(args, rest) -> int:
     if args.what == "soak":
         from kinopush.bench import main_bench_soak
         return main_bench_soak(rest)
+    if args.what == "record":
+        from kinopush.record_bench import main_bench_record
+        return main_bench_record(rest)
     from kinopush.bench import main_bench_run
     return main_bench_run(rest)
 
@@ -438,6 +455,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--run", type=_run_id, help="run id: key prefix and directory name (default: "
                    "the scenario's run.name + a timestamp, unique)")
     r.add_argument("--force", action="store_true", help="replace the run directory of --run if it exists")
+    r.add_argument("--quiet", action="store_true", help="no progress line")
     r.add_argument("--secure", nargs="?", const="auto", metavar="DIR",
                    help="authentication + access control; without DIR: fresh credentials for this run")
     r.add_argument("--duration", type=float, help="override run.duration, s")
@@ -471,6 +489,7 @@ def build_parser() -> argparse.ArgumentParser:
     su.add_argument("--duration", type=float)
     su.add_argument("--timing", choices=("lockstep", "realtime"))
     su.add_argument("--coupling", choices=COUPLINGS)
+    su.add_argument("--quiet", action="store_true", help="no progress line")
     e = sub.add_parser("echo", help="print decoded messages of a key expression (latched ones "
                        "fetched too; enum fields by name)")
     e.add_argument("key", help="e.g. 'kinopush/stand/plant/state' or 'kinopush/**'")
@@ -503,11 +522,17 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("action", choices=("init",))
     se.add_argument("dir")
     sub.add_parser("plan", help="solve the pushing pose (see kinopush plan --help)", add_help=False)
-    b = sub.add_parser("bench", help="benchmarks: run | plan | mpc | fmu | trace | soak", add_help=False)
-    b.add_argument("what", choices=("run", "plan", "mpc", "fmu", "trace", "soak"))
+    b = sub.add_parser("bench", help="benchmarks: run | plan | mpc | fmu | record | trace | soak", add_help=False)
+    b.add_argument("what", choices=("run", "plan", "mpc", "fmu", "record", "trace", "soak"))
     sub.add_parser("report", help="run the scenarios and print the outcome table", add_help=False)
     sub.add_parser("sweep", help="seeded sweep of pushing setups over the paper's object ranges, "
                    "success table (see kinopush sweep --help)", add_help=False)
+    sub.add_parser("plot", help="the paper's figures of recorded runs as PNGs (see kinopush plot --help)",
+                   add_help=False)
+    sub.add_parser("replay", help="video of a recorded run: --mp4 / --gif (see kinopush replay --help)",
+                   add_help=False)
+    sub.add_parser("view", help="3D view in the browser (Rerun): live from the keys (--run ID) or of a "
+                   "recording (RUN_DIR); see kinopush view --help", add_help=False)
     f = sub.add_parser("fmu", help="friction FMU tools", add_help=False)
     f.add_argument("fmu_args", nargs=argparse.REMAINDER)
     return p
@@ -523,6 +548,11 @@ def _dispatch(argv: list[str]) -> int:
     if argv and argv[0] == "sweep":
         from kinopush.sweep import main_sweep
         return main_sweep(argv[1:])
+    if argv and argv[0] in ("plot", "replay", "view"):
+        from kinopush.viz.plots import main_plot
+        from kinopush.viz.video import main_replay
+        from kinopush.viz.view import main_view
+        return {"plot": main_plot, "replay": main_replay, "view": main_view}[argv[0]](argv[1:])
     if argv and argv[0] == "fmu":
         from kinopush.fmu.build import main as fmu_main
         return fmu_main(argv[1:])

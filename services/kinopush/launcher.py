@@ -94,7 +94,7 @@ def open_router(endpoint: str | None, *, fallback: bool, extra: dict | None = No
 def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None,
                      on_start=None, spawn: bool = True, connect: str | None = None,
                      on_router=None, endpoint_fallback: bool = False,
-                     secure: Path | None = None) -> dict:
+                     secure: Path | None = None, progress=None) -> dict:
     """Run ``sc`` through four processes; returns the judged summary dict (``ok``, ``reasons``;
     raises RunFailed, with the summary written, when the run could not finish).
 
@@ -110,6 +110,7 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
     "done", when a spawned process exits early, or on SIGINT/SIGTERM (when this runs in the
     main thread: services stopped, recording finished, summary marked not ok). Either way the
     supervisor then publishes its own final status, on which every service leaves the run.
+    ``progress``: a :class:`kinopush.progress.RunProgress` shown while the run goes.
     """
     from kinopush.runspec import new_session, wire_messages
     from kinopush.security import client_config, router_config
@@ -142,6 +143,7 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
     task, spec = wire_messages(sc, session=new_session())
     task_payload, spec_payload = task.encode(), spec.encode()
     plan_needed = uses_pose_plan(task)
+    realtime = sc.run.timing != "lockstep"
     task_key, spec_key = man.expr("supervisor", "task", run=run), man.expr("supervisor", "run", run=run)
     state_key = man.expr("plant", "state", run=run)
     diag_key = man.expr("plant", "diag", run=run)
@@ -167,6 +169,8 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
             if msg.state == ERROR:
                 wake.set()
             if msg.service == "plant":
+                if realtime:   # the plant's typed count so far (progress line); none in lockstep
+                    plant_status["misses"] = int(msg.deadline_misses)
                 if "last" not in plant_status or plant_status["last"].state not in (DONE, ERROR):
                     plant_status["last"] = msg
                 if msg.state in (DONE, ERROR):
@@ -302,6 +306,8 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                 on_start(procs)
             deadline = time.monotonic() + sc.run.startup_timeout
             task_sent = False
+            t_shown = 0.0
+            log.info("router at %s; waiting for %s", endpoint, ", ".join(SERVICES))
             while not done.is_set():
                 wake.clear()
                 for name, p in procs.items():
@@ -324,12 +330,18 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                     sup.publish(task_key, task_payload)
                     task_sent = True
                     t_start = time.perf_counter()
+                    log.info("all services alive: task published")
+                    if progress is not None:
+                        progress.start()
                 if not task_sent and time.monotonic() > deadline:
                     missing = [s for s in SERVICES if not alive.get(s)]
                     raise RunFailed(f"services did not join run '{run}' within {sc.run.startup_timeout} s: "
                                     f"{', '.join(missing)}" + other_runs_text(seen_runs, run, SERVICES),
                                     service=missing[0] if missing else None, code="did_not_join")
                 wake.wait(0.02)
+                if progress is not None and states and time.monotonic() - t_shown > 0.25:
+                    t_shown = time.monotonic()
+                    progress.update(states[-1], misses=plant_status.get("misses"))
             t_done = time.perf_counter()
             if stop.signum is not None:
                 raise RunFailed(stop.describe(), service=None, code="interrupted", signum=stop.signum)
@@ -372,6 +384,10 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                     p.wait()
             for f in logs.values():
                 f.close()
+            if progress is not None:
+                if states:
+                    progress.update(states[-1], misses=plant_status.get("misses"))
+                progress.close()
             wall = (t_done or time.perf_counter()) - (t_start or t_wall0)
             rec_stop.set()
             recorder.join()

@@ -204,6 +204,8 @@ class NodeContext:
         self._closed = threading.Event()
         self._restore_sched = None
         self._pub_keys: dict[str, str] = {}
+        self._ticked = False
+        self._logged = False
         #: typed health fields of ServiceStatus (deadline_misses, steps, compute_*, wait_*)
         self.stats: dict[str, float] = {}
         #: run id -> services whose liveliness token was seen (all runs: names a run-id mismatch)
@@ -260,7 +262,11 @@ class NodeContext:
     def fetch_latched(self, service: str, signal: str, inbox: Inbox, *, timeout: float):
         """A latched message: from the subscription if it came, else by querying for it. The
         inbox is then left to the status thread (see :attr:`Inbox.background`)."""
+        if inbox.latest is None:
+            self.log.info("waiting for %s/%s", service, signal)
         msg = self._fetch_latched(service, signal, inbox, timeout=timeout)
+        if msg is not None:
+            self.log.info("got %s/%s", service, signal)
         inbox.background = True
         return msg
 
@@ -329,10 +335,12 @@ class NodeContext:
 
     def wait_alive(self, services, *, timeout: float) -> None:
         deadline = time.monotonic() + timeout
+        self.log.info("waiting for %s", ", ".join(services))
         with self._alive_cv:
             while True:
                 missing = [s for s in services if not self.alive.get(s)]
                 if not missing:
+                    self.log.info("%s alive", ", ".join(services))
                     return
                 left = deadline - time.monotonic()
                 if left <= 0 or self.stop.is_set():
@@ -417,6 +425,11 @@ class NodeContext:
             self._final = True  # no heartbeat after a final status
         elif self._final:
             return
+        if state != self._state or state in (DONE, ERROR) or not self._logged:
+            self._logged = True   # the life cycle at info: ready, running, done (with its detail)
+            (self.log.error if state == ERROR else self.log.info)(
+                "%s%s", STATE_NAMES[state],
+                f": {message[:300]}" if message and message not in ("heartbeat", STATE_NAMES[state]) else "")
         self._state = state
         if tick is not None:
             self._tick = tick
@@ -438,6 +451,9 @@ class NodeContext:
         self.start_heartbeat()
 
     def set_tick(self, tick: int) -> None:
+        if not self._ticked:
+            self._ticked = True
+            self.log.info("first tick %d", tick)
         self._tick = tick
 
 

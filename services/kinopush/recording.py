@@ -3,14 +3,17 @@
 Layout of a run directory::
 
     scenario.toml    the validated scenario (all defaults filled in)
-    run.mcap         every valid message: one channel per key (encoding: :data:`ENCODING`),
-                     the run's metadata ("kinopush.run") and the scenario (attachment
-                     "scenario.toml"); at the end the summary (metadata "kinopush.summary",
-                     attachment "summary.json")
+    run.mcap         every valid message: one channel per key (encoding: :data:`ENCODING`,
+                     protobuf), Foxglove's 3D channels (/tf, /scene/...: kinopush.viz.foxglove),
+                     zstd chunks, the run's metadata ("kinopush.run") and the scenario
+                     (attachment "scenario.toml"); at the end the summary (metadata
+                     "kinopush.summary", attachment "summary.json")
     summary.json     one-screen summary (sim/wall time, outcomes) with the verdict: ok, reasons
 
-MCAP log_time and publish_time are the simulation time of the message (ns), so recordings of
-the same scenario are comparable across runners.
+MCAP ``log_time`` is the wall clock (ns since the epoch) when the recorder received (or, in
+process, was given) the message, so Foxglove shows the run's date and pace; ``publish_time`` is
+the message's simulation time (tick x dt, ns), which the messages carry too (``tick``,
+``PlantState.t``): recordings of one scenario compare by it across runners.
 
 Nothing bad is written: :meth:`Recorder.write` checks each frame as a service does (the key's
 message type, the codec's checks) and drops, counts and logs a bad one. A recording cut short
@@ -26,6 +29,7 @@ import fcntl
 import json
 import logging
 import os
+import queue
 import shutil
 import signal
 import threading
@@ -44,16 +48,14 @@ RUN_FILES = ("run.mcap", "scenario.toml", "summary.json", "run.mcap.damaged")
 
 
 class WireEncoding:
-    """How messages are stored in the MCAP: the one place that knows it (the channel's
-    ``message_encoding``, the schema records, the bytes of a message and their decoding).
-
-    Today: the wire bytes themselves (``kinopush-v1``, protocol/README.md) with the JSON Schema
-    of the type. A reader picks the decoder by each channel's ``message_encoding``
-    (:data:`DECODERS`), so a new encoding keeps old recordings readable.
-    """
+    """Messages stored as the wire frames (``kinopush-v1``, protocol/README.md) with the JSON
+    Schema of the type: what recordings held before the protobuf encoding (still read)."""
 
     message_encoding = "kinopush-v1"
     schema_encoding = "jsonschema"
+
+    def schema_name(self, mt) -> str:
+        return mt.schema
 
     def schema_data(self, mt) -> bytes:
         return json.dumps(mt.json_schema()).encode()
@@ -66,9 +68,48 @@ class WireEncoding:
         return decode(data, expected=type_name)
 
 
-ENCODING = WireEncoding()
-#: message_encoding -> decoder of recorded messages
-DECODERS = {ENCODING.message_encoding: ENCODING}
+class ProtobufEncoding(WireEncoding):
+    """How messages are stored in the MCAP: the one place that knows it (the channel's
+    ``message_encoding``, the schema records, the bytes of a message and their decoding).
+
+    Protobuf generated from the manifest (kinopush.protocol.proto), its FileDescriptorSet in each
+    schema record: Foxglove and the stock ``mcap`` reader with ``mcap-protobuf-support`` decode
+    it with nothing of ours. Exact: doubles keep their bits, so a recorded message equals the wire
+    message (tested). A reader picks the decoder by each channel's ``message_encoding``
+    (:data:`DECODERS`), so older (``kinopush-v1``) recordings stay readable. Why protobuf and
+    not JSON: the same size as the wire frames and 4-5x cheaper to write than JSON
+    (``kinopush bench record``)."""
+
+    message_encoding = "protobuf"
+    schema_encoding = "protobuf"
+
+    def schema_name(self, mt) -> str:
+        from kinopush.protocol.proto import schema_name
+
+        return schema_name(mt.name)
+
+    def schema_data(self, mt) -> bytes:
+        from kinopush.protocol.proto import file_descriptor_set
+
+        return file_descriptor_set()
+
+    def encode(self, payload: bytes, msg) -> bytes:
+        from kinopush.protocol.proto import to_protobuf
+
+        return to_protobuf(msg)
+
+    def decode(self, data: bytes, type_name: str | None):
+        from kinopush.protocol.proto import from_protobuf
+
+        try:
+            return from_protobuf(type_name, data)
+        except Exception as exc:   # protobuf's DecodeError, a wrong array length, no type
+            raise DecodeError("bad_protobuf", f"{type_name}: {exc}") from None
+
+
+ENCODING = ProtobufEncoding()
+#: message_encoding -> decoder of recorded messages (older recordings: the wire frames)
+DECODERS = {e.message_encoding: e for e in (ENCODING, WireEncoding())}
 
 
 class RunDirError(OSError):
@@ -241,7 +282,7 @@ class Recorder:
     :meth:`write` at once."""
 
     def __init__(self, run_dir: Path, *, dt: float | None = None, metadata: dict | None = None,
-                 chunk_size: int = CHUNK_SIZE):
+                 chunk_size: int = CHUNK_SIZE, foxglove=None):
         from mcap.writer import CompressionType, Writer
 
         self.run_dir = Path(run_dir)
@@ -250,8 +291,13 @@ class Recorder:
         self._man = load_manifest()
         self._types = message_types()
         self._f = _WriteThrough(self.run_dir / "run.mcap")
-        self._w = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.NONE)
+        self._w = Writer(self._f, chunk_size=chunk_size, compression=CompressionType.ZSTD)
         self._w.start(profile="kinopush", library="kinopush")
+        #: a kinopush.viz.foxglove.FoxgloveScene: its 3D channels are written beside the messages
+        self._fox = foxglove
+        self._fox_channels: dict[str, int] = {}
+        self._queue = None     # write(): frames for the writer thread (see _enqueue)
+        self._writer = None
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, tuple[int, str] | None] = {}
         self._seq: dict[str, int] = {}
@@ -265,9 +311,10 @@ class Recorder:
             self._w.add_metadata("kinopush.run", {k: str(v) for k, v in metadata.items()})
 
     @classmethod
-    def create(cls, run_dir: Path, *, scenario: Scenario, metadata: dict | None = None) -> "Recorder":
+    def create(cls, run_dir: Path, *, scenario: Scenario, metadata: dict | None = None,
+               foxglove: bool = True) -> "Recorder":
         """A recorder for ``scenario``: writes scenario.toml and puts the run's metadata and the
-        scenario into the MCAP."""
+        scenario into the MCAP; ``foxglove``: also the Foxglove 3D channels."""
         toml = to_toml(scenario)
         run_dir = Path(run_dir)
         run_dir.mkdir(parents=True, exist_ok=True)
@@ -279,10 +326,15 @@ class Recorder:
               "message_encoding": ENCODING.message_encoding,
               "started_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
               **(metadata or {})}
-        rec = cls(run_dir, dt=scenario.plant.dt, metadata=md)
+        fox = None
+        if foxglove:
+            from kinopush.viz.foxglove import FoxgloveScene
+
+            fox = FoxgloveScene.of_scenario(scenario)
+        rec = cls(run_dir, dt=scenario.plant.dt, metadata=md, foxglove=fox)
         now = time.time_ns()
         with rec._lock:
-            rec._w.add_attachment(create_time=now, log_time=0, name="scenario.toml",
+            rec._w.add_attachment(create_time=now, log_time=now, name="scenario.toml",
                                   media_type="application/toml", data=toml.encode())
         return rec
 
@@ -297,7 +349,7 @@ class Recorder:
         mt = self._types[tname]
         sid = self._schemas.get(tname)
         if sid is None:
-            sid = self._w.register_schema(name=mt.schema, encoding=ENCODING.schema_encoding,
+            sid = self._w.register_schema(name=ENCODING.schema_name(mt), encoding=ENCODING.schema_encoding,
                                           data=ENCODING.schema_data(mt))
             self._schemas[tname] = sid
         ch = self._w.register_channel(topic=key, message_encoding=ENCODING.message_encoding,
@@ -321,8 +373,11 @@ class Recorder:
         """Check and record a frame received on ``key``. Returns the decoded message, or None
         when the frame was dropped (then counted in :attr:`dropped` and logged).
 
-        The log time is ``sim_time_s`` if given, else tick x dt for messages with a tick, else
-        the newest tick's time."""
+        The publish time is ``sim_time_s`` if given, else tick x dt for messages with a tick,
+        else the newest tick's time; the log time is now (the wall clock). The frame is checked
+        here; encoding and writing happen on a writer thread, so a busy recorder never holds up
+        the Zenoh thread that calls this (a live run's supervisor lagged 190 ticks behind)."""
+        now = time.time_ns()
         with self._lock:
             if self._closed:
                 return None
@@ -335,20 +390,48 @@ class Recorder:
             except DecodeError as exc:
                 self._drop(key, str(exc))
                 return None
-            self._add(key, ch[0], ENCODING.encode(payload, msg), msg, sim_time_s)
-            return msg
+            if self._queue is None:
+                self._queue = queue.SimpleQueue()
+                self._writer = threading.Thread(target=self._drain, name="recorder", daemon=True)
+                self._writer.start()
+        self._queue.put((key, ch[0], payload, msg, sim_time_s, now))
+        return msg
+
+    def _drain(self) -> None:
+        while (item := self._queue.get()) is not None:
+            key, ch, payload, msg, sim_time_s, now = item
+            data = ENCODING.encode(payload, msg)
+            with self._lock:
+                self._add(key, ch, data, msg, sim_time_s, now)
 
     def write_message(self, key: str, msg, *, sim_time_s: float) -> None:
         """Record a message built in this process (trusted: the in-process runner)."""
+        data = ENCODING.encode(None, msg)
         with self._lock:
             if self._closed:
                 return
             ch = self._channel(key)
             if ch is None:
                 raise KeyError(f"{key} is not a key of the manifest")
-            self._add(key, ch[0], ENCODING.encode(msg.encode(), msg), msg, sim_time_s)
+            self._add(key, ch[0], data, msg, sim_time_s, time.time_ns())
 
-    def _add(self, key: str, ch: int, data: bytes, msg, sim_time_s) -> None:
+    def _fox_channel(self, topic: str) -> int:
+        ch = self._fox_channels.get(topic)
+        if ch is None:
+            from kinopush.viz.foxglove import TOPICS, schema
+
+            name = f"foxglove.{TOPICS[topic]}"
+            sid = self._schemas.get(name)
+            if sid is None:
+                sid = self._schemas[name] = self._w.register_schema(name=name, encoding="protobuf",
+                                                                    data=schema(TOPICS[topic]))
+            ch = self._fox_channels[topic] = self._w.register_channel(topic=topic, message_encoding="protobuf",
+                                                                      schema_id=sid)
+        return ch
+
+    def _add(self, key: str, ch: int, data: bytes, msg, sim_time_s, now: int) -> None:
+        if self._closed:
+            return
         if sim_time_s is not None:
             t = int(round(sim_time_s * 1e9))
         else:
@@ -360,12 +443,18 @@ class Recorder:
                 t = self._t_ns
         seq = self._seq.get(key, 0)
         self._seq[key] = seq + 1
-        self._w.add_message(channel_id=ch, log_time=t, publish_time=t, data=data, sequence=seq)
+        self._w.add_message(channel_id=ch, log_time=now, publish_time=t, data=data, sequence=seq)
         self.count += 1
+        if self._fox is not None:
+            for topic, fdata in self._fox.messages_for(msg, now):
+                self._w.add_message(channel_id=self._fox_channel(topic), log_time=now, publish_time=t, data=fdata)
 
     def close(self, *, summary: dict | None = None) -> None:
         """Finish the file (summary as metadata + attachment, indexes, footer) and write
         summary.json. Idempotent."""
+        if self._queue is not None and self._writer.is_alive():   # write what was received first
+            self._queue.put(None)
+            self._writer.join()
         with self._lock:
             if self._closed:
                 return
@@ -376,7 +465,7 @@ class Recorder:
                     self._w.add_metadata("kinopush.summary", {
                         "ok": str(summary.get("ok")).lower(),
                         "reasons": json.dumps([r.get("code") for r in summary.get("reasons", [])])})
-                    self._w.add_attachment(create_time=time.time_ns(), log_time=self._t_ns,
+                    self._w.add_attachment(create_time=time.time_ns(), log_time=time.time_ns(),
                                            name="summary.json", media_type="application/json",
                                            data=text.encode())
                 self._w.finish()
@@ -457,10 +546,18 @@ def _scan(path: Path):
     yield "unreadable", bad
 
 
+#: :func:`_decoded` of a message on a channel that holds no kinopush type (the Foxglove 3D
+#: channels the recorder writes beside the messages): readable, not ours to decode
+FOREIGN = object()
+
+
 def _decoded(r, channels: dict):
     """The message of an MCAP message record, decoded by its channel's encoding; None if it
-    has no known channel or decoder, or the decoder rejects it."""
+    has no known channel or decoder, or the decoder rejects it; :data:`FOREIGN` for a channel
+    without a kinopush type."""
     ch = channels.get(r.channel_id)
+    if ch is not None and "type" not in ch.metadata:
+        return FOREIGN
     dec = DECODERS.get(ch.message_encoding) if ch is not None else None
     if dec is None:
         return None
@@ -488,6 +585,8 @@ def read_recording(path: Path) -> Recording:
             if msg is None:
                 out.unreadable += 1
                 continue
+            if msg is FOREIGN:
+                continue
             out.setdefault(channels[r.channel_id].topic, []).append(msg)
         elif kind == "metadata":
             out.metadata[r.name] = dict(r.metadata)
@@ -503,7 +602,7 @@ def read_recording(path: Path) -> Recording:
 @dataclass
 class RecoverResult:
     path: Path            #: the rewritten file
-    messages: int         #: messages in it
+    messages: int         #: kinopush messages in it (the Foxglove channels' are kept too)
     unreadable: int       #: records of the damaged file that could not be read (lost)
     was_complete: bool    #: the file was already complete and fully readable: not rewritten
     damaged: Path | None  #: where the damaged original was kept
@@ -528,7 +627,7 @@ def recover(path: Path, *, out: Path | None = None) -> RecoverResult:
     dst = Path(out) if out is not None else src.with_suffix(".mcap.recovering")
     f = _WriteThrough(dst)
     header = next((r for k, r in scanned if k == "header"), None)
-    w = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.NONE)
+    w = Writer(f, chunk_size=CHUNK_SIZE, compression=CompressionType.ZSTD)
     w.start(profile=header.profile if header else "kinopush",
             library=header.library if header else "kinopush")
     schemas: dict[int, object] = {}
@@ -542,7 +641,8 @@ def recover(path: Path, *, out: Path | None = None) -> RecoverResult:
         elif kind == "channel":
             channels[r.id] = r
         elif kind == "message":
-            if _decoded(r, channels) is None:
+            msg = _decoded(r, channels)
+            if msg is None:
                 unreadable += 1
                 continue
             ch = channels[r.channel_id]
@@ -559,7 +659,7 @@ def recover(path: Path, *, out: Path | None = None) -> RecoverResult:
                     metadata=dict(ch.metadata))
             w.add_message(channel_id=channel_ids[r.channel_id], log_time=r.log_time,
                           publish_time=r.publish_time, data=r.data, sequence=r.sequence)
-            n += 1
+            n += msg is not FOREIGN
         elif kind == "metadata":
             w.add_metadata(r.name, dict(r.metadata))
         elif kind == "attachment":

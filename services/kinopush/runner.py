@@ -67,10 +67,12 @@ def _rt(msg):
 
 
 def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = True,
-                  cores=None) -> RunResult:
+                  cores=None, progress=None) -> RunResult:
     """Run ``sc`` to its duration in this process; optionally record to ``run_dir`` (with the
     judged summary). SIGINT/SIGTERM (main thread) end the run after the current tick, with the
-    recording finished and ``error`` = 'interrupted (...)'."""
+    recording finished and ``error`` = 'interrupted (...)'. ``progress``: a
+    :class:`kinopush.progress.RunProgress`, updated every 100 ticks."""
+    from kinopush.controller.preview import preview_message
     from kinopush.recording import Recorder, StopSignals
     from kinopush.tasks import uses_pose_plan
     from kinopush.verdict import Reason, apply, judge
@@ -78,8 +80,8 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
     man = load_manifest()
     run = sc.run.name
     keys = {n: man.expr(*n.split("/"), run=run) for n in (
-        "supervisor/task", "supervisor/run", "planner/plan", "plant/state", "plant/diag", "controller/wrench",
-        "mapper/joint_cmd")}
+        "supervisor/task", "supervisor/run", "planner/plan", "plant/state", "plant/diag",
+        "controller/wrench", "controller/preview", "mapper/joint_cmd")}
     rec = Recorder.create(run_dir, scenario=sc, metadata={"runner": "inprocess"}) \
         if run_dir is not None else None
     res = RunResult(scenario=sc, wall_s=0.0, sim_s=0.0, ticks=0, plan=None, run_dir=run_dir)
@@ -97,6 +99,8 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
     task = None
     stop = StopSignals()
     restore_gc = None
+    if progress is not None:
+        progress.start()
     try:
         with stop:
             planner, controller, mapper, plant = cores or make_cores(sc)
@@ -128,6 +132,10 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
                     a = time.perf_counter()
                     wrench = emit("controller/wrench", controller.step(state=state, plan=plan, task=task), k)
                     t_ctrl.append(time.perf_counter() - a)
+                    if rec is not None:
+                        pv = preview_message(controller, wrench)
+                        if pv is not None:
+                            emit("controller/preview", pv, k)
                     while controller.task_problems:
                         log.warning("%s", controller.task_problems.pop(0))
                     if keep:
@@ -146,6 +154,8 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
                 state = emit("plant/state", r.state, k + 1)
                 diag = emit("plant/diag", r.diag, k + 1) if r.diag is not None else None
                 res.ticks = k + 1
+                if progress is not None and res.ticks % 100 == 0:
+                    progress.update(state)
             if t_loop is not None:
                 res.loop_s = time.perf_counter() - t_loop
             if keep:
@@ -158,6 +168,8 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
     finally:
         if restore_gc is not None:
             restore_gc()
+        if progress is not None:
+            progress.close()
         res.wall_s = time.perf_counter() - t0
         res.sim_s = res.ticks * sc.plant.dt
         res.timings = {n: _stats(v) for n, v in (("controller", t_ctrl), ("mapper", t_map),

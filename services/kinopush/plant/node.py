@@ -226,6 +226,8 @@ def _realtime(ctx, out, core, sc, r, cmd_in, stats) -> None:
         _check_lost(ctx)
         if k % 1000 == 0:
             ctx.set_tick(k)
+            # the misses so far on every status (heartbeat included): the supervisor's progress line
+            ctx.stats["deadline_misses"] = missed
     stats["loop_s"] = time.perf_counter() - t0
     stats["late_commands"] = late
     stats["overruns"] = overrun

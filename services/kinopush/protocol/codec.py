@@ -10,7 +10,10 @@ Frame layout, little-endian, no padding::
     body_len   u32      number of body bytes that follow
     body       fields in manifest order
 
-Field types: see the manifest (``bytes``: a u32 byte count and the raw bytes, like ``str``).
+Field types: see the manifest. ``str``: u32 byte count + UTF-8; ``bytes``: u32 byte count +
+the raw bytes; ``f64[]``: u32 element count + that many f64 (a variable-length array, e.g. a
+preview over a horizon the scenario sets); fixed-size scalars and ``f64[N]`` arrays.
+
 A frame is rejected (``DecodeError``) when truncated or longer than declared, when the magic,
 wire version, schema name or schema version is not the expected one, or when any f64 is not
 finite (NaN/inf). Receivers count and log rejected frames and carry on.
@@ -45,7 +48,7 @@ class DecodeError(ValueError):
 @dataclass(frozen=True)
 class _Field:
     name: str
-    kind: str        # "scalar", "array", "str" (also "bytes" fields: fmt "b")
+    kind: str        # "scalar", "array", "str" (also "bytes" fields: fmt "b"), "varray" (f64[]: u32 count + f64s)
     fmt: str         # struct code for scalar/array element; "b" for a bytes field
     count: int       # array length (1 for scalar)
     is_float: bool
@@ -79,6 +82,8 @@ class MessageType:
         for fname, ftype, _unit, _desc in spec["fields"]:
             if ftype in ("str", "bytes"):  # both: u32 byte count + the bytes (UTF-8 for str)
                 self.fields.append(_Field(fname, "str", "b" if ftype == "bytes" else "", 1, False))
+            elif ftype == "f64[]":
+                self.fields.append(_Field(fname, "varray", "d", 0, True))
             elif ftype.startswith("f64[") and ftype.endswith("]"):
                 self.fields.append(_Field(fname, "array", "d", int(ftype[4:-1]), True))
             elif ftype in _SCALAR:
@@ -89,16 +94,17 @@ class MessageType:
         self.header = MAGIC + struct.pack("<BB", wire_version, len(name_b)) + name_b + struct.pack(
             "<H", self.version)
         # Segments: runs of consecutive fixed-size fields (one struct each: its size is the
-        # truncation check) and strings; see _plan for how they are encoded and decoded.
+        # truncation check), strings and variable arrays; see _plan for how they are encoded
+        # and decoded.
         self._segments: list[tuple[str, object, list[_Field]]] = []
         cur: list[_Field] = []
         for f in self.fields:
-            if f.kind == "str":
+            if f.kind in ("str", "varray"):
                 if cur:
                     self._segments.append(("fixed", struct.Struct("<" + "".join(
                         (str(x.count) if x.count > 1 else "") + x.fmt for x in cur)), cur))
                     cur = []
-                self._segments.append(("str", None, [f]))
+                self._segments.append((f.kind, None, [f]))
             else:
                 cur.append(f)
         if cur:
@@ -123,6 +129,8 @@ class MessageType:
         fields (one numpy block each) and integer scalars (struct)."""
         if kind == "str":
             return ("str", flist[0].name, flist[0].fmt == "b")
+        if kind == "varray":
+            return ("varray", flist[0].name, None)
         enc = []  # (name, count of an array or 0 for a scalar, struct of a scalar, is_float)
         dec = []  # ("f64", n_values, [(name, count or 0 for a scalar, start)]) | ("int", Struct, name)
         for f in flist:
@@ -166,6 +174,8 @@ class MessageType:
                 if a.shape[0] != count:
                     raise ValueError(f"{self.name}.{name}: expected {count} values, got {a.size}")
                 out[name] = a
+            elif kind == "varray":
+                out[name] = np.zeros(0) if v is None else np.array(v, dtype=np.float64).reshape(-1)
             elif kind == "str":
                 if fmt:  # a bytes field (text is taken as its UTF-8 bytes)
                     out[name] = b"" if v is None else (v.encode("utf-8") if isinstance(v, str) else bytes(v))
@@ -196,6 +206,11 @@ class MessageType:
                 parts.append(struct.pack("<I", len(b)))
                 parts.append(b)
                 continue
+            if kind == "varray":
+                a = np.asarray(d[enc], dtype="<f8").reshape(-1)
+                parts.append(struct.pack("<I", a.size))
+                parts.append(a.tobytes())
+                continue
             for name, count, sc, is_float in enc:
                 v = d[name]
                 if count:
@@ -223,19 +238,27 @@ class MessageType:
                               schema=self.schema)
         out = {}
         for kind, st_size, dec in self._dplans:
-            if kind == "str":
+            if kind in ("str", "varray"):
+                # u32 count, then the bytes (str, bytes) or count f64 (varray)
                 name, is_bytes = dec
+                what, width = ("string", 1) if kind == "str" else ("array", 8)
                 if off + 4 > len(data):
-                    raise DecodeError("truncated", f"string {name} cut short", schema=self.schema)
+                    raise DecodeError("truncated", f"{what} {name} cut short", schema=self.schema)
                 (n,) = struct.unpack_from("<I", data, off)
                 off += 4
-                if off + n > len(data):
-                    raise DecodeError("truncated", f"string {name} cut short", schema=self.schema)
-                try:
-                    out[name] = data[off:off + n] if is_bytes else data[off:off + n].decode("utf-8")
-                except UnicodeDecodeError as exc:
-                    raise DecodeError("bad_string", f"{name}: {exc}", schema=self.schema) from None
-                off += n
+                if off + width * n > len(data):
+                    raise DecodeError("truncated", f"{what} {name} cut short", schema=self.schema)
+                if kind == "str":
+                    try:
+                        out[name] = data[off:off + n] if is_bytes else data[off:off + n].decode("utf-8")
+                    except UnicodeDecodeError as exc:
+                        raise DecodeError("bad_string", f"{name}: {exc}", schema=self.schema) from None
+                else:
+                    arr = np.frombuffer(data, dtype="<f8", count=n, offset=off).astype(np.float64)
+                    if not np.isfinite(arr).all():
+                        raise DecodeError("non_finite", f"{self.name}.{name} holds NaN/inf", schema=self.schema)
+                    out[name] = arr
+                off += width * n
                 continue
             if off + st_size > len(data):
                 raise DecodeError("truncated", "fixed fields cut short", schema=self.schema)
@@ -295,7 +318,7 @@ class MessageType:
         ``enum_names``."""
         def value(f):
             v = getattr(msg, f.name)
-            if f.kind == "array":
+            if f.kind in ("array", "varray"):
                 return v.tolist()
             return base64.b64encode(v).decode("ascii") if f.fmt == "b" else v  # (bytes: base64)
         out = {f.name: value(f) for f in self.fields}
@@ -316,6 +339,8 @@ class MessageType:
             d = {"description": f"{self.describe(fname, desc)} [{unit}]"}
             if f.kind == "array":
                 d.update(type="array", items={"type": "number"}, minItems=f.count, maxItems=f.count)
+            elif f.kind == "varray":
+                d.update(type="array", items={"type": "number"})
             elif f.kind == "str":
                 d["type"] = "string"
                 if f.fmt == "b":
