@@ -34,6 +34,8 @@ RECORD_PERIOD = 0.01
 RECORD_QUEUE = 1 << 16
 #: nice increment of the recorder thread (Linux: per thread)
 RECORDER_NICE = 5
+#: s, how long a service that exited with code 0 may precede the plant's final status
+EXIT_GRACE = 2.0
 FRAME_LOG_EVERY = FrameLog.EVERY
 
 
@@ -235,11 +237,25 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
 
     direct_chs: dict[str, dict] = {}
 
+    drain_lock = threading.Lock()  # the recorder thread, or the main loop when a process exited
+
     def record_drain(final: bool = False):
-        for key, ch in channels.items():
-            while (item := ch.try_recv_keyed()) is not None:
-                (on_log if key in frame_logs else on_msg)(*item)
-        drain_direct(final)
+        with drain_lock:
+            for key, ch in channels.items():
+                while (item := ch.try_recv_keyed()) is not None:
+                    (on_log if key in frame_logs else on_msg)(*item)
+            drain_direct(final)
+
+    def final_status_came() -> bool:
+        """A service process exited with code 0: the plant's final status may still be queued
+        for the (niced, periodic) recorder thread, or in flight. Take in what came, here, until
+        it is there or EXIT_GRACE s passed."""
+        t_end = time.monotonic() + EXIT_GRACE
+        while True:
+            record_drain()
+            if done.is_set() or time.monotonic() > t_end:
+                return done.is_set()
+            done.wait(RECORD_PERIOD)
 
     rec_stop = threading.Event()
 
@@ -312,7 +328,7 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                 wake.clear()
                 for name, p in procs.items():
                     rc = p.poll()
-                    if rc is not None:
+                    if rc is not None and not (rc == 0 and final_status_came()):
                         raise RunFailed(f"service '{name}' exited with code {rc} before the run ended "
                                         f"(log: {run_dir / (name + '.log')})", service=name)
                 for name, st in list(statuses.items()):
