@@ -421,7 +421,7 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                                     if n in SERVICES},
                                  "recorder": sum(rec.dropped.values())},
                      "recorder_dropped_by_key": dict(rec.dropped)}
-            extra.update(_status_figures(statuses))
+            extra.update(_status_figures(statuses, lockstep=sc.run.timing == "lockstep"))
             summary = summarize_states(states, diags, scenario=sc, wall_s=wall, extra=extra)
             summary["coupling"] = sc.run.coupling
             summary["service_states"] = {n: STATE_NAMES[s.state] for n, s in statuses.items()}
@@ -444,9 +444,10 @@ def _culprit(message: str, *, default: str) -> str:
     return head if head in (*SERVICES, "supervisor") else default
 
 
-def _status_figures(statuses: dict) -> dict:
+def _status_figures(statuses: dict, *, lockstep: bool) -> dict:
     """Summary figures from the services' final ServiceStatus (typed fields; the dropped
-    counts are in ``dropped``)."""
+    counts are in ``dropped``). The transport overhead only in lockstep (in real time the
+    plant does not wait for the command: it latches it at a fixed time)."""
     out: dict = {}
     st = statuses.get("plant")
     if st is not None and st.state == DONE:
@@ -462,7 +463,7 @@ def _status_figures(statuses: dict) -> dict:
             out[f"{name}_compute_ms"] = {"median_ms": s.compute_median_s * 1e3,
                                          "p99_ms": s.compute_p99_s * 1e3, "n": int(s.steps)}
     w, c = out.get("plant_cmd_wait_ms"), out.get("mapper_compute_ms")
-    if w and c:
+    if w and c and lockstep:
         out["transport_overhead_ms"] = {"median": w["median"] - c["median_ms"],
                                         "p99": w["p99"] - c["median_ms"]}
     return out
