@@ -19,7 +19,8 @@ def test_motor_command_gives_the_torque_at_its_state_with_swing_and_hand_gains()
     the arms get positive ones."""
     sc = load_scenario(ROOT / "scenarios" / "push_10kg.toml").with_overrides(run={"duration": 3.5})
     r = run_inprocess(sc)
-    torque = MapperCore(scenario=sc)
+    # both commands named: under conftest's --mapper-command the loaded scenario may be either
+    torque = MapperCore(scenario=sc.with_overrides(mapper={"command": "torque"}))
     motor = MapperCore(scenario=sc.with_overrides(mapper={"command": "motor_pd"}))
     dec = sc.decimation
     swing_seen = 0

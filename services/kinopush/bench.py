@@ -254,9 +254,31 @@ def _thread_stats(pid: int) -> dict:
     return out
 
 
-def trace_run(sc, *, window: float = 3.0, warmup_bytes: int = 3_000_000) -> dict:
+class _Warm:
+    """A progress sink for run_multiprocess: ``reached`` is set once the run's sim time passed
+    ``t_s`` (the supervisor's view of the states)."""
+
+    def __init__(self, t_s: float):
+        import threading
+
+        self.t_s = t_s
+        self.reached = threading.Event()
+
+    def start(self) -> None:
+        pass
+
+    def update(self, state, *, misses=None) -> None:
+        if float(state.t) >= self.t_s:
+            self.reached.set()
+
+    def close(self) -> None:
+        self.reached.set()
+
+
+def trace_run(sc, *, window: float = 3.0, warmup_s: float | None = None) -> dict:
     """Per process and thread of a multi-process run: CPU, run-queue wait and wake-ups (voluntary
-    context switches) per tick over a steady-state window (Linux /proc)."""
+    context switches) per tick over a steady-state window (Linux /proc) that starts once the run
+    reached ``warmup_s`` of sim time (default: a third of its duration)."""
     import os
     import threading
     import time
@@ -264,14 +286,13 @@ def trace_run(sc, *, window: float = 3.0, warmup_bytes: int = 3_000_000) -> dict
     from kinopush.launcher import run_multiprocess
 
     res = {}
+    warm = _Warm(sc.run.duration / 3 if warmup_s is None else warmup_s)
 
     def on_start(procs):
         def go():
-            mcap = run_dir / "run.mcap"
-            while not (mcap.exists() and mcap.stat().st_size > warmup_bytes):
-                if any(p.poll() is not None for p in procs.values()):
-                    return
-                time.sleep(0.05)
+            warm.reached.wait()
+            if any(p.poll() is not None for p in procs.values()):
+                return
             pids = {n: p.pid for n, p in procs.items()}
             pids["supervisor"] = os.getpid()
             a = {n: _thread_stats(p) for n, p in pids.items()}
@@ -286,7 +307,7 @@ def trace_run(sc, *, window: float = 3.0, warmup_bytes: int = 3_000_000) -> dict
 
     with tempfile.TemporaryDirectory() as tmp:
         run_dir = Path(tmp)
-        s = run_multiprocess(sc, run_dir=run_dir, on_start=on_start)
+        s = run_multiprocess(sc, run_dir=run_dir, on_start=on_start, progress=warm)
     res["ticks_per_s"] = s["ticks"] / s["wall_time_s"]
     res["summary"] = s
     return res
