@@ -95,6 +95,25 @@ def test_pushing_through_the_cosimulation_equals_the_inprocess_run(tmp_path):
     assert np.array_equal(state_matrix(mp_states), state_matrix(ip.states))
 
 
+def test_jacobi_with_the_motor_command_through_the_cosimulation_equals_the_inprocess_run(tmp_path):
+    """The other coupling and the motor-level command (JointCommand v2 with gains on the wire)
+    over Zenoh: bit for bit the in-process runner's trajectory (4 s of the 10 kg push: the
+    approach and the first contact), and the command is really motor-level on the wire."""
+    sc = load_scenario(ROOT / "scenarios" / "push_10kg.toml").with_overrides(
+        run={"duration": 4.0, "coupling": "jacobi"}, mapper={"command": "motor_pd"})
+    summary = run_multiprocess(sc, run_dir=tmp_path / "mp")
+    assert summary["error"] is None and summary["ticks"] == sc.n_ticks
+    assert summary["coupling"] == "jacobi"
+    rec = read_recording(tmp_path / "mp")
+    mp_states = sorted({s.tick: s for s in rec[f"kinopush/{sc.run.name}/plant/state"]}.values(),
+                       key=lambda s: s.tick)
+    cmds = rec[f"kinopush/{sc.run.name}/mapper/joint_cmd"]
+    assert sum(c.kp.any() for c in cmds) > 0.5 * len(cmds)
+    ip = run_inprocess(sc)
+    assert np.array_equal(state_matrix(mp_states), state_matrix(ip.states))
+    assert trajectory_arrays(mp_states)["p_WO"][-1, 0] - mp_states[0].p_WO[0] > 0.05  # touched it
+
+
 def test_killing_the_controller_ends_the_run_naming_it(tmp_path):
     sc = load_scenario(STAND).with_overrides(run={"duration": 30.0, "name": "killtest"})
     ep = f"tcp/127.0.0.1:{__import__('kinopush.launcher', fromlist=['free_port']).free_port()}"
@@ -220,8 +239,10 @@ def test_echo_and_malformed_messages_during_a_run(tmp_path):
     summary = run_multiprocess(sc, run_dir=tmp_path, endpoint=ep, on_start=on_start)
     assert summary["error"] is None and summary["ok"] is True
     assert out.get("spammed")
-    # the subscribers dropped (and counted) every bad frame; the recorder wrote none of them
-    assert summary["dropped"] == {"controller": 20, "mapper": 20, "planner": 0, "plant": 20, "recorder": 40}
+    # the subscribers dropped (and counted) every bad frame; the recorder wrote none of them (it
+    # does not subscribe these 1 kHz keys: their frames come in FrameLogs; the controller
+    # subscribes plant/state_ctrl)
+    assert summary["dropped"] == {"controller": 0, "mapper": 20, "planner": 0, "plant": 20, "recorder": 0}
     assert summary["ticks"] == sc.n_ticks
     lines = out.get("echo", "").splitlines()
     good = [l for l in lines if l.startswith("{")]

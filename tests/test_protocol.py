@@ -17,6 +17,10 @@ def _random_message(mt, rng):
     for f in mt.fields:
         if f.kind == "array":
             kw[f.name] = rng.normal(size=f.count) * 10
+        elif f.kind == "str" and f.fmt == "b":  # a bytes field (FrameLog.frames: u32-length framed)
+            from kinopush.protocol import pack_frames
+            kw[f.name] = pack_frames([bytes(rng.integers(0, 256, size=int(rng.integers(0, 30)), dtype=np.uint8))
+                                      for _ in range(int(rng.integers(0, 4)))])
         elif f.kind == "varray":
             kw[f.name] = rng.normal(size=int(rng.integers(0, 40))) * 10
         elif f.kind == "str":
@@ -159,6 +163,34 @@ def test_encode_checks_array_length_and_decode_rejects_non_finite_sum_overflow()
     assert e.value.reason == "non_finite"
 
 
+def test_inbox_drops_and_counts_commands_the_motor_driver_would_not_take():
+    from kinopush.plant.core import validate_command
+
+    ib = Inbox(type_name="JointCommand", key="kinopush/t/mapper/joint_cmd", log=logging.getLogger("t"),
+               validate=validate_command)
+    ib.on_payload(ib.key, TYPES["JointCommand"].make(tick=3, kp=np.full(16, -1.0)).encode())
+    ib.on_payload(ib.key, _frame())
+    assert ib.dropped == 1 and ib.received == 1
+    assert ib.wait_tick(3, 0.0) is None and ib.wait_tick(7, 0.0).tick == 7
+
+
+def test_frame_log_bundles_frames_and_rejects_a_cut():
+    from kinopush.protocol import pack_frames, unpack_frames
+
+    frames = [TYPES["PlantState"].make(tick=k).encode() for k in range(3)] + [_frame()]
+    log = TYPES["FrameLog"].make(frames=pack_frames(frames))
+    back = decode(log.encode(), expected="FrameLog")
+    assert unpack_frames(back.frames) == frames
+    assert [decode(f).TYPE.name for f in unpack_frames(back.frames)] == ["PlantState"] * 3 + ["JointCommand"]
+    with pytest.raises(DecodeError):
+        unpack_frames(back.frames[:-5])
+    man = load_manifest()
+    assert man.logged_key("kinopush/{run}/plant/log", "PlantDiag").signal == "diag"
+    assert man.logged_key("kinopush/{run}/mapper/log", "JointCommand").signal == "joint_cmd"
+    recorded = {k.signal for k in man.recorded_keys()}
+    assert not recorded & {"state", "state_ctrl", "diag", "joint_cmd"} and {"log", "wrench"} <= recorded
+
+
 @pytest.mark.parametrize("name", sorted(TYPES))
 def test_protobuf_form_is_exact(name):
     """Recordings' protobuf encoding (generated from the manifest): wire -> protobuf -> wire is
@@ -183,4 +215,4 @@ def test_protobuf_schema_follows_the_manifest():
     assert set(by_name) == set(TYPES)
     for name, mt in TYPES.items():
         assert [fd.name for fd in by_name[name].field] == [x.name for x in mt.fields]
-    assert "repeated double tau = 2;" in proto_file()
+    assert "repeated double tau = 6;" in proto_file() and "bytes frames = 1;" in proto_file()

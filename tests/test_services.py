@@ -140,7 +140,8 @@ def test_long_lived_services_serve_run_after_run(router, long_lived, tmp_path):
 
 
 _FAKE_PLANT = textwrap.dedent("""
-    # A plant that joins the run, answers 50 ticks, and leaves without "done".
+    # A plant that joins the run, answers 50 ticks, and leaves without "done" (it sends no
+    # FrameLog: the recorder takes its states from plant/state).
     import sys
     from kinopush.node import NodeContext
     from kinopush.plant.core import PlantCore
@@ -156,15 +157,19 @@ _FAKE_PLANT = textwrap.dedent("""
     core = PlantCore(scenario=sc, initial_qpos=initial_qpos_from_wire(spec))
     ctx.declare_alive()
     ctx.wait_alive(REQUIRED, timeout=120)
+    def publish(state):  # plant/state, and plant/state_ctrl at the controller's ticks
+        payload = ctx.publish("state", state)
+        if state.tick % sc.decimation == 0:
+            t.publish(ctx.key("plant", "state_ctrl"), payload)
     r = core.reset()
-    ctx.publish("state", r.state)
+    publish(r.state)
     for k in range(50):
         cmd = cmd_in.wait_tick(k, 0.25)
         while cmd is None:
-            ctx.publish("state", r.state)
+            publish(r.state)
             cmd = cmd_in.wait_tick(k, 0.25)
         r = core.step(tau=cmd.tau)
-        ctx.publish("state", r.state)
+        publish(r.state)
     print("leaving without done", flush=True)
     t.close()
 """)
@@ -180,12 +185,13 @@ def test_a_plant_that_leaves_ends_the_run_naming_it(router, long_lived, tmp_path
         script = tmp_path / "fake_plant.py"
         script.write_text(_FAKE_PLANT)
         plant = _start([sys.executable, str(script), router, sc.run.name])
-    # the run is going once the supervisor's recorder has a state past tick 0
+    # the run is going once a state past tick 40 is out (our plant's recorded frames go in
+    # bundles of 10: several of them are then out)
     from kinopush.transport import ZenohTransport
     ticking = threading.Event()
     watch = ZenohTransport(connect=[router])
     watch.subscribe(f"kinopush/{sc.run.name}/plant/state",
-                    lambda k, p: decode(p).tick >= 20 and ticking.set())
+                    lambda k, p: decode(p).tick >= 40 and ticking.set())
     try:
         th, res = _supervise(sc, router, tmp_path)
         assert ticking.wait(120), "the run never started"

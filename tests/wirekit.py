@@ -64,8 +64,8 @@ def manifest_keys(run: str) -> dict[str, str]:
 
 
 class Observer:
-    """A session on a run's router that counts its valid frames and lets a test wait for an
-    event (a tick reached, N frames seen) instead of sleeping."""
+    """A session on a run's router that counts its valid frames (those a recording holds) and
+    lets a test wait for an event (a tick reached, N frames seen) instead of sleeping."""
 
     def __init__(self, endpoint: str, run: str, *, extra: dict | None = None, attempts: int = 40):
         import threading
@@ -100,10 +100,14 @@ class Observer:
 
         try:
             msg = decode(payload, expected=self.man.type_for_expr(key))
-        except (DecodeError, KeyError):
+            _, _run, svc, sig = key.split("/")
+            spec = self.man.key(svc, sig)
+        except (DecodeError, KeyError, ValueError):
             return
         with self._cv:
-            self.count += 1
+            # count what a recording holds: not the copies of state frames (state_ctrl) nor the
+            # FrameLog bundles (their frames are counted on their own keys)
+            self.count += spec.recorded and spec.type != "FrameLog"
             if key == self._state_key:
                 self.tick = max(self.tick, msg.tick)
             self._cv.notify_all()

@@ -21,14 +21,31 @@ import threading
 import time
 from pathlib import Path
 
-from kinopush.node import DONE, ERROR, STATE_NAMES, other_runs_text
-from kinopush.protocol import load_manifest, message_types
+from kinopush.node import DONE, ERROR, STATE_NAMES, FrameLog, other_runs_text
+from kinopush.protocol import DecodeError, decode, load_manifest, message_types, peek_schema, unpack_frames
 from kinopush.recording import Recorder, StopSignals
 from kinopush.scenario import Scenario
 from kinopush.security import SECURE_ENV
 
 log = logging.getLogger("kinopush.launcher")
 SERVICES = ("planner", "controller", "mapper", "plant")
+#: s between the recorder's batches; messages it can hold (a lockstep plant waits when full)
+RECORD_PERIOD = 0.01
+RECORD_QUEUE = 1 << 16
+#: nice increment of the recorder thread (Linux: per thread)
+RECORDER_NICE = 5
+#: s, how long a service that exited with code 0 may precede the plant's final status
+EXIT_GRACE = 2.0
+FRAME_LOG_EVERY = FrameLog.EVERY
+
+
+def _lower_priority(inc: int) -> None:
+    """Raise this thread's nice value by ``inc`` (Linux applies it per thread; elsewhere no-op)."""
+    try:
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), os.getpriority(
+            os.PRIO_PROCESS, threading.get_native_id()) + inc)
+    except (OSError, AttributeError):
+        pass
 
 
 class RunFailed(RuntimeError):
@@ -162,7 +179,94 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                     done.set()
                     wake.set()
 
-    sup.subscribe(f"kinopush/{run}/**", on_msg)
+    # The recorder is off the critical path: the frames of the 1 kHz keys come in FrameLogs
+    # (bundles, 100 Hz; see the manifest's recorded_in), Zenoh queues the samples (Rust channels:
+    # no Python runs per message on the network thread) and a thread takes them in batches
+    # RECORD_PERIOD s apart, at a lower CPU priority. A 1 kHz key is also subscribed until its
+    # publisher's first FrameLog comes (then its frames there are dropped: the FrameLog has them
+    # all); a publisher that sends none (a third-party plant) is recorded from the key itself.
+    channels = {k.expr(run): sup.channel(k.expr(run), capacity=RECORD_QUEUE) for k in man.recorded_keys()}
+    frame_logs = {k.expr(run): k.key for k in man.recorded_keys() if k.type == "FrameLog"}
+    log_keys: dict[tuple[str, str], str] = {}
+    #: log key -> its keys' direct channels and the frames they brought while undecided;
+    #: None once the FrameLog came (bundled), "direct" once decided without one
+    direct: dict[str, object] = {}
+    for lk, tmpl in frame_logs.items():
+        keys = [k.expr(run) for k in man.keys if k.recorded_in == tmpl and k.recorded]
+        direct[lk] = {"chs": {k: sup.channel(k, capacity=RECORD_QUEUE) for k in keys}, "held": []}
+
+    def on_log(key: str, payload: bytes):
+        try:
+            frames = unpack_frames(decode(payload, expected="FrameLog").frames)
+        except DecodeError as exc:
+            rec.drop(key, str(exc))
+            return
+        d = direct.get(key)
+        if isinstance(d, dict):  # the first FrameLog: its keys are recorded from it alone
+            for ch in d["chs"].values():
+                ch.close()
+            direct[key] = None
+        for f in frames:
+            try:
+                t = peek_schema(f)[0].removeprefix("kinopush.")
+                k = log_keys.get((key, t))
+                if k is None:
+                    k = log_keys[(key, t)] = man.logged_key(frame_logs[key], t).expr(run)
+            except (DecodeError, KeyError) as exc:
+                rec.drop(key, f"a frame that belongs to no key: {exc}")
+                continue
+            on_msg(k, f)
+
+    def drain_direct(final: bool):
+        for lk, d in direct.items():
+            if d is None:
+                continue
+            chs = d["chs"] if isinstance(d, dict) else direct_chs[lk]
+            for ch in chs.values():
+                while (item := ch.try_recv_keyed()) is not None:
+                    (d["held"].append(item) if isinstance(d, dict) else on_msg(*item))
+            # no FrameLog after this many frames (ours sends one every 10), or at the end:
+            # this publisher sends none, record its keys themselves
+            if isinstance(d, dict) and (len(d["held"]) > 10 * FRAME_LOG_EVERY or final):
+                if not final or d["held"]:
+                    log.info("recorder: no FrameLog on %s: recording its keys directly", lk)
+                direct_chs[lk] = d["chs"]
+                direct[lk] = "direct"
+                for item in d["held"]:
+                    on_msg(*item)
+
+    direct_chs: dict[str, dict] = {}
+
+    drain_lock = threading.Lock()  # the recorder thread, or the main loop when a process exited
+
+    def record_drain(final: bool = False):
+        with drain_lock:
+            for key, ch in channels.items():
+                while (item := ch.try_recv_keyed()) is not None:
+                    (on_log if key in frame_logs else on_msg)(*item)
+            drain_direct(final)
+
+    def final_status_came() -> bool:
+        """A service process exited with code 0: the plant's final status may still be queued
+        for the (niced, periodic) recorder thread, or in flight. Take in what came, here, until
+        it is there or EXIT_GRACE s passed."""
+        t_end = time.monotonic() + EXIT_GRACE
+        while True:
+            record_drain()
+            if done.is_set() or time.monotonic() > t_end:
+                return done.is_set()
+            done.wait(RECORD_PERIOD)
+
+    rec_stop = threading.Event()
+
+    def record_loop():
+        _lower_priority(RECORDER_NICE)
+        while not rec_stop.is_set():
+            record_drain()
+            rec_stop.wait(RECORD_PERIOD)
+
+    recorder = threading.Thread(target=record_loop, name="recorder", daemon=True)
+    recorder.start()
     alive: dict[str, bool] = {}
     lost: list[str] = []
 
@@ -224,7 +328,7 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                 wake.clear()
                 for name, p in procs.items():
                     rc = p.poll()
-                    if rc is not None:
+                    if rc is not None and not (rc == 0 and final_status_came()):
                         raise RunFailed(f"service '{name}' exited with code {rc} before the run ended "
                                         f"(log: {run_dir / (name + '.log')})", service=name)
                 for name, st in list(statuses.items()):
@@ -301,6 +405,9 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                     progress.update(states[-1], misses=plant_status.get("misses"))
                 progress.close()
             wall = (t_done or time.perf_counter()) - (t_start or t_wall0)
+            rec_stop.set()
+            recorder.join()
+            record_drain(final=True)  # what is left, at the supervisor's priority: nothing left behind
             sup.close()
             # a state re-sent at start-up (subscription race) is recorded twice: keep one per tick
             states[:] = sorted({s.tick: s for s in states}.values(), key=lambda s: s.tick)
@@ -314,8 +421,9 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                                     if n in SERVICES},
                                  "recorder": sum(rec.dropped.values())},
                      "recorder_dropped_by_key": dict(rec.dropped)}
-            extra.update(_status_figures(statuses))
+            extra.update(_status_figures(statuses, lockstep=sc.run.timing == "lockstep"))
             summary = summarize_states(states, diags, scenario=sc, wall_s=wall, extra=extra)
+            summary["coupling"] = sc.run.coupling
             summary["service_states"] = {n: STATE_NAMES[s.state] for n, s in statuses.items()}
             failure = []
             if error is not None:
@@ -336,13 +444,17 @@ def _culprit(message: str, *, default: str) -> str:
     return head if head in (*SERVICES, "supervisor") else default
 
 
-def _status_figures(statuses: dict) -> dict:
+def _status_figures(statuses: dict, *, lockstep: bool) -> dict:
     """Summary figures from the services' final ServiceStatus (typed fields; the dropped
-    counts are in ``dropped``)."""
+    counts are in ``dropped``). The transport overhead only in lockstep (in real time the
+    plant does not wait for the command: it latches it at a fixed time)."""
     out: dict = {}
     st = statuses.get("plant")
     if st is not None and st.state == DONE:
         out["deadline_misses"] = int(st.deadline_misses)
+        out["late_commands"], out["overruns"] = int(st.late_commands), int(st.overruns)
+        if st.loop_s:
+            out["plant_loop_s"] = float(st.loop_s)
         if st.steps:
             out["plant_cmd_wait_ms"] = {"median": st.wait_median_s * 1e3, "p99": st.wait_p99_s * 1e3}
     for name in ("mapper", "controller", "planner"):
@@ -351,7 +463,7 @@ def _status_figures(statuses: dict) -> dict:
             out[f"{name}_compute_ms"] = {"median_ms": s.compute_median_s * 1e3,
                                          "p99_ms": s.compute_p99_s * 1e3, "n": int(s.steps)}
     w, c = out.get("plant_cmd_wait_ms"), out.get("mapper_compute_ms")
-    if w and c:
+    if w and c and lockstep:
         out["transport_overhead_ms"] = {"median": w["median"] - c["median_ms"],
                                         "p99": w["p99"] - c["median_ms"]}
     return out

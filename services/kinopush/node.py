@@ -6,12 +6,14 @@ in-memory in tests). Keys come from the manifest only.
 """
 from __future__ import annotations
 
+import contextlib
+import gc
 import logging
 import threading
 import time
 from collections import deque
 
-from kinopush.protocol import DecodeError, decode, load_manifest, message_types
+from kinopush.protocol import DecodeError, decode, load_manifest, message_types, pack_frames
 
 STARTING, READY, RUNNING, DONE, ERROR = range(5)
 STATE_NAMES = message_types()["ServiceStatus"].enums["state"]
@@ -44,88 +46,122 @@ def other_runs_text(seen: dict[str, set], run: str, wanted=None) -> str:
 
 
 class Inbox:
-    """Decoded messages of one key. Malformed payloads are dropped, counted and logged."""
+    """Decoded messages of one key, pulled from a transport channel by the service's own thread.
+
+    Malformed payloads (and those ``validate`` rejects) are dropped, counted and logged. Messages
+    are decoded only when the consumer asks for them (every frame is checked; ``tick_filter``
+    then keeps those it needs). One consumer thread; the node's status thread only wakes it (timeouts,
+    stop). Without a channel (tests) the inbox holds what :meth:`on_payload` was given.
+    """
 
     def __init__(self, *, type_name: str, key: str, log: logging.Logger, maxlen: int = 4096,
-                 tick_filter=None):
+                 tick_filter=None, channel=None, validate=None):
         self.tick_filter = tick_filter  # keep only (valid) frames whose tick passes it
+        self.validate = validate        # msg -> None, or raises ValueError: dropped and counted
         self.type_name = type_name
         self.key = key
         self.log = log
+        self.channel = channel
         self.dropped = 0
         self.received = 0
         self._by_tick: dict[int, object] = {}
         self._order: deque = deque(maxlen=maxlen)
         self._latest = None
-        self._cv = threading.Condition()
+        #: monotonic time after which the status thread wakes a blocked wait (None: not waiting)
+        self.deadline: float | None = None
+        #: set once the service has what it needed from this (latched) key: the status thread
+        #: then takes in, and checks, what still comes (bad frames are counted)
+        self.background = False
 
     def on_payload(self, key: str, payload: bytes) -> None:
         try:
             msg = decode(payload, expected=self.type_name)
-        except DecodeError as exc:
-            with self._cv:
-                self.dropped += 1
-                n = self.dropped
+            if self.validate is not None:
+                self.validate(msg)
+        except (DecodeError, ValueError) as exc:
+            self.dropped += 1
+            n = self.dropped
             if n <= 10 or n % 1000 == 0:
                 self.log.warning("dropped malformed message #%d on %s: %s", n, key, exc)
             return
         if self.tick_filter is not None and not self.tick_filter(msg.tick):
             return  # checked (a bad frame is counted) but not needed
-        with self._cv:
-            self.received += 1
-            self._latest = msg
-            tick = getattr(msg, "tick", None)
-            if tick is not None:
-                if len(self._order) == self._order.maxlen:
-                    self._by_tick.pop(self._order.popleft(), None)
-                self._by_tick[tick] = msg
-                self._order.append(tick)
-            self._cv.notify_all()
+        self.received += 1
+        self._latest = msg
+        tick = getattr(msg, "tick", None)
+        if tick is not None:
+            if len(self._order) == self._order.maxlen:
+                self._by_tick.pop(self._order.popleft(), None)
+            self._by_tick[tick] = msg
+            self._order.append(tick)
+
+    def poll(self) -> None:
+        """Take in every payload that has arrived (never blocks)."""
+        ch = self.channel
+        if ch is None:
+            return
+        key = self.key
+        while (p := ch.try_recv()) is not None:
+            self.on_payload(key, p)
+
+    def _block(self, deadline: float, stop: threading.Event | None) -> bool:
+        """Wait for one payload (or a wake-up); False when the deadline passed or stop is set."""
+        if self.channel is None or time.monotonic() >= deadline or (stop is not None and stop.is_set()):
+            return False
+        self.deadline = deadline
+        try:
+            p = self.channel.recv()
+        finally:
+            self.deadline = None
+        if p is not None:  # (None: woken)
+            self.on_payload(self.key, p)
+        return True
 
     @property
     def latest(self):
+        self.poll()
         return self._latest
 
     def wait_tick(self, tick: int, timeout: float, *, stop: threading.Event | None = None):
         """Message with this tick, or None after ``timeout`` s (or when ``stop`` is set)."""
         deadline = time.monotonic() + timeout
-        with self._cv:
-            while True:
-                msg = self._by_tick.get(tick)
-                if msg is not None:
-                    return msg
-                left = deadline - time.monotonic()
-                if left <= 0 or (stop is not None and stop.is_set()):
-                    return None
-                self._cv.wait(min(left, 0.05))
+        by_tick = self._by_tick
+        while True:
+            msg = by_tick.get(tick)
+            if msg is not None:
+                return msg
+            self.poll()
+            msg = by_tick.get(tick)
+            if msg is not None:
+                return msg
+            if not self._block(deadline, stop):
+                return by_tick.get(tick)
 
     def wait_any(self, timeout: float, *, stop: threading.Event | None = None):
         deadline = time.monotonic() + timeout
-        with self._cv:
-            while self._latest is None:
-                left = deadline - time.monotonic()
-                if left <= 0 or (stop is not None and stop.is_set()):
-                    return None
-                self._cv.wait(min(left, 0.05))
-            return self._latest
+        self.poll()
+        while self._latest is None:
+            if not self._block(deadline, stop):
+                break
+        return self._latest
 
-    def wait_newer(self, tick: int, timeout: float, *, stop: threading.Event | None = None):
-        """Smallest tick > ``tick`` (in order, lockstep), or None after timeout."""
+    def wait_newer(self, tick: int, timeout: float, *, stop: threading.Event | None = None,
+                   newest: bool = False):
+        """The smallest tick > ``tick`` (in order, lockstep; ``newest``: the largest, real time),
+        or None after ``timeout`` s."""
         deadline = time.monotonic() + timeout
-        with self._cv:
-            while True:
-                newer = [t for t in self._by_tick if t > tick]
-                if newer:
-                    return self._by_tick[min(newer)]
-                left = deadline - time.monotonic()
-                if left <= 0 or (stop is not None and stop.is_set()):
-                    return None
-                self._cv.wait(min(left, 0.05))
+        pick = max if newest else min
+        while True:
+            self.poll()
+            newer = [t for t in self._by_tick if t > tick]
+            if newer:
+                return self._by_tick[pick(newer)]
+            if not self._block(deadline, stop):
+                return None
 
     def discard_upto(self, tick: int) -> None:
-        with self._cv:
-            for t in [t for t in self._by_tick if t < tick]:
-                del self._by_tick[t]
+        for t in [t for t in self._by_tick if t < tick]:
+            del self._by_tick[t]
 
 
 class NodeContext:
@@ -133,7 +169,17 @@ class NodeContext:
 
     ``stop`` is set when the run ends for this service: the plant's or the supervisor's final
     status (done/error), or - for every service but the plant, which fails the run itself - the
-    plant's or the supervisor's liveliness token disappearing."""
+    plant's or the supervisor's liveliness token disappearing.
+
+    Two threads per service: the service's own loop, and this context's status thread, which
+    every :data:`PERIOD` s takes in liveliness changes and the plant's and the supervisor's
+    status (pulled channels: no Python callback runs in Zenoh's threads), publishes the 1 Hz
+    heartbeat, and wakes an inbox wait whose deadline passed, or every blocked wait once the run
+    stops or a service is lost (``interrupt``).
+    """
+
+    #: s, period of the status thread (timeout resolution of the inbox waits)
+    PERIOD = 0.05
 
     def __init__(self, *, service: str, run: str, transport):
         self.service = service
@@ -143,6 +189,8 @@ class NodeContext:
         self.types = message_types()
         self.log = logging.getLogger(f"kinopush.{service}")
         self.stop = threading.Event()
+        #: set with ``stop`` and when a service loses liveliness: blocked waits return
+        self.interrupt = threading.Event()
         self.inboxes: list[Inbox] = []
         self.alive: dict[str, bool] = {}
         self.lost: list[str] = []
@@ -151,44 +199,75 @@ class NodeContext:
         self.supervisor_status = None
         self._state = STARTING
         self._tick = 0
+        self._final = False
+        self._beat_period: float | None = None
+        self._closed = threading.Event()
+        self._restore_sched = None
+        self._pub_keys: dict[str, str] = {}
         self._ticked = False
         self._logged = False
-        self._status_thread = None
         #: typed health fields of ServiceStatus (deadline_misses, steps, compute_*, wait_*)
         self.stats: dict[str, float] = {}
-        self.t.watch_alive(self.man.liveliness.format(run=run, service="*"), self._on_alive)
         #: run id -> services whose liveliness token was seen (all runs: names a run-id mismatch)
         self.seen_runs: dict[str, set] = {}
-        self.t.watch_alive(self.man.liveliness.format(run="*", service="*"), self._on_any_alive)
-        self.t.watch_alive(self.man.waiting_expr("*", run="*"), self._on_any_alive)
         self._status_dropped = 0
-        self.t.subscribe(self.man.expr("plant", "status", run=run), self._on_plant_status)
-        self.t.subscribe(self.man.expr("supervisor", "status", run=run), self._on_supervisor_status)
+        self._alive_chs = [(self.t.alive_channel(self.man.liveliness.format(run=run, service="*")), self._on_alive),
+                           (self.t.alive_channel(self.man.liveliness.format(run="*", service="*")), self._on_any_alive),
+                           (self.t.alive_channel(self.man.waiting_expr("*", run="*")), self._on_any_alive)]
+        self._status_chs = [(self.t.channel(self.man.expr(svc, "status", run=run), capacity=256,
+                                            drop_oldest=True), on)
+                            for svc, on in (("plant", self._on_plant_status),
+                                            ("supervisor", self._on_supervisor_status))]
+        self._thread = threading.Thread(target=self._housekeeping, name=f"{service}-status",
+                                        daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        """End the status thread (the service is leaving the run) and put back the process's
+        scheduling if the run changed it."""
+        self._closed.set()
+        restore, self._restore_sched = self._restore_sched, None
+        if restore is not None:
+            restore()
 
     # -- keys / publishing ------------------------------------------------------------
     def key(self, service: str, signal: str) -> str:
         return self.man.expr(service, signal, run=self.run)
 
     def publish(self, signal: str, msg) -> bytes:
+        key = self._pub_keys.get(signal)
+        if key is None:
+            key = self._pub_keys[signal] = self.key(self.service, signal)
         payload = msg.encode()
-        self.t.publish(self.key(self.service, signal), payload)
+        self.t.publish(key, payload)
         return payload
 
-    def inbox(self, service: str, signal: str, *, tick_filter=None) -> Inbox:
+    def inbox(self, service: str, signal: str, *, tick_filter=None, capacity: int = 16,
+              drop_oldest: bool = True, validate=None) -> Inbox:
+        """Inbox of another service's key (a pulled channel; see :class:`Inbox`).
+
+        By default the oldest message goes when ``capacity`` are waiting: a queue that is
+        full would hold up Zenoh's receiving thread, and with it every other key of this
+        process (a latched key read once, flooded with bad frames, stalled a run). Lockstep
+        inboxes that need every message and are drained every tick pass ``drop_oldest=False``
+        and a larger capacity."""
         spec = self.man.key(service, signal)
-        ib = Inbox(type_name=spec.type, key=self.key(service, signal), log=self.log,
-                   tick_filter=tick_filter)
-        self.t.subscribe(ib.key, ib.on_payload)
+        key = self.key(service, signal)
+        ib = Inbox(type_name=spec.type, key=key, log=self.log, tick_filter=tick_filter,
+                   channel=self.t.channel(key, capacity=capacity, drop_oldest=drop_oldest),
+                   validate=validate)
         self.inboxes.append(ib)
         return ib
 
     def fetch_latched(self, service: str, signal: str, inbox: Inbox, *, timeout: float):
-        """A latched message: from the subscription if it came, else by querying for it."""
+        """A latched message: from the subscription if it came, else by querying for it. The
+        inbox is then left to the status thread (see :attr:`Inbox.background`)."""
         if inbox.latest is None:
             self.log.info("waiting for %s/%s", service, signal)
         msg = self._fetch_latched(service, signal, inbox, timeout=timeout)
         if msg is not None:
             self.log.info("got %s/%s", service, signal)
+        inbox.background = True
         return msg
 
     def _fetch_latched(self, service: str, signal: str, inbox: Inbox, *, timeout: float):
@@ -231,6 +310,11 @@ class NodeContext:
                 src = expect.source or "the scenario file"
                 raise ServiceError(f"{src} does not match the run on the wire: " + "; ".join(diff),
                                    service=self.service)
+        if sc.run.timing == "realtime":  # until close(): see kinopush.sched
+            from kinopush.sched import realtime_scheduling
+
+            what, self._restore_sched = realtime_scheduling(self.service, sc.run.coupling)
+            self.log.info("real-time scheduling: %s", what)
         return sc, spec, task
 
     # -- liveliness ----------------------------------------------------------------------
@@ -244,6 +328,7 @@ class NodeContext:
             self.alive[svc] = up
             if was and not up:
                 self.lost.append(svc)
+                self.interrupt.set()
                 if self.service != "plant" and svc in ("plant", "supervisor"):
                     self.stop.set()  # the run is over for us: nothing will come any more
             self._alive_cv.notify_all()
@@ -273,6 +358,37 @@ class NodeContext:
             with self._alive_cv:
                 self.seen_runs.setdefault(parts[1], set()).add(parts[-1])
 
+    # -- status thread --------------------------------------------------------------------
+    def _housekeeping(self) -> None:
+        next_beat = 0.0
+        while not self._closed.wait(self.PERIOD):
+            if getattr(self.t, "closed", False):  # the run's session is gone: so is this thread
+                return
+            try:
+                for ch, on in self._alive_chs:
+                    while (ev := ch.try_recv_keyed()) is not None:
+                        on(ev[0], ev[1] == b"+")
+                for ch, on in self._status_chs:
+                    while (p := ch.try_recv()) is not None:
+                        on(ch.key, p)
+                if self.stop.is_set():
+                    self.interrupt.set()
+                now = time.monotonic()
+                wake_all = self.interrupt.is_set()
+                for ib in self.inboxes:
+                    if ib.background:  # (the service's thread is done with it)
+                        ib.poll()
+                        continue
+                    d = ib.deadline
+                    if d is not None and (wake_all or now >= d):
+                        ib.channel.wake()
+                if self._beat_period is not None and not self._final and now >= next_beat:
+                    if next_beat:
+                        self.status(self._state, "heartbeat")
+                    next_beat = now + self._beat_period
+            except Exception:  # the status thread must outlive any one bad event
+                self.log.exception("status thread")
+
     # -- status --------------------------------------------------------------------------
     def _status_of(self, key: str, payload: bytes):
         """A ServiceStatus frame decoded, or None (a bad frame: dropped, counted, logged)."""
@@ -291,12 +407,14 @@ class NodeContext:
         self.plant_status = st
         if st.state in (DONE, ERROR) and self.service != "plant":
             self.stop.set()
+            self.interrupt.set()
 
     def _on_supervisor_status(self, key: str, payload: bytes) -> None:
         st = self._status_of(key, payload)
         if st is not None and st.state in (DONE, ERROR):
             self.supervisor_status = st
             self.stop.set()
+            self.interrupt.set()
 
     @property
     def dropped(self) -> int:
@@ -305,7 +423,7 @@ class NodeContext:
     def status(self, state: int, message: str = "", *, tick: int | None = None) -> None:
         if state in (DONE, ERROR):
             self._final = True  # no heartbeat after a final status
-        elif getattr(self, "_final", False):
+        elif self._final:
             return
         if state != self._state or state in (DONE, ERROR) or not self._logged:
             self._logged = True   # the life cycle at info: ready, running, done (with its detail)
@@ -323,11 +441,8 @@ class NodeContext:
             self.log.exception("status publish failed")
 
     def start_heartbeat(self, period: float = 1.0) -> None:
-        def beat():
-            while not self.stop.wait(period):
-                self.status(self._state, "heartbeat")
-        self._status_thread = threading.Thread(target=beat, daemon=True)
-        self._status_thread.start()
+        """Publish the current status every ``period`` s (from the status thread)."""
+        self._beat_period = period
 
     def announce_ready(self, message: str = "") -> None:
         """Start-up, once the inboxes exist: liveliness token, READY status, 1 Hz heartbeat."""
@@ -340,6 +455,60 @@ class NodeContext:
             self._ticked = True
             self.log.info("first tick %d", tick)
         self._tick = tick
+
+
+class FrameLog:
+    """A service's frames on its 1 kHz keys, published to recorders in bundles (FrameLog on its
+    ``log`` key, see the manifest's ``recorded_in``): a recorder is then woken 100 times a second
+    instead of 1,000 times per key, off the tick's path."""
+
+    #: frames per FrameLog
+    EVERY = 10
+
+    def __init__(self, ctx: "NodeContext"):
+        self.ctx = ctx
+        self.frames: list[bytes] = []
+        self._msg = ctx.types["FrameLog"]
+
+    def add(self, payload: bytes) -> None:
+        self.frames.append(payload)
+        if len(self.frames) >= self.EVERY:
+            self.flush()
+
+    def flush(self) -> None:
+        """Publish what was collected (call before the final status too)."""
+        if self.frames:
+            frames, self.frames = self.frames, []
+            try:
+                self.ctx.publish("log", self._msg.make_owned(frames=pack_frames(frames)))
+            except Exception:  # the record is best effort; never take the service down
+                self.ctx.log.exception("frame log publish failed")
+
+
+def pause_free_gc():
+    """For a tick loop: no cyclic garbage collection from here on (a full collection of a
+    service's objects took up to 150 ms; the tick code creates no reference cycles: 0 unreachable
+    objects after 4000 ticks). The objects alive now are frozen out of later collections (garbage
+    among them waits for the restore). Returns a function that restores the collector's state."""
+    was = gc.isenabled()
+    gc.freeze()
+    gc.disable()
+
+    def restore() -> None:
+        gc.unfreeze()
+        if was:
+            gc.enable()
+    return restore
+
+
+@contextlib.contextmanager
+def no_gc_pauses():
+    """:func:`pause_free_gc` for the duration of a ``with`` block."""
+    restore = pause_free_gc()
+    try:
+        yield
+    finally:
+        restore()
 
 
 def timing_stats(values_s, prefix: str) -> dict:

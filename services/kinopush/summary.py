@@ -74,7 +74,9 @@ def format_summary(s: dict) -> str:
         f"run {s.get('scenario')}  ({s.get('runner', '?')}, {s.get('timing', '?')})",
         f"  sim time       {g('sim_time_s', '{:.3f}')} s    wall time {g('wall_time_s', '{:.3f}')} s"
         f"    real-time factor {g('real_time_factor', '{:.2f}')}x",
-        f"  deadline misses {g('deadline_misses', '{}')}    ticks {g('ticks', '{}')}",
+        f"  deadline misses {g('deadline_misses', '{}')}    ticks {g('ticks', '{}')}"
+        + (f"    (late commands {s['late_commands']}, plant overruns {s['overruns']})"
+           if s.get("timing") == "realtime" and s.get("late_commands") is not None else ""),
         f"  trunk height   start {g('trunk_height_start_m')} m  final {g('trunk_height_final_m')} m"
         f"  max |dz| {g('trunk_height_max_dev_m')} m",
         f"  trunk roll/pitch max {g('trunk_roll_max_deg', '{:.2f}')} / {g('trunk_pitch_max_deg', '{:.2f}')} deg"
@@ -85,6 +87,10 @@ def format_summary(s: dict) -> str:
     if s.get("transport_overhead_ms"):
         o = s["transport_overhead_ms"]
         lines.append(f"  per-tick transport overhead: median {o.get('median', 0):.3f} ms  p99 {o.get('p99', 0):.3f} ms")
+    for n in ("controller", "mapper"):
+        c = s.get(f"{n}_compute_ms")
+        if c and s.get("timing") == "realtime":
+            lines.append(f"  {n} compute: median {c['median_ms']:.3f} ms  p99 {c['p99_ms']:.3f} ms")
     if s.get("dropped"):
         lines.append("  dropped bad frames: " + ", ".join(f"{k} {v}" for k, v in s["dropped"].items()))
     if s.get("error"):

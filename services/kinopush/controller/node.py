@@ -10,7 +10,7 @@ import time
 
 from kinopush.controller.core import ControllerCore
 from kinopush.controller.preview import preview_message
-from kinopush.node import DONE, RUNNING, NodeContext, timing_stats
+from kinopush.node import DONE, RUNNING, NodeContext, pause_free_gc, timing_stats
 from kinopush.scenario import Scenario
 
 
@@ -19,17 +19,21 @@ def run_controller(*, transport, run: str, expect: Scenario | None = None,
     ctx = NodeContext(service="controller", run=run, transport=transport)
     joined = ctx.join_run(expect=expect)
     if joined is None:
+        ctx.close()
         return
     sc, _spec, task = joined
     dec = sc.decimation
     lockstep = sc.run.timing == "lockstep"
-    # lockstep: only every dec-th state is used; skip the others before decoding them
-    state_in = ctx.inbox("plant", "state", tick_filter=(lambda t: t % dec == 0) if lockstep else None)
+    # only every dec-th state is used: plant/state_ctrl carries just those (real time: the newest
+    # wins, older ones are dropped)
+    state_in = ctx.inbox("plant", "state_ctrl", tick_filter=lambda t: t % dec == 0, drop_oldest=not lockstep,
+                         capacity=1024 if lockstep else 16)
     plan_in = ctx.inbox("planner", "plan")
     core = core or ControllerCore(scenario=sc)
     ctx.announce_ready()
     plan = ctx.fetch_latched("planner", "plan", plan_in, timeout=sc.run.startup_timeout)
     ctx.status(RUNNING)
+    restore_gc = pause_free_gc()  # no collector pauses in the loop
     last_tick, last_payload, compute = -1, None, []
     while not ctx.stop.is_set():
         state = state_in.wait_newer(last_tick - 1 if lockstep else last_tick, 0.25, stop=ctx.stop)
@@ -56,5 +60,7 @@ def run_controller(*, transport, run: str, expect: Scenario | None = None,
         if pv is not None:
             ctx.publish("preview", pv)
         ctx.set_tick(k)
+    restore_gc()
     ctx.stats.update(steps=len(compute), **timing_stats(compute, "compute"))
     ctx.status(DONE, "done")
+    ctx.close()

@@ -20,6 +20,7 @@ def run_planner(*, transport, run: str, expect: Scenario | None = None, core=Non
     ctx.t.serve_latched(ctx.key("planner", "plan"), lambda: latest["payload"])
     joined = ctx.join_run(expect=expect)
     if joined is None:
+        ctx.close()
         return
     task = joined[2]
     core = core or PlannerCore()
@@ -32,3 +33,4 @@ def run_planner(*, transport, run: str, expect: Scenario | None = None, core=Non
     ctx.status(RUNNING, "plan ok" if plan.ok else f"plan not ok: {plan.message}")
     ctx.stop.wait()
     ctx.status(DONE, "done")
+    ctx.close()
