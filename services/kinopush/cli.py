@@ -16,6 +16,7 @@ import logging
 import sys
 from pathlib import Path
 
+from kinopush.scenario import COUPLINGS
 from kinopush.verdict import EXIT_BROKEN_PIPE, EXIT_CODES, EXIT_INPUT, EXIT_OK
 
 EXIT_FAIL, EXIT_DID_NOT_JOIN = EXIT_CODES["service_failed"], EXIT_CODES["did_not_join"]
@@ -64,6 +65,8 @@ def _overrides(args, *, with_name: bool = True) -> dict:
         o.setdefault("run", {})["duration"] = args.duration
     if getattr(args, "timing", None):
         o.setdefault("run", {})["timing"] = args.timing
+    if getattr(args, "coupling", None):
+        o.setdefault("run", {})["coupling"] = args.coupling
     if with_name and getattr(args, "run", None):
         o.setdefault("run", {})["name"] = args.run
     return o
@@ -419,6 +422,12 @@ def cmd_bench(args, rest) -> int:
     if args.what == "fmu":
         from kinopush.bench import main_bench_fmu
         return main_bench_fmu(rest)
+    if args.what == "trace":
+        from kinopush.bench import main_bench_trace
+        return main_bench_trace(rest)
+    if args.what == "soak":
+        from kinopush.bench import main_bench_soak
+        return main_bench_soak(rest)
     if args.what == "record":
         from kinopush.record_bench import main_bench_record
         return main_bench_record(rest)
@@ -451,6 +460,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="authentication + access control; without DIR: fresh credentials for this run")
     r.add_argument("--duration", type=float, help="override run.duration, s")
     r.add_argument("--timing", choices=("lockstep", "realtime"), help="override run.timing")
+    r.add_argument("--coupling", choices=COUPLINGS, help="override run.coupling")
     r.add_argument("--listen", help=f"endpoint of the run's Zenoh router (default {DEFAULT_ENDPOINT}, "
                    "or a free loopback port if that is taken; the run prints it)")
     s = sub.add_parser("service", help="run one service process: it serves run after run, each "
@@ -478,6 +488,7 @@ def build_parser() -> argparse.ArgumentParser:
     su.add_argument("--secure", metavar="DIR", help=SECURE_HELP)
     su.add_argument("--duration", type=float)
     su.add_argument("--timing", choices=("lockstep", "realtime"))
+    su.add_argument("--coupling", choices=COUPLINGS)
     su.add_argument("--quiet", action="store_true", help="no progress line")
     e = sub.add_parser("echo", help="print decoded messages of a key expression (latched ones "
                        "fetched too; enum fields by name)")
@@ -511,8 +522,8 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("action", choices=("init",))
     se.add_argument("dir")
     sub.add_parser("plan", help="solve the pushing pose (see kinopush plan --help)", add_help=False)
-    b = sub.add_parser("bench", help="benchmarks: run | plan | mpc | fmu | record", add_help=False)
-    b.add_argument("what", choices=("run", "plan", "mpc", "fmu", "record"))
+    b = sub.add_parser("bench", help="benchmarks: run | plan | mpc | fmu | record | trace | soak", add_help=False)
+    b.add_argument("what", choices=("run", "plan", "mpc", "fmu", "record", "trace", "soak"))
     sub.add_parser("report", help="run the scenarios and print the outcome table", add_help=False)
     sub.add_parser("sweep", help="seeded sweep of pushing setups over the paper's object ranges, "
                    "success table (see kinopush sweep --help)", add_help=False)

@@ -50,7 +50,7 @@ def run_spec_from_scenario(sc: Scenario, *, session: int):
     return R.make(
         session=session, duration=sc.run.duration, n_ticks=sc.n_ticks, dt=sc.plant.dt,
         substeps=sc.plant.substeps, timing=R.enum_value("timing", sc.run.timing),
-        coupling=getattr(sc.run, "coupling", DEFAULT_COUPLING),
+        coupling=getattr(sc.run, "coupling", DEFAULT_COUPLING), mapper_command=sc.mapper.command,
         controller_rate_hz=sc.controller.rate_hz, decimation=sc.decimation,
         horizon=sc.controller.horizon, timeout=sc.run.timeout,
         startup_timeout=sc.run.startup_timeout, seed=sc.run.seed,
@@ -117,6 +117,7 @@ def scenario_from_wire(*, run: str, spec, task) -> Scenario:
                   "fmu": spec.fmu_path, "mu_static": float(spec.mu_static),
                   "v_stribeck": float(spec.v_stribeck), "c_viscous": float(spec.c_viscous)},
         "controller": {"rate_hz": float(spec.controller_rate_hz), "horizon": int(spec.horizon)},
+        "mapper": {"command": spec.mapper_command},
     }
     sc = from_dict(data)
     # the derived numbers a third-party service reads must agree with the ones we derive

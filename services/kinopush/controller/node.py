@@ -15,7 +15,7 @@ import time
 from kinopush.controller.core import ControllerCore
 from kinopush.controller.params import ControllerParams
 from kinopush.controller.preview import preview_message
-from kinopush.node import DONE, RUNNING, NodeContext, ServiceError, timing_stats
+from kinopush.node import DONE, RUNNING, NodeContext, ServiceError, pause_free_gc, timing_stats
 from kinopush.runner import plan_request_message
 from kinopush.scenario import Scenario
 
@@ -25,17 +25,21 @@ def run_controller(*, transport, run: str, expect: Scenario | None = None,
     ctx = NodeContext(service="controller", run=run, transport=transport)
     joined = ctx.join_run(expect=expect)
     if joined is None:
+        ctx.close()
         return
     sc, _spec, task = joined
     dec = sc.decimation
     lockstep = sc.run.timing == "lockstep"
-    # lockstep: only every dec-th state is used; skip the others before decoding them
-    state_in = ctx.inbox("plant", "state", tick_filter=(lambda t: t % dec == 0) if lockstep else None)
+    # only every dec-th state is used: plant/state_ctrl carries just those (real time: the newest
+    # wins, older ones are dropped)
+    state_in = ctx.inbox("plant", "state_ctrl", tick_filter=lambda t: t % dec == 0, drop_oldest=not lockstep,
+                         capacity=1024 if lockstep else 16)
     plan_in = ctx.inbox("planner", "plan")
     core = core or ControllerCore(params=ControllerParams.from_scenario(sc))
     ctx.announce_ready()
     plan = ctx.fetch_latched("planner", "plan", plan_in, timeout=sc.run.startup_timeout)
     ctx.status(RUNNING)
+    restore_gc = pause_free_gc()  # no collector pauses in the loop
     last_tick, last_payload, compute = -1, None, []
     asked, n_req = None, 0
     while not ctx.stop.is_set():
@@ -74,5 +78,7 @@ def run_controller(*, transport, run: str, expect: Scenario | None = None,
         if pv is not None:
             ctx.publish("preview", pv)
         ctx.set_tick(k)
+    restore_gc()
     ctx.stats.update(steps=len(compute), **timing_stats(compute, "compute"))
     ctx.status(DONE, "done")
+    ctx.close()

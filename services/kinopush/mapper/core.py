@@ -25,14 +25,11 @@ import numpy as np
 import pinocchio as pin
 
 from kinopush.controller.gait import SWING_TIME, clamp_foothold, foothold, swing_point
-from kinopush.models import TAU_MAX
-from kinopush.protocol import message_types
+from kinopush.mapper.motor import JointPD, torque_command
+from kinopush.models import NJ
 from kinopush.robot import PinRobot, Rz
 from dataclasses import dataclass
 
-_T = message_types()
-_JointCommand = _T["JointCommand"]
-_TAU_LO = -TAU_MAX
 SIDES = ("left", "right")
 
 
@@ -45,11 +42,6 @@ def _R_from_quat_wxyz(quat):
         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
     ])
-
-
-def _clip_tau(tau):
-    """``np.clip(tau, -TAU_MAX, TAU_MAX)`` (same values) without np.clip's dispatch overhead."""
-    return np.minimum(np.maximum(tau, _TAU_LO), TAU_MAX)
 
 
 @dataclass(frozen=True)
@@ -65,10 +57,17 @@ class MapperParams:
     f_pd_max: float = 25.0                    # N, bound of the hand PD force
     swing_height: float = 0.08                # m
     arm_damping: float = 0.3                  # N m s/rad, joint damping on the arms
+    #: what the mapper sends (JointCommand): "torque" (kp = kd = 0) or "motor_pd" (joint targets
+    #: and gains for the swing legs and hands, protocol/README.md)
+    command: str = "torque"
+
+    def __post_init__(self):
+        if self.command not in ("torque", "motor_pd"):
+            raise ValueError(f"MapperParams.command: {self.command!r}; allowed: 'torque', 'motor_pd'")
 
     @classmethod
     def from_scenario(cls, sc) -> "MapperParams":
-        return cls(dt=float(sc.plant.dt))
+        return cls(dt=float(sc.plant.dt), command=str(sc.mapper.command))
 
 
 class MapperCore:
@@ -86,6 +85,11 @@ class MapperCore:
         self.kp_h, self.kd_h = params.kp_hand, params.kd_hand
         self.h_sw = params.swing_height
         self.f_pd_max = params.f_pd_max
+        #: motor-level command (joint targets and gains for the swing legs and hands), or None:
+        #: pure torques
+        self.joint_pd = JointPD(kp_swing=self.kp_sw, kd_swing=self.kd_sw, kp_rot=self.kp_rot,
+                                kd_rot=self.kd_rot, kp_hand=self.kp_h, kd_hand=self.kd_h) \
+            if params.command == "motor_pd" else None
         self.fid = {f"{s}_{p}": self.robot.frame_id(f"{s}_{p}") for s in SIDES for p in ("foot", "hand")}
         self._foot_fid = [self.fid[f"{s}_foot"] for s in SIDES]
         self._hand_fid = [self.fid[f"{s}_hand"] for s in SIDES]
@@ -106,12 +110,24 @@ class MapperCore:
         r.update(q_pin=q, v_pin=v)
         tau = r.gravity_torques()[6:]  # (a fresh copy)
         if wrench is None:
-            return _JointCommand.make_owned(tick=int(state.tick), tau=_clip_tau(tau))
+            return torque_command(int(state.tick), tau)
+        jpd = self.joint_pd
+        if jpd is not None:
+            jpd.reset()
         stance = [int(round(x)) for x in np.asarray(wrench.stance).tolist()]
         T = float(wrench.gait_period)
         if T > 0:
-            phase = (float(wrench.phase) + (state.tick - wrench.tick) * self.dt / T) % 1.0
-            s_sw = (phase % 0.5) / 0.5
+            phase0 = float(wrench.phase)
+            phase = phase0 + (state.tick - wrench.tick) * self.dt / T
+            if phase >= (math.floor(phase0 * 2.0) + 1) * 0.5:
+                # past the end of the wrench's half gait cycle: its stance flags are stale (a
+                # wrench one tick old in Jacobi coupling, a late one in real time). Hold the
+                # swing at its end (the touchdown target) until a wrench with the new stance
+                # comes; restarting the swing from the lift-off point kicked the leg back.
+                s_sw = 1.0
+            else:
+                phase %= 1.0
+                s_sw = (phase % 0.5) / 0.5
         else:
             phase, s_sw = 0.0, 0.0
         need_com = 0 in stance
@@ -157,6 +173,8 @@ class MapperCore:
                 e = Rf @ pin.log3(Rf.T @ Rd)
                 M = self.kp_rot * e - self.kd_rot * vel.angular
                 tau[5 * m:5 * m + 5] += J.T @ np.concatenate([F, M])
+                if jpd is not None:
+                    jpd.add_swing(5 * m, J, pd - p, vd - vel.linear, e, vel.angular)
                 self.last[f"swing_{s}"] = (pd, p.copy())
         self.prev_stance = stance
         p_hd = np.asarray(wrench.p_hand_des_W).reshape(2, 3)
@@ -171,6 +189,7 @@ class MapperCore:
                 Fpd *= self.f_pd_max / npd
             Ff = F_hand[3 * n:3 * n + 3]
             fn = float(np.hypot(Ff[0], Ff[1]))
+            nrm = None
             if fn > 1.0:
                 # in contact (the MPC commands a contact force): force control along the face,
                 # the PD acts only along the face normal (hybrid force/position control)
@@ -178,5 +197,13 @@ class MapperCore:
                 Fpd = float(Fpd @ nrm) * nrm
             F = Ff + Fpd
             tau[10 + 3 * n:13 + 3 * n] += J.T @ F
-        tau[10:] -= self.params.arm_damping * np.asarray(state.qd)[10:]
-        return _JointCommand.make_owned(tick=int(state.tick), tau=_clip_tau(tau))
+            if jpd is not None:
+                jpd.add_hand(10 + 3 * n, J, p_hd[n] - p, vh,
+                             scale=min(1.0, self.f_pd_max / npd) if npd else 1.0,
+                             normal=nrm, tangential=0.0)
+        damp = self.params.arm_damping
+        tau[10:] -= damp * np.asarray(state.qd)[10:]
+        if jpd is not None:
+            jpd.add_joint_damping(slice(10, NJ), damp, np.asarray(state.qd))
+            return jpd.command(int(state.tick), tau, state.q, state.qd)
+        return torque_command(int(state.tick), tau)

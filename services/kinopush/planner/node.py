@@ -23,6 +23,7 @@ def run_planner(*, transport, run: str, expect: Scenario | None = None, core=Non
     ctx.t.serve_latched(ctx.key("planner", "plan"), lambda: latest["payload"])
     joined = ctx.join_run(expect=expect)
     if joined is None:
+        ctx.close()
         return
     task = joined[2]
     core = core or PlannerCore()
@@ -41,3 +42,4 @@ def run_planner(*, transport, run: str, expect: Scenario | None = None, core=Non
         last_seq = int(req.seq)
         latest["payload"] = ctx.publish("plan", core.solve(task=task, request=req))
     ctx.status(DONE, "done")
+    ctx.close()

@@ -10,9 +10,9 @@ Frame layout, little-endian, no padding::
     body_len   u32      number of body bytes that follow
     body       fields in manifest order
 
-Field kinds: fixed-size scalars and ``f64[N]`` arrays, ``str`` (u32 byte count + UTF-8) and
-``f64[]`` (u32 element count + that many f64: a variable-length array, e.g. a preview over a
-horizon the scenario sets).
+Field types: see the manifest. ``str``: u32 byte count + UTF-8; ``bytes``: u32 byte count +
+the raw bytes; ``f64[]``: u32 element count + that many f64 (a variable-length array, e.g. a
+preview over a horizon the scenario sets); fixed-size scalars and ``f64[N]`` arrays.
 
 A frame is rejected (``DecodeError``) when truncated or longer than declared, when the magic,
 wire version, schema name or schema version is not the expected one, or when any f64 is not
@@ -20,6 +20,7 @@ finite (NaN/inf). Receivers count and log rejected frames and carry on.
 """
 from __future__ import annotations
 
+import base64
 import math
 import struct
 from dataclasses import dataclass, field, make_dataclass
@@ -47,8 +48,8 @@ class DecodeError(ValueError):
 @dataclass(frozen=True)
 class _Field:
     name: str
-    kind: str        # "scalar", "array", "str", "varray" (f64[]: u32 count + f64s)
-    fmt: str         # struct code for scalar/array element
+    kind: str        # "scalar", "array", "str" (also "bytes" fields: fmt "b"), "varray" (f64[]: u32 count + f64s)
+    fmt: str         # struct code for scalar/array element; "b" for a bytes field
     count: int       # array length (1 for scalar)
     is_float: bool
 
@@ -79,8 +80,8 @@ class MessageType:
             if fname not in [r[0] for r in self.rows]:
                 raise ValueError(f"manifest: enum for unknown field {name}.{fname}")
         for fname, ftype, _unit, _desc in spec["fields"]:
-            if ftype == "str":
-                self.fields.append(_Field(fname, "str", "", 1, False))
+            if ftype in ("str", "bytes"):  # both: u32 byte count + the bytes (UTF-8 for str)
+                self.fields.append(_Field(fname, "str", "b" if ftype == "bytes" else "", 1, False))
             elif ftype == "f64[]":
                 self.fields.append(_Field(fname, "varray", "d", 0, True))
             elif ftype.startswith("f64[") and ftype.endswith("]"):
@@ -115,10 +116,10 @@ class MessageType:
         self.cls.TYPE = self
         self.cls.__doc__ = self.doc
         self._names = frozenset(f.name for f in self.fields)
-        self._make_plan = [(f.name, f.kind, f.count, f.is_float) for f in self.fields]
+        self._make_plan = [(f.name, f.kind, f.count, f.is_float, f.fmt) for f in self.fields]
         self._header_len = len(self.header)
         self._plans = [self._plan(kind, st, flist) for kind, st, flist in self._segments]
-        self._dplans = [(k, st.size if st is not None else 0, dec if k == "fixed" else enc)
+        self._dplans = [(k, st.size if st is not None else 0, dec if k == "fixed" else (enc, dec))
                         for (k, enc, dec), (_k, st, _f) in zip(self._plans, self._segments)]
 
     @staticmethod
@@ -126,8 +127,10 @@ class MessageType:
         """Encode/decode plan of one segment. Encoding: one op per field (arrays as one
         little-endian float64 block, scalars with a 1-item struct). Decoding: runs of f64
         fields (one numpy block each) and integer scalars (struct)."""
-        if kind in ("str", "varray"):
-            return (kind, flist[0].name, None)
+        if kind == "str":
+            return ("str", flist[0].name, flist[0].fmt == "b")
+        if kind == "varray":
+            return ("varray", flist[0].name, None)
         enc = []  # (name, count of an array or 0 for a scalar, struct of a scalar, is_float)
         dec = []  # ("f64", n_values, [(name, count or 0 for a scalar, start)]) | ("int", Struct, name)
         for f in flist:
@@ -158,7 +161,7 @@ class MessageType:
             raise TypeError(f"{self.name}: unknown field(s) {sorted(unknown)}")
         out = {}
         get = values.get
-        for name, kind, count, is_float in self._make_plan:
+        for name, kind, count, is_float, fmt in self._make_plan:
             v = get(name)
             if kind == "array":
                 # always a copy: callers pass views into simulator buffers that change later
@@ -174,7 +177,10 @@ class MessageType:
             elif kind == "varray":
                 out[name] = np.zeros(0) if v is None else np.array(v, dtype=np.float64).reshape(-1)
             elif kind == "str":
-                out[name] = "" if v is None else str(v)
+                if fmt:  # a bytes field (text is taken as its UTF-8 bytes)
+                    out[name] = b"" if v is None else (v.encode("utf-8") if isinstance(v, str) else bytes(v))
+                else:
+                    out[name] = "" if v is None else str(v)
             else:
                 out[name] = (0.0 if is_float else 0) if v is None else (
                     float(v) if is_float else int(v))
@@ -194,9 +200,9 @@ class MessageType:
     def encode(self, msg: Message) -> bytes:
         parts = [self.header, b""]
         d = msg.__dict__
-        for kind, enc, _dec in self._plans:
+        for kind, enc, dec in self._plans:
             if kind == "str":
-                b = d[enc].encode("utf-8")
+                b = d[enc] if dec else d[enc].encode("utf-8")  # (dec: a bytes field)
                 parts.append(struct.pack("<I", len(b)))
                 parts.append(b)
                 continue
@@ -233,8 +239,9 @@ class MessageType:
         out = {}
         for kind, st_size, dec in self._dplans:
             if kind in ("str", "varray"):
-                # u32 count, then the bytes (str) or count f64 (varray)
-                name, what, width = dec, "string" if kind == "str" else "array", 1 if kind == "str" else 8
+                # u32 count, then the bytes (str, bytes) or count f64 (varray)
+                name, is_bytes = dec
+                what, width = ("string", 1) if kind == "str" else ("array", 8)
                 if off + 4 > len(data):
                     raise DecodeError("truncated", f"{what} {name} cut short", schema=self.schema)
                 (n,) = struct.unpack_from("<I", data, off)
@@ -243,7 +250,7 @@ class MessageType:
                     raise DecodeError("truncated", f"{what} {name} cut short", schema=self.schema)
                 if kind == "str":
                     try:
-                        out[name] = data[off:off + n].decode("utf-8")
+                        out[name] = data[off:off + n] if is_bytes else data[off:off + n].decode("utf-8")
                     except UnicodeDecodeError as exc:
                         raise DecodeError("bad_string", f"{name}: {exc}", schema=self.schema) from None
                 else:
@@ -275,6 +282,8 @@ class MessageType:
                     out[name] = arr[start:start + count] if count else float(arr[start])
         if off != len(data):
             raise DecodeError("trailing_bytes", f"{len(data) - off} bytes left over", schema=self.schema)
+        if self.name == "FrameLog":  # its bytes must split into frames (each is checked on its key)
+            unpack_frames(out["frames"])
         return self._new(out)
 
     def _reject_header(self, data: bytes) -> None:
@@ -307,8 +316,12 @@ class MessageType:
     def to_dict(self, msg: Message, *, enum_names: bool = False) -> dict:
         """Fields as plain Python values (arrays as lists); enum fields as their names when
         ``enum_names``."""
-        out = {f.name: (getattr(msg, f.name).tolist() if f.kind in ("array", "varray") else getattr(msg, f.name))
-               for f in self.fields}
+        def value(f):
+            v = getattr(msg, f.name)
+            if f.kind in ("array", "varray"):
+                return v.tolist()
+            return base64.b64encode(v).decode("ascii") if f.fmt == "b" else v  # (bytes: base64)
+        out = {f.name: value(f) for f in self.fields}
         if enum_names:
             for name in self.enums:
                 out[name] = self.enum_name(name, out[name])
@@ -330,6 +343,8 @@ class MessageType:
                 d.update(type="array", items={"type": "number"})
             elif f.kind == "str":
                 d["type"] = "string"
+                if f.fmt == "b":
+                    d["contentEncoding"] = "base64"
             else:
                 d["type"] = "number" if f.is_float else "integer"
             props[fname] = d
@@ -391,3 +406,23 @@ def peek_tick(data: bytes) -> int | None:
     if mt is None or not mt.fields or mt.fields[0].name != "tick" or mt.fields[0].fmt != "Q":
         return None
     return struct.unpack_from("<Q", data, off)[0]
+
+
+def pack_frames(frames) -> bytes:
+    """A FrameLog's ``frames`` field: each frame as a u32 byte length + the frame."""
+    return b"".join(struct.pack("<I", len(f)) + f for f in frames)
+
+
+def unpack_frames(blob: bytes) -> list[bytes]:
+    """The frames of a FrameLog's ``frames`` field (DecodeError when the lengths do not add up)."""
+    out, off, n = [], 0, len(blob)
+    while off < n:
+        if off + 4 > n:
+            raise DecodeError("truncated", "frame length cut short", schema=f"{NAMESPACE}.FrameLog")
+        (m,) = struct.unpack_from("<I", blob, off)
+        off += 4
+        if off + m > n:
+            raise DecodeError("truncated", "frame cut short", schema=f"{NAMESPACE}.FrameLog")
+        out.append(blob[off:off + m])
+        off += m
+    return out

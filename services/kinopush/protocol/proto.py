@@ -5,7 +5,7 @@ them as a protobuf FileDescriptorSet and any protobuf-aware MCAP tool (Foxglove,
 Python reader with ``mcap-protobuf-support``, ``mcap`` CLI) decodes it with nothing of ours.
 Field mapping: ``u8``/``u16``/``u32`` -> ``uint32``, ``u64`` -> ``uint64``, ``i32`` -> ``int32``,
 ``f64`` -> ``double``, ``f64[N]`` and ``f64[]`` -> ``repeated double`` (packed), ``str`` ->
-``string``; field numbers follow the manifest order from 1. Doubles are IEEE 754 bit patterns
+``string``, ``bytes`` -> ``bytes``; field numbers follow the manifest order from 1. Doubles are IEEE 754 bit patterns
 in both encodings, so wire -> protobuf -> wire is exact (tested). :func:`to_protobuf` writes the
 bytes itself (the recorder's hot path: a packed double array is the numpy buffer);
 :func:`from_protobuf` parses with the protobuf library, so the tests check one against the other.
@@ -29,6 +29,8 @@ def _proto_type(ftype: str) -> tuple[str, bool]:
     """(protobuf scalar type, repeated) of a manifest field type."""
     if ftype == "str":
         return "string", False
+    if ftype == "bytes":
+        return "bytes", False
     if ftype.startswith("f64["):
         return "double", True
     if ftype == "f64":
@@ -41,7 +43,7 @@ def _pool():
     from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
     FT = descriptor_pb2.FieldDescriptorProto
-    kinds = {"string": FT.TYPE_STRING, "double": FT.TYPE_DOUBLE, "uint32": FT.TYPE_UINT32,
+    kinds = {"string": FT.TYPE_STRING, "bytes": FT.TYPE_BYTES, "double": FT.TYPE_DOUBLE, "uint32": FT.TYPE_UINT32,
              "uint64": FT.TYPE_UINT64, "int32": FT.TYPE_INT32}
     fdp = descriptor_pb2.FileDescriptorProto(name=f"{NAMESPACE}.proto", package=NAMESPACE, syntax="proto3")
     for name, mt in message_types().items():
@@ -84,14 +86,14 @@ def _varint(n: int) -> bytes:
 @lru_cache(maxsize=None)
 def _plan(type_name: str):
     """Per field: (name, kind, prefix bytes): "d" double (fixed64), "v" varint, "s" string,
-    "p" packed repeated double (length-delimited; "P": of fixed length, the length is in the
+    "b" bytes, "p" packed repeated double (length-delimited; "P": of fixed length, the length is in the
     prefix)."""
     mt = message_types()[type_name]
     plan = []
     for i, (f, (_n, ftype, _u, _d)) in enumerate(zip(mt.fields, mt.rows), 1):
         pt, rep = _proto_type(ftype)
-        kind = "p" if rep else "s" if pt == "string" else "d" if pt == "double" else "v"
-        tag = _varint(i << 3 | {"d": 1, "v": 0, "s": 2, "p": 2}[kind])
+        kind = "p" if rep else "s" if pt == "string" else "b" if pt == "bytes" else "d" if pt == "double" else "v"
+        tag = _varint(i << 3 | {"d": 1, "v": 0, "s": 2, "b": 2, "p": 2}[kind])
         if kind == "p" and f.kind == "array":
             kind, tag = "P", tag + _varint(8 * f.count)
         plan.append((f.name, kind, tag))
@@ -117,7 +119,8 @@ def to_protobuf(msg: Message) -> bytes:
         elif kind == "v":
             add(_varint(int(v)))
         else:
-            b = np.asarray(v, dtype="<f8").tobytes() if kind == "p" else v.encode("utf-8")
+            b = (np.asarray(v, dtype="<f8").tobytes() if kind == "p" else bytes(v) if kind == "b"
+                 else v.encode("utf-8"))
             add(_varint(len(b)))
             add(b)
     return b"".join(parts)

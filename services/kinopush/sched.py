@@ -1,0 +1,78 @@
+"""CPU scheduling of the services in a real-time run.
+
+On a 2-core machine shared with other work, a real-time run keeps its deadlines only if the
+services on the tick's path run as soon as their message arrives. So in a real-time run each of
+them asks for the Linux real-time policy SCHED_FIFO (the plant above the mapper above the
+controller: the 1 kHz loop before the 25 Hz MPC), which needs CAP_SYS_NICE (root, or
+``docker run --cap-add SYS_NICE``); failing that, a lower nice value; failing that, nothing.
+None of them spins: each blocks until its input arrives, and the kernel's real-time throttle
+(``sched_rt_runtime_us``, 95 % by default) leaves the rest of the machine its share.
+
+With SCHED_FIFO, in Gauss-Seidel they are also placed on CPUs (when there are at least two): the
+plant and the mapper take turns, so they share one CPU (a hand-over then needs no wake-up of an
+idle CPU, which costs hundreds of microseconds in a virtual machine) and the controller gets the
+other. In Jacobi the kernel places them (pinned like Gauss-Seidel, or the plant and the mapper on
+a CPU each, missed more deadlines). Measured in services/kinopush/RESULTS-cosim.md.
+Lockstep runs keep the default scheduling (their result does not depend on it). The recorder
+thread runs at a higher nice value in every run (``kinopush.launcher``).
+"""
+from __future__ import annotations
+
+import os
+
+#: SCHED_FIFO priority (1..99) per service; others keep the default policy
+RT_PRIORITY = {"plant": 30, "mapper": 29, "controller": 28}
+#: nice value asked for when SCHED_FIFO is not permitted
+RT_NICE = -5
+#: CPU slot (index into the CPUs this process may use) per coupling and service (none: not pinned)
+RT_CPU = {"gauss-seidel": {"plant": 0, "mapper": 0, "controller": 1}}
+
+
+def _threads() -> list[int]:
+    try:
+        return [int(t) for t in os.listdir("/proc/self/task")]
+    except OSError:
+        return [0]
+
+
+def realtime_scheduling(service: str, coupling: str):
+    """Give every thread of this process (its Zenoh threads too; threads started later inherit
+    the caller's) the service's real-time scheduling. Returns ``(what, restore)``: what was
+    applied ("SCHED_FIFO 30, CPU 0", "nice -5" or "default") and a function that puts the
+    previous scheduling back (a long-lived service serves a lockstep run next)."""
+    prio = RT_PRIORITY.get(service)
+    if prio is None:
+        return "default", lambda: None
+    tids = _threads()
+    try:
+        before = {t: (os.sched_getscheduler(t), os.sched_getparam(t), os.sched_getaffinity(t)) for t in tids}
+        for t in tids:
+            os.sched_setscheduler(t, os.SCHED_FIFO, os.sched_param(prio))
+    except (OSError, AttributeError):
+        try:
+            nice0 = os.getpriority(os.PRIO_PROCESS, 0)
+            os.setpriority(os.PRIO_PROCESS, 0, RT_NICE)
+            return f"nice {RT_NICE}", lambda: _try(os.setpriority, os.PRIO_PROCESS, 0, nice0)
+        except (OSError, AttributeError):
+            return "default", lambda: None
+    applied = f"SCHED_FIFO {prio}"
+    cpus = sorted(before[tids[0]][2])
+    if len(cpus) >= 2 and coupling in RT_CPU:
+        cpu = cpus[RT_CPU[coupling][service]]
+        for t in tids:
+            _try(os.sched_setaffinity, t, {cpu})
+        applied += f", CPU {cpu}"
+
+    def restore() -> None:
+        for t in _threads():
+            policy, param, cpus_t = before.get(t, (os.SCHED_OTHER, os.sched_param(0), set(cpus)))
+            _try(os.sched_setscheduler, t, policy, param)
+            _try(os.sched_setaffinity, t, cpus_t)
+    return applied, restore
+
+
+def _try(fn, *args) -> None:
+    try:
+        fn(*args)
+    except (OSError, AttributeError):
+        pass
