@@ -4,7 +4,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from kinopush.mapper.core import MapperCore
+from kinopush.mapper.core import MapperCore, MapperParams
 from kinopush.models import TAU_MAX
 from kinopush.runner import run_inprocess
 from kinopush.scenario import load_scenario
@@ -20,8 +20,8 @@ def test_motor_command_gives_the_torque_at_its_state_with_swing_and_hand_gains()
     sc = load_scenario(ROOT / "scenarios" / "push_10kg.toml").with_overrides(run={"duration": 3.5})
     r = run_inprocess(sc)
     # both commands named: under conftest's --mapper-command the loaded scenario may be either
-    torque = MapperCore(scenario=sc.with_overrides(mapper={"command": "torque"}))
-    motor = MapperCore(scenario=sc.with_overrides(mapper={"command": "motor_pd"}))
+    torque = MapperCore(params=MapperParams.from_scenario(sc.with_overrides(mapper={"command": "torque"})))
+    motor = MapperCore(params=MapperParams.from_scenario(sc.with_overrides(mapper={"command": "motor_pd"})))
     dec = sc.decimation
     swing_seen = 0
     for k, st in enumerate(r.states[:-1]):

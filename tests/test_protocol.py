@@ -58,7 +58,8 @@ def test_manifest_is_consistent():
         assert k.publisher in set(man.services) | {"supervisor", "any"}
         assert k.key.startswith("kinopush/{run}/")
         assert k.rate_hz >= 0
-        assert (k.rate_hz == 0) == k.latched or k.publisher == "any"
+        assert (k.rate_hz == 0) == (k.latched or k.event) or k.publisher == "any"
+        assert not (k.latched and k.event)
     # every key has a distinct expression and every message type is used
     assert len({k.key for k in man.keys}) == len(man.keys)
     assert {k.type for k in man.keys} == set(man.messages)

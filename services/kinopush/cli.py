@@ -527,6 +527,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub.add_parser("report", help="run the scenarios and print the outcome table", add_help=False)
     sub.add_parser("sweep", help="seeded sweep of pushing setups over the paper's object ranges, "
                    "success table (see kinopush sweep --help)", add_help=False)
+    sub.add_parser("robustness", help="controller robustness grids: disturbance | turn | neighbours | walk "
+                   "(see kinopush robustness --help)", add_help=False)
     sub.add_parser("plot", help="the paper's figures of recorded runs as PNGs (see kinopush plot --help)",
                    add_help=False)
     sub.add_parser("replay", help="video of a recorded run: --mp4 / --gif (see kinopush replay --help)",
@@ -548,6 +550,9 @@ def _dispatch(argv: list[str]) -> int:
     if argv and argv[0] == "sweep":
         from kinopush.sweep import main_sweep
         return main_sweep(argv[1:])
+    if argv and argv[0] == "robustness":
+        from kinopush.controller.robustness import main_robustness
+        return main_robustness(argv[1:])
     if argv and argv[0] in ("plot", "replay", "view"):
         from kinopush.viz.plots import main_plot
         from kinopush.viz.video import main_replay

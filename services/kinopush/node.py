@@ -145,6 +145,19 @@ class Inbox:
                 break
         return self._latest
 
+    def wait_for(self, pred, timeout: float, *, stop: threading.Event | None = None):
+        """The latest message once ``pred(msg)`` holds for it, or None after ``timeout`` s."""
+        deadline = time.monotonic() + timeout
+        while True:
+            self.poll()
+            msg = self._latest
+            if msg is not None and pred(msg):
+                return msg
+            if not self._block(deadline, stop):
+                self.poll()
+                msg = self._latest
+                return msg if msg is not None and pred(msg) else None
+
     def wait_newer(self, tick: int, timeout: float, *, stop: threading.Event | None = None,
                    newest: bool = False):
         """The smallest tick > ``tick`` (in order, lockstep; ``newest``: the largest, real time),

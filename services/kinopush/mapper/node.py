@@ -10,7 +10,7 @@ from __future__ import annotations
 import time
 
 from kinopush.coupling import wrench_tick
-from kinopush.mapper.core import MapperCore
+from kinopush.mapper.core import MapperCore, MapperParams
 from kinopush.node import DONE, RUNNING, FrameLog, NodeContext, ServiceError, pause_free_gc, timing_stats
 from kinopush.scenario import Scenario
 
@@ -34,7 +34,7 @@ def _serve(ctx: NodeContext, *, expect, core) -> None:
     # real time: only the newest state matters (older ones are dropped, never answered late)
     state_in = ctx.inbox("plant", "state", capacity=1024 if lockstep else 4, drop_oldest=not lockstep)
     wrench_in = ctx.inbox("controller", "wrench", capacity=1024 if lockstep else 16, drop_oldest=not lockstep)
-    core = core or MapperCore(scenario=sc)
+    core = core or MapperCore(params=MapperParams.from_scenario(sc))
     ctx.announce_ready()
     dec = sc.decimation
     coupling = sc.run.coupling

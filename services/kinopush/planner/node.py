@@ -1,4 +1,6 @@
-"""Planner service wiring: supervisor/task -> planner/plan (latched: served to late joiners).
+"""Planner service wiring: supervisor/task (+ controller/plan_request) -> planner/plan (latched:
+served to late joiners). Each PlanRequest (the controller's re-plan) is answered with a new plan
+whose request_seq is its seq.
 
 An infeasible task is not a service error: the plan says so (ok = 0, message) and the planner
 stays in the run.
@@ -17,6 +19,7 @@ def run_planner(*, transport, run: str, expect: Scenario | None = None, core=Non
 
     ctx = NodeContext(service="planner", run=run, transport=transport)
     latest = {"payload": None}
+    req_in = ctx.inbox("controller", "plan_request")
     ctx.t.serve_latched(ctx.key("planner", "plan"), lambda: latest["payload"])
     joined = ctx.join_run(expect=expect)
     if joined is None:
@@ -31,6 +34,12 @@ def run_planner(*, transport, run: str, expect: Scenario | None = None, core=Non
     ctx.stats.update(steps=1, compute_median_s=solve_s, compute_p99_s=solve_s)
     latest["payload"] = ctx.publish("plan", plan)
     ctx.status(RUNNING, "plan ok" if plan.ok else f"plan not ok: {plan.message}")
-    ctx.stop.wait()
+    last_seq = 0
+    while not ctx.stop.is_set():
+        req = req_in.wait_for(lambda m: int(m.seq) > last_seq, 0.25, stop=ctx.stop)
+        if req is None:
+            continue
+        last_seq = int(req.seq)
+        latest["payload"] = ctx.publish("plan", core.solve(task=task, request=req))
     ctx.status(DONE, "done")
     ctx.close()

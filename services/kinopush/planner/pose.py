@@ -240,10 +240,11 @@ class PlannerOptions:
     hand_cone_scale: float = 0.05
     #: clearance of every robot geom but the hands and feet (trunk, motor housings, links; the
     #: forearm at its elbow end) from the box face, m. Larger than a margin alone: walking and
-    #: pushing, the hips come nearer the face than planned (measured: RESULTS.md)
-    body_clearance: float = 0.04
+    #: pushing, the CoM tracks its reference to a few cm and the hips come that much nearer the
+    #: face than planned (measured: RESULTS.md; 0.04 left the hip motors touching 5 kg boxes)
+    body_clearance: float = 0.06
     #: clearance of the toe sites from the box face, m (the toe capsule's tip is 0.01 m ahead of
-    #: the site). Larger than body_clearance: walking, the footholds land a few cm off the planned
+    #: the site). Walking, the footholds land a few cm off the planned
     #: ones, and a toe that touches a light box knocks it (push_5kg, measured: with 0.02 the left
     #: toe hit the box at 9.5 s and the robot fell; 0.04 and 0.06 push it 2.33 m). Only the
     #: low-hand poses have their toes this close (the others: feet >= 0.33 m behind the face)
@@ -253,6 +254,11 @@ class PlannerOptions:
     slide_margin: float = 0.0
     #: static joint torques within this fraction of the motor limits (TAU_MAX)
     torque_limit_fraction: float = 1.0
+    #: joint angles this far inside their ranges, rad (each range shrinks by it at both ends,
+    #: to at most half its width): a joint at its limit cannot comply. A pose with the elbows at
+    #: their -10 deg stop (the low-hand pushes reach down with straight arms) leaves the hand
+    #: force to the joint stop, not the motor; walking, the hands then slide up and down the face
+    joint_margin: float = 0.15
     tol: float = 1e-8
     #: initial barrier parameter of the warm-started solves (IPOPT mu_init; cold: 0.1)
     warm_mu_init: float = 1e-4
@@ -520,7 +526,9 @@ class PosePlanner:
     def _var_bounds(self):
         lbx, ubx = -np.inf * np.ones(NX), np.inf * np.ones(NX)
         lbx[_I_TH], ubx[_I_TH] = -1.4, 1.4  # keep ZYX Euler away from its singularity
-        lbx[_I_Q], ubx[_I_Q] = self.kin.q_range[:, 0], self.kin.q_range[:, 1]
+        lo, hi = self.kin.q_range[:, 0], self.kin.q_range[:, 1]
+        m = np.minimum(self.opts.joint_margin, 0.5 * (hi - lo))
+        lbx[_I_Q], ubx[_I_Q] = lo + m, hi - m
         u0 = _I_U.start
         for n in range(2):
             lbx[u0 + 3 * n] = 0.0  # hand pushes (F_x >= 0)

@@ -16,8 +16,9 @@ class KeySpec:
     key: str          #: key expression template with ``{run}``
     type: str         #: message type name
     publisher: str    #: service name, "supervisor" (the launcher) or "any"
-    rate_hz: float    #: nominal rate; 0 for latched one-shot messages
+    rate_hz: float    #: nominal rate; 0 for latched one-shot messages and event keys
     latched: bool     #: also served by a queryable so late joiners can fetch it
+    event: bool = False   #: published on an event (no rate), not latched
     #: key expression template of the FrameLog that carries this key's frames to recorders
     #: (recorders do not subscribe this key), or None
     recorded_in: str | None = None
@@ -95,6 +96,7 @@ def load_manifest(path: Path = MANIFEST_PATH) -> Manifest:
     data = tomllib.loads(Path(path).read_text())
     keys = tuple(KeySpec(key=k["key"], type=k["type"], publisher=k["publisher"],
                          rate_hz=float(k["rate_hz"]), latched=bool(k.get("latched", False)),
+                         event=bool(k.get("event", False)),
                          recorded_in=k.get("recorded_in"), recorded=bool(k.get("recorded", True)))
                  for k in data["keys"])
     return Manifest(wire_version=int(data["wire_version"]), key_prefix=data["key_prefix"],
