@@ -39,18 +39,23 @@ def _stage_blocks(model: MpcModel, sd, tau_offset, drop_tip: bool):
     return C, lo, hi
 
 
-class CondensedQP:
-    """min 1/2 U' H U + q' U over the inputs, X = X_free + Su U (exact for the forward-Euler model)."""
-
+class _Oracle:
     def __init__(self, model: MpcModel):
         self.model = model
 
-    def solve(self, x0, sd, *, I_c_world, tau_offset=None, drop_tip=False):
-        mdl, N, dt = self.model, self.model.N, self.model.p.dt
+    def _terms(self, sd, I_c_world):
+        """(model, N, dt, input indices, their count, A (N, 27, 27), B_vel (N, 12, inputs))."""
+        mdl = self.model
         ic = mdl.inputs
-        nus = len(ic)
-        A = mdl.A(sd)
         Bv = mdl.B_vel(sd, np.linalg.inv(I_c_world))[:, :, ic]
+        return mdl, mdl.N, mdl.p.dt, ic, len(ic), mdl.A(sd), Bv
+
+
+class CondensedQP(_Oracle):
+    """min 1/2 U' H U + q' U over the inputs, X = X_free + Su U (exact for the forward-Euler model)."""
+
+    def solve(self, x0, sd, *, I_c_world, tau_offset=None, drop_tip=False):
+        mdl, N, dt, ic, nus, A, Bv = self._terms(sd, I_c_world)
         xf = free_response(x0, A, dt, sd.c_acc)
         # Su by superposition: the response of x_1..x_N to a unit of each input at each stage
         Su = np.zeros((N, NX, N * nus))
@@ -89,18 +94,11 @@ class CondensedQP:
         return 0.5 * z @ self.H @ z + self.q @ z
 
 
-class SparseQP:
+class SparseQP(_Oracle):
     """z = [x_1 .. x_N, u_0 .. u_{N-1}] with x_{i+1} = x_i + dt (A_i x_i + B_i u_i + c) as rows."""
 
-    def __init__(self, model: MpcModel):
-        self.model = model
-
     def solve(self, x0, sd, *, I_c_world, tau_offset=None, drop_tip=False):
-        mdl, N, dt = self.model, self.model.N, self.model.p.dt
-        ic = mdl.inputs
-        nus = len(ic)
-        A = mdl.A(sd)
-        Bv = mdl.B_vel(sd, np.linalg.inv(I_c_world))[:, :, ic]
+        mdl, N, dt, ic, nus, A, Bv = self._terms(sd, I_c_world)
         c = stage_acc(sd.c_acc, N)
         nx_all, nu_all = N * NX, N * nus
         nz = nx_all + nu_all

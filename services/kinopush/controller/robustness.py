@@ -53,7 +53,6 @@ class GridRow:
     passed: bool
     checks: list = field(default_factory=list)       # failed checks
     metrics: dict = field(default_factory=dict)
-    profile: str = ""
 
 
 def trajectory_checks(a, *, z_ref=None) -> dict:
@@ -177,9 +176,6 @@ def _score(grid, name, sc, r) -> GridRow:
     failed = []
     if m["fell"]:
         failed.append("fell")
-    prof = ""
-    if r.wrenches:
-        prof = getattr(r.wrenches[-1], "profile", "") or ""
     if grid == "disturbance":
         d = sc.disturbance[0]
         t_end = d.start + d.duration
@@ -222,7 +218,7 @@ def _score(grid, name, sc, r) -> GridRow:
         m["disp_err_m"] = float(np.linalg.norm((p[-1] - p[0]) - want))
         if m["disp_err_m"] > 0.15:
             failed.append("track")
-    return GridRow(grid=grid, name=name, passed=not failed, checks=failed, metrics=m, profile=prof)
+    return GridRow(grid=grid, name=name, passed=not failed, checks=failed, metrics=m)
 
 
 def run_case(case, overrides: dict | None = None) -> GridRow:
