@@ -28,7 +28,7 @@ class ControllerParams:
     mpc_dt: float = 0.04
     # --- pushing state machine (kinopush.controller.push)
     v_approach: float = 0.15      # m/s, CoM reference speed walking up to the pose location
-    v_reapproach: float = 0.4     # m/s, the same walking back to a box that got away
+    v_reapproach: float = 0.25    # m/s, the same walking back to a box that got away
     v_approach_lat: float = 0.4   # m/s, bound of either across the robot's heading (sideways steps)
     a_approach: float = 0.4       # m/s^2, the approach reference slows down to stop at its target
     v_contact: float = 0.15       # m/s, the CoM slower than this to put the hands on
