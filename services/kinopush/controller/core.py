@@ -633,7 +633,7 @@ class ControllerCore:
         self.prev_stance = stance_now
         A, Bv = self.mpc.stage0()
         self.obs.predict(x0, A, Bv, u0, box_live=box_live)
-        self.last_sd, self.last_x0, self.last_I_W, self.last_g = sd, x0, I_W, g
+        self.last_sd = sd
         F_foot, M_foot = np.zeros(6), np.zeros(4)
         for m in range(2):
             c = 6 + 6 * m

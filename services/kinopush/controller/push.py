@@ -3,27 +3,32 @@
 States (:class:`PushState`) and transitions, all timed in simulation seconds:
 
 - APPROACH: walk the CoM reference (<= v_approach, v_reapproach after a loss; <= v_approach_lat
-  across the heading; slowing down at a_approach to stop at its target) to the pose location relative to the measured box (box + R com_rel_box),
-  stopped early where the feet, at their nominal offsets under the CoM, keep the toe
-  ``foot_clearance`` off the face; hands ``pre_gap`` behind their face points. -> CONTACT once the
-  reference is there, the CoM within 0.06 m of it and slower than v_contact, and the box at rest.
+  across the heading; slowing down at a_approach to stop at its target) to the stop point: the
+  pose location relative to the measured box (box + R com_rel_box), moved back where the feet,
+  at their nominal offsets under the CoM, keep the toe ``foot_clearance`` off the face and the
+  front foot can still reach the capture point of a CoM arriving at v_contact; hands
+  ``pre_gap`` behind their face points. -> CONTACT once the reference is there, the CoM within
+  0.06 m of it and slower than v_contact, and the box at rest.
 - CONTACT: the hands move onto the face (the pose's hand points, ``preload`` into it) over
-  ``t_contact`` while the CoM holds the pose location. -> LEAN once both hands are on the face
+  ``t_contact`` while the CoM holds the stop point. -> LEAN once both hands are on the face
   (or ``t_lean_wait`` after ``t_contact``).
-- LEAN: the feet blend from the nominal offsets to the pose's (the pose leans on the box, which
-  balances only with the hands pushing) over ``t_lean``. -> PUSH.
+- LEAN: over ``t_lean`` the CoM reference blends from the stop point to the pose location and
+  the feet from the nominal offsets to the pose's (the pose leans on the box, which balances only
+  with the hands pushing). -> PUSH.
 - PUSH: the box reference integrates the commanded velocity (or follows the position
-  waypoints; the speed ramps up at ``a_push``), kept within ``box_lead`` of the measured box; the CoM reference = box reference +
-  the pose's CoM-box offset. -> RECOVER when both hands have been off the face for ``t_lost``,
+  waypoints; the speed ramps up at ``a_push``), kept within ``box_lead`` of the measured box; the
+  CoM reference = the pose's CoM-box offset from the measured box (``com_follows_box`` = 1; 0:
+  from the box reference). -> RECOVER when both hands have been off the face for ``t_lost``,
   or the box got away (faster than commanded by ``v_slip`` along the push or ``v_slip_lat``
-  across it).
+  across it, with a hand off it).
 - RECOVER: let go: hands back to their pose location relative to the CoM, the CoM reference
   held on the measured CoM for ``t_recover`` (step under it: the pose leaned it on the box),
   then a new pose plan is requested for the box where it will come to rest (``replan_request``:
   its position plus v |v| / (2 mu_g g), sliding on the ground) -> APPROACH (at v_reapproach)
   once the new plan is in.
 
-Before the gait starts the machine stays in APPROACH with the CoM held.
+Before the gait starts the machine stays in APPROACH with the CoM held. In every state the CoM
+reference stays within ``com_lead`` of the measured CoM.
 Before the push the footholds keep the toe ``foot_clearance`` behind the face
 (MpcWrench.foot_limit_W).
 """
@@ -72,7 +77,6 @@ class PushMachine:
         self._front_home = (feet_home - com_home)[:, :2]
         self.state = PushState.APPROACH
         self.t_enter = 0.0
-        self.t_lean = None
         self.t_lost = None
         self.reapproach = False
         #: box pose (p_WO (3,), yaw) a new plan is wanted for; None: none pending
@@ -198,7 +202,6 @@ class PushMachine:
             slow = float(np.linalg.norm(vcom[:2])) < P.v_contact
             if nd < 0.005 and np.linalg.norm(com[:2] - target[:2]) < 0.06 and box_still and slow:
                 self._go(PushState.CONTACT, t)
-                self.t_lean = None
         elif self.state in (PushState.CONTACT, PushState.LEAN):
             s = min(1.0, (t - self.t_enter if self.state == PushState.CONTACT else P.t_contact) / P.t_contact)
             sl = 0.0 if self.state == PushState.CONTACT else min(1.0, (t - self.t_enter) / P.t_lean)
