@@ -66,17 +66,22 @@ def clamp_foothold(p_xy, limit) -> np.ndarray:
     return np.array([p[0] - e * limit[0], p[1] - e * limit[1]])
 
 
-def swing_point(p0, p1, s: float, *, height: float, duration: float):
-    """Swing-foot position and velocity at progress s: cubic in xy, bump in z."""
+def swing_point(p0, p1, s: float, *, height: float, duration: float, s_touchdown: float = 1.0):
+    """Swing-foot position and velocity at progress s: cubic in xy, bump in z, both complete at
+    ``s_touchdown`` (then held at p1, which may lie below the ground: the foot is on it before
+    the stance starts, instead of arriving late and being slammed down by the stance torques)."""
     s = min(max(s, 0.0), 1.0)
+    std = min(max(float(s_touchdown), 0.5), 1.0)
+    dur = duration * std
+    s = min(s / std, 1.0)
     p0 = np.asarray(p0, float)
     p1 = np.asarray(p1, float)
     b = 3 * s * s - 2 * s ** 3
-    db = (6 * s - 6 * s * s) / duration
+    db = (6 * s - 6 * s * s) / dur
     p = p0 + (p1 - p0) * b
     v = (p1 - p0) * db
     bump = 16 * s * s * (1 - s) ** 2
-    dbump = 16 * (2 * s * (1 - s) ** 2 - 2 * s * s * (1 - s)) / duration
+    dbump = 16 * (2 * s * (1 - s) ** 2 - 2 * s * s * (1 - s)) / dur
     p[2] = p0[2] + (p1[2] - p0[2]) * b + height * bump
     v[2] = (p1[2] - p0[2]) * db + height * dbump
     return p, v

@@ -56,6 +56,10 @@ class MapperParams:
     kd_hand: float = 8.0                      # N s/m
     f_pd_max: float = 25.0                    # N, bound of the hand PD force
     swing_height: float = 0.08                # m
+    #: the swing trajectory reaches its foothold at this fraction of the swing, then holds it
+    #: ``touchdown_depth`` below the ground until the stance starts
+    swing_touchdown: float = 0.85
+    touchdown_depth: float = 0.01             # m
     arm_damping: float = 0.3                  # N m s/rad, joint damping on the arms
     #: what the mapper sends (JointCommand): "torque" (kp = kd = 0) or "motor_pd" (joint targets
     #: and gains for the swing legs and hands, protocol/README.md)
@@ -163,10 +167,11 @@ class MapperCore:
                     self.p_lift[m] = p.copy()
                 t_rem = (1.0 - s_sw) * SWING_TIME
                 p1 = foothold(p_c=com, v_c=vcom, v_des=v_des, offset=offs[m], t_remaining=t_rem)
-                p1[2] = -0.003
+                p1[2] = -self.params.touchdown_depth
                 if foot_lim is not None:
                     p1[:2] = clamp_foothold(p1[:2], foot_lim)
-                pd, vd = swing_point(self.p_lift[m], p1, s_sw, height=self.h_sw, duration=SWING_TIME)
+                pd, vd = swing_point(self.p_lift[m], p1, s_sw, height=self.h_sw, duration=SWING_TIME,
+                                     s_touchdown=self.params.swing_touchdown)
                 vel = pin.getFrameVelocity(model, data, fid, LWA)
                 F = self.kp_sw * (pd - p) + self.kd_sw * (vd - vel.linear)
                 Rd = Rz(yaw_des)
