@@ -114,6 +114,41 @@ def test_line_foot_wrench_is_the_two_point_forces():
     assert Mz == 0.0 and My == pytest.approx(-X_TOE * 100.0)
 
 
+def test_hand_on_face_is_the_near_face_only():
+    """A hand is on the box only on its near face: within 12 mm of it, inside its width and
+    height; a hand that slid over the top edge onto the lid is not (it was counted on, the MPC
+    pushed with it and the box stood still: disturbance grid, 150 N toward -y at 3 s)."""
+    from kinopush.controller.core import HAND_RADIUS, hand_on_face
+
+    size = (0.5, 0.5, 0.5)
+    face = -0.25 - HAND_RADIUS
+    assert hand_on_face([face, 0.1, 0.0], size) and hand_on_face([face + 0.005, -0.2, 0.2], size)
+    assert not hand_on_face([face - 0.02, 0.1, 0.0], size)      # 2 cm in front
+    assert not hand_on_face([face, 0.26, 0.0], size)            # beside the face
+    assert not hand_on_face([-0.05, 0.14, 0.275], size)         # on the lid
+    assert not hand_on_face([face, 0.0, 0.26], size)            # above the top edge
+
+
+def test_a_hand_off_the_face_is_brought_back_onto_its_point():
+    """PushMachine._rejoin: from the lid, back out at its own height behind the face; in front
+    of the face but away from its point, to pre_gap behind the point; near it, onto it."""
+    from kinopush.controller.params import ControllerParams
+    from kinopush.controller.push import PushMachine
+
+    P = ControllerParams()
+    pm = PushMachine.__new__(PushMachine)
+    pm.P = P
+    n, p_o, size = np.array([1.0, 0, 0]), np.array([1.0, 0, 0.25]), (0.5, 0.5, 0.5)
+    p_face = np.array([0.725, 0.137, 0.41])
+    on_lid = np.array([0.95, 0.14, 0.525])
+    t = pm._rejoin(on_lid, p_face, n, p_o, size)
+    assert np.allclose(t, [0.725 - P.pre_gap, 0.137, 0.525])
+    slid_up = p_face + [-0.01, 0, 0.06]
+    assert np.allclose(pm._rejoin(slid_up, p_face, n, p_o, size), p_face - P.pre_gap * n)
+    near = p_face + [-0.02, 0.01, 0.0]
+    assert np.allclose(pm._rejoin(near, p_face, n, p_o, size), p_face + P.preload * n)
+
+
 def test_gait_helpers():
     assert stance_of_phase(0.1) == (0, 1) and stance_of_phase(0.6) == (1, 0)
     assert phase_at(0.9, 0.5) == pytest.approx(0.0, abs=1e-9) or phase_at(0.9, 0.5) == pytest.approx(1.0)
@@ -124,6 +159,15 @@ def test_gait_helpers():
     assert np.allclose(p, p1) and np.allclose(v, 0)
     p, _ = swing_point(p0, p1, 0.5, height=0.08, duration=0.2)
     assert p[2] == pytest.approx(0.08)
+    # completing at s_touchdown: at the foothold, at rest, from there to the swing's end
+    for s in (0.85, 0.9, 1.0):
+        p, v = swing_point(p0, p1, s, height=0.08, duration=0.2, s_touchdown=0.85)
+        assert np.allclose(p, p1) and np.allclose(v, 0)
+    p, _ = swing_point(p0, p1, 0.425, height=0.08, duration=0.2, s_touchdown=0.85)
+    assert p[2] == pytest.approx(0.08)
+    # the velocity is the derivative of the position in time (duration 0.2 s)
+    (pa, va), (pb, _) = (swing_point(p0, p1, s, height=0.08, duration=0.2, s_touchdown=0.85) for s in (0.3, 0.3 + 1e-6))
+    assert np.allclose((pb - pa) / (1e-6 * 0.2), va, rtol=1e-4, atol=1e-4)
     f = foothold(p_c=[0, 0, 0.45], v_c=[0.3, 0, 0], v_des=[0.3, 0, 0], offset=[0, 0.08, 0], t_remaining=0.1)
     assert f[0] == pytest.approx(0.03 + 0.03) and f[1] == pytest.approx(0.08)
 

@@ -73,6 +73,37 @@ def test_walking_has_no_lateral_lean(fixture, request):
     assert abs(np.mean(roll[a["t"] >= 2.0])) < 1.5
 
 
+def _touchdown_peaks(r, dt, window=0.06):
+    """Peak vertical ground force (N) on each foot that starts a stance, within ``window`` s of
+    the stance's start (the MpcWrench whose stance flags switch it on), from the PlantDiags."""
+    ticks = np.array([d.tick for d in r.diags])
+    fz = np.array([d.f_foot_W for d in r.diags]).reshape(-1, 2, 3)[:, :, 2]
+    peaks = []
+    for prev, w in zip(r.wrenches, r.wrenches[1:]):
+        for m in range(2):
+            if w.stance[m] > 0.5 and prev.stance[m] < 0.5:
+                sel = (ticks >= w.tick) & (ticks <= w.tick + round(window / dt))
+                peaks.append(float(np.max(fz[sel, m])))
+    return np.array(peaks)
+
+
+@pytest.mark.parametrize("fixture", ["walk_in_place", "walk_forward"])
+def test_swing_foot_lands_before_its_stance_without_impact(fixture, request):
+    """The swing trajectory reaches the foothold at 85 % of the swing and is held 1 cm below the
+    ground (MapperParams.swing_touchdown, touchdown_depth). A foot still in the air when its
+    stance starts is driven into the ground by the stance torques: that impact (median peak
+    2.8-2.9 m g, 470 / 456 N, the foot landing 10-20 ms late) pitched crouched pushes by up to 12
+    deg and was the unmodelled ~15-19 rad/s^2 pitch acceleration of crouched walking. Measured
+    now: median peak 224 / 234 N (1.4 m g), p90 237 / 255 N."""
+    from kinopush.robot import PinRobot
+
+    sc, r, a = request.getfixturevalue(fixture)
+    mg = PinRobot.load().total_mass * 9.81
+    peaks = _touchdown_peaks(r, sc.plant.dt)
+    assert len(peaks) > 40
+    assert np.median(peaks) < 1.7 * mg and np.percentile(peaks, 90) < 2.0 * mg
+
+
 def test_walk_forward_tracks_speed(walk_forward):
     sc, r, a = walk_forward
     _upright(a, a["p_WB"][0, 2])
@@ -289,22 +320,16 @@ def test_paper_box_setups_are_pushed_2m_at_0p3(paper_box):
     assert np.degrees(np.max(np.abs(a["yaw_WO"]))) < 2.0
 
 
-_PITCH_5KG = pytest.mark.xfail(
-    strict=True, reason="the crouched 5 kg push pitches 11.9 / 11.6 deg (> 10; no fall, box 2.27 m, no "
-    "body contact): surges of the unmodelled pitch acceleration of crouched walking (controller/RESULTS.md)")
-
-
-@pytest.mark.parametrize("over", [pytest.param({}, marks=_PITCH_5KG),
-                                  pytest.param({"mass": 4.5}, marks=_PITCH_5KG),
-                                  {"mu_ground": 0.65}])
+@pytest.mark.parametrize("over", [{}, {"mass": 4.5}, {"mu_ground": 0.65}])
 def test_5kg_short_grippy_box_is_pushed_2m_crouched(over):
     """Paper: 5 kg, 0.3 m cube, mu_g 0.7 (a short, grippy box: the plan pushes it low, hands at
     0.18 m, the robot crouched close to the face), 0.3 m/s, 11 s; with 4.5 kg and mu_g 0.65 so
-    that it does not pass by luck. Measured (issue 11's controller, `kinopush robustness
-    neighbours`): box 2.27 / 2.27 / 2.28 m, roll/pitch 11.9 / 11.6 / 7.3 deg, box yaw <= 0.9 / 1.1
-    / 0.6 deg, only the hands touch the box. Needed: the CoM position weight in the MPC (with the
-    paper's 500 the CoM stood 4 cm ahead of its reference and the hips hit the box), the planner's
-    0.06 m body clearance, the foothold limit of close-stance poses."""
+    that it does not pass by luck. Measured (`kinopush robustness neighbours`): box 2.27 / 2.27 /
+    2.27 m, roll/pitch 7.0 / 7.1 / 6.5 deg, box yaw <= 0.6 / 0.9 / 0.6 deg, only the hands touch
+    the box. Needed: the CoM position weight in the MPC (with the paper's 500 the CoM stood 4 cm
+    ahead of its reference and the hips hit the box), the planner's 0.06 m body clearance, the
+    foothold limit of close-stance poses, and swing feet that land before their stance starts
+    (they landed 10-20 ms late and were slammed down: 11.9 / 11.6 / 7.3 deg)."""
     sc = load_scenario(ROOT / "scenarios" / "push_5kg.toml").with_overrides(box=over) if over else \
         load_scenario(ROOT / "scenarios" / "push_5kg.toml")
     r = run_inprocess(sc)
@@ -384,12 +409,12 @@ def push_disturbance():
 
 def test_disturbance_box_let_go_re_approached_and_pushed_on(push_disturbance):
     """Paper: 120 N for 0.3 s on the 10 kg box while pushing (here lateral, at the box CoM, 6 s).
-    The box slides ~0.75 m sideways out from under the hands; the robot lets go, regains balance,
+    The box slides ~0.79 m sideways out from under the hands; the robot lets go, regains balance,
     asks the planner for a pose at the box's new place (a re-plan request), walks back behind it
-    (at v_reapproach, 0.25 m/s) and keeps pushing. Measured (14 s, issue 11's controller): box
-    slides 0.75 m sideways and turns 5.8 deg; contact again at 9.7 s, both hands held on it 1 s
-    at 11.63 s; box yaw <= 1.2 deg from 11 s on, <= 0.64 deg from 12 s; box pushed 0.38 m in the
-    last 2 s; roll/pitch <= 6.3 / 5.5 deg, trunk height within 0.058 m; torque ratio 0.87."""
+    (at v_reapproach, 0.4 m/s) and keeps pushing. Measured (14 s): box slides 0.79 m sideways and
+    turns 5.8 deg; let go at 6.28 s, contact again at 8.6 s, both hands held on it 1 s at 10.65 s;
+    box yaw <= 1.2 deg from 10 s on, <= 0.23 deg from 12 s; box pushed 0.39 m in the last 2 s;
+    roll/pitch <= 7.2 / 5.5 deg, trunk height within 0.035 m; torque ratio 0.87."""
     sc, r, a = push_disturbance
     assert len(sc.disturbance) == 1
     d = sc.disturbance[0]
@@ -399,9 +424,9 @@ def test_disturbance_box_let_go_re_approached_and_pushed_on(push_disturbance):
     # the disturbance really displaced the box (it is not simply held by the hands)
     i6, i9 = np.searchsorted(t, 6.0), np.searchsorted(t, 9.3)
     assert a["p_WO"][i9, 1] - a["p_WO"][i6, 1] > 0.5
-    # box yaw back within 3 deg of the reference (0) within 4.7 s of the disturbance's end (the
-    # re-plan and the re-approach take ~3.5 s)
-    i_back = np.searchsorted(t, 11.0)
+    # box yaw back within 3 deg of the reference (0) within 3.7 s of the disturbance's end (the
+    # re-plan and the re-approach take ~2.3 s)
+    i_back = np.searchsorted(t, 10.0)
     assert np.degrees(np.max(np.abs(a["yaw_WO"][i_back:]))) < 3.0
     # robot upright throughout (no fall): roll/pitch < 10 deg, trunk height within 0.1 m (it
     # rises while it lets go and steps back under its CoM)

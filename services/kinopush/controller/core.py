@@ -57,6 +57,9 @@ from .push import PushMachine, PushState
 _T = message_types()
 GRAVITY = 9.81
 HAND_RADIUS = 0.025
+#: m, a hand centre deeper than this past the near face plane is not on the face (it is on the
+#: lid or beside the box); contact compliance gives a few mm
+HAND_FACE_DEPTH = 0.03
 MODE_STAND, MODE_WIP, MODE_WALK, MODE_PUSH = 0, 1, 2, 3
 SIDES = ("left", "right")
 #: MpcWrench.push_state when not pushing
@@ -86,6 +89,17 @@ def state_kinematics(robot: PinRobot, data2, state):
 #: Bodies that rotate rigidly with the trunk while both feet are planted (the legs below the
 #: hip-roll joint fold instead of rotating with it).
 UPPER_BODY = ("floating_base", "shoulder", "elbow", "hip_yaw", "hip_roll")
+
+
+def hand_on_face(p_hand_O, box_size) -> bool:
+    """Whether a hand (centre ``p_hand_O``, m, in the box frame: x the push direction, origin the
+    box centre) is on the box's near face (x = -l/2): within 12 mm of it and not past it (a hand
+    that slid over the top edge rests on the lid, inside the face plane), and inside the face's
+    width and height."""
+    l, w, h = box_size
+    gap = -l / 2 - (float(p_hand_O[0]) + HAND_RADIUS)
+    return bool(-HAND_FACE_DEPTH < gap < 0.012 and abs(float(p_hand_O[1])) < w / 2
+                and abs(float(p_hand_O[2])) < h / 2)
 
 
 def srbd_inertia(robot: PinRobot, q_pin) -> np.ndarray:
@@ -240,6 +254,7 @@ class ControllerCore:
             if self.loco_manip else None
         Q = Q_PAPER.copy()
         Q[3:5] = self.P.q_com_xy
+        Q[5] = self.P.q_com_z
         p = MpcParams(horizon=self.N, dt=self.mpc_dt, mass=self.m, inertia_B=self.I_B,
                       mu_foot=float(task.mu_foot), mu_hand=float(task.mu_hand) * self.P.hand_cone_scale,
                       tau_max=TAU_MAX.copy(), Q=Q)
@@ -303,11 +318,8 @@ class ControllerCore:
         hand_on = np.zeros(2, bool)
         if self.has_box:
             R_o = Rz(rpy_o[2])
-            l, w = self.box_size[0], self.box_size[1]
             for n in range(2):
-                hO = R_o.T @ (hand[n] - p_o)
-                gap = -l / 2 - (hO[0] + HAND_RADIUS)
-                hand_on[n] = gap < 0.012 and abs(hO[1]) < w / 2
+                hand_on[n] = hand_on_face(R_o.T @ (hand[n] - p_o), self.box_size)
         return Estimate(t=float(state.t), rpy=rpy_from_R(R_WB), R_WB=R_WB, com=com, vcom=vcom,
                         omega_W=R_WB @ np.asarray(state.omega_WB_B), p_o=p_o, rpy_o=rpy_o, v_o=v_o,
                         w_o=w_o, hand_site=hand, hand_on=hand_on, foot=foot, foot_yaw=fyaw, points=pts)
@@ -414,7 +426,8 @@ class ControllerCore:
                                    p_o=est.p_o, yaw_o=est.rpy_o[2], v_o=est.v_o, R_rel=R_rel,
                                    v_des=v_des, hand_on=est.hand_on, p_path=p_path,
                                    foot_limit=foot_limit, loco_manip=self.loco_manip, refs=refs,
-                                   mu_ground=float(self.task.mu_ground))
+                                   mu_ground=float(self.task.mu_ground), hand_site=est.hand_site,
+                                   box_size=self.box_size)
             if self.push.replan_request is not None and self.push.replan_pending and self.plan_request is None:
                 p_box, yaw_box = self.push.replan_request
                 # the box rests on the ground: its centre h/2 up (the measured one sinks ~0.1 mm)

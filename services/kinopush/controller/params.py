@@ -28,7 +28,7 @@ class ControllerParams:
     mpc_dt: float = 0.04
     # --- pushing state machine (kinopush.controller.push)
     v_approach: float = 0.15      # m/s, CoM reference speed walking up to the pose location
-    v_reapproach: float = 0.25    # m/s, the same walking back to a box that got away
+    v_reapproach: float = 0.4     # m/s, the same walking back to a box that got away
     v_approach_lat: float = 0.4   # m/s, bound of either across the robot's heading (sideways steps)
     a_approach: float = 0.4       # m/s^2, the approach reference slows down to stop at its target
     v_contact: float = 0.15       # m/s, the CoM slower than this to put the hands on
@@ -38,7 +38,7 @@ class ControllerParams:
     t_lean: float = 0.4           # s, then the feet blend to the pose's offsets
     t_lean_wait: float = 1.0      # s, max wait for both hands after t_contact before leaning anyway
     t_lost: float = 0.12          # s, both hands off the face this long while pushing: let go
-    t_recover: float = 0.5        # s, after letting go: regain balance in place
+    t_recover: float = 0.2        # s, after letting go: regain balance in place
     v_slip: float = 0.3           # m/s, box faster than commanded along the push by more: let go
     v_slip_lat: float = 0.25      # m/s, box sliding across the push faster than this: let go
     box_lead: float = 0.05        # m, max lead of the box reference over the measured box
@@ -58,6 +58,8 @@ class ControllerParams:
     #: trades centimetres of CoM position for trunk pitch: in crouched poses the CoM stood 4 cm
     #: ahead of its reference, where the footholds (kept behind the face) could not stop it
     q_com_xy: float = 3000.0
+    #: MPC weight of the CoM's height error (the paper's 500)
+    q_com_z: float = 3000.0
     # --- footholds (Raibert + CoM position feedback)
     k_pos_foot: float = 4.0       # 1/s, along the heading
     k_pos_foot_lat: float = 12.0  # 1/s, across it
@@ -77,6 +79,7 @@ class ControllerParams:
             ("mpc_dt", 0 < self.mpc_dt <= 0.2, "in (0, 0.2] s"),
             ("observer_gain", 0 <= self.observer_gain <= 1, "in [0, 1]"),
             ("q_com_xy", 0 < self.q_com_xy <= 1e5, "in (0, 1e5]"),
+            ("q_com_z", 0 < self.q_com_z <= 1e5, "in (0, 1e5]"),
             ("a_push", 0 < self.a_push <= 10, "in (0, 10] m/s^2"),
         ]
         for name, ok, allowed in checks:

@@ -18,7 +18,8 @@ States (:class:`PushState`) and transitions, all timed in simulation seconds:
 - PUSH: the box reference integrates the commanded velocity (or follows the position
   waypoints; the speed ramps up at ``a_push``), kept within ``box_lead`` of the measured box; the
   CoM reference = the pose's CoM-box offset from the measured box (``com_follows_box`` = 1; 0:
-  from the box reference). -> RECOVER when both hands have been off the face for ``t_lost``,
+  from the box reference). A hand off the face (slid over the lid or past an edge) is brought
+  back onto its face point (``_rejoin``). -> RECOVER when both hands have been off the face for ``t_lost``,
   or the box got away (faster than commanded by ``v_slip`` along the push or ``v_slip_lat``
   across it, with a hand off it).
 - RECOVER: let go: hands back to their pose location relative to the CoM, the CoM reference
@@ -107,6 +108,21 @@ class PushMachine:
         d = float(n @ p_o[:2]) - l / 2 - TOE_REACH - self.P.foot_clearance
         return np.array([n[0], n[1], d])
 
+    def _rejoin(self, p_hand, p_face, n_o, p_o, box_size) -> np.ndarray:
+        """Target (W) of a hand that is off the face while pushing, to bring it back onto its
+        face point ``p_face``: past the face plane (slid over the lid or around the edge) it
+        first backs out, at its own height, to ``pre_gap`` behind the face; in front of the face
+        but more than 2 cm across it from its point, to ``pre_gap`` behind the point; else onto it."""
+        behind = p_face - self.P.pre_gap * n_o
+        if float(n_o @ (p_hand - p_o)) + box_size[0] / 2 > 0.0:
+            out = behind.copy()
+            out[2] = max(float(p_hand[2]), float(p_face[2]))
+            return out
+        d = p_hand - p_face
+        if float(np.linalg.norm(d - float(d @ n_o) * n_o)) > 0.02:
+            return behind
+        return p_face + self.P.preload * n_o
+
     def _front_foot(self, n, yaw_o) -> float:
         """How far (m) along n the foremost foot stands ahead of the CoM at the nominal offsets,
         the robot facing the box (yaw_o)."""
@@ -115,7 +131,7 @@ class PushMachine:
 
     # ------------------------------------------------------------------ update
     def update(self, *, t, dtc, walking, com, vcom, yaw, p_o, yaw_o, v_o, R_rel, v_des, hand_on,
-               p_path, foot_limit, loco_manip, refs, mu_ground) -> PushOutput:
+               p_path, foot_limit, loco_manip, refs, mu_ground, hand_site, box_size) -> PushOutput:
         """One controller update. ``refs`` holds p_c_des, p_o_des, p_anchor (W, m; updated)."""
         P, pose = self.P, self.pose
         target = p_o + R_rel @ pose.com_rel_box
@@ -216,6 +232,8 @@ class PushMachine:
                 self._go(PushState.PUSH, t)
         else:   # PUSH
             hands = hand_face + P.preload * n_o
+            for n in np.nonzero(~hand_on)[0]:
+                hands[n] = self._rejoin(hand_site[n], hand_face[n], n_o, p_o, box_size)
             foot_off = pose.foot_off
             # the commanded speed reached at a_push from the push's start: a step asks the hands
             # for an impulse while the box still sticks, and the robot pitches into it
