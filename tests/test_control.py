@@ -149,6 +149,20 @@ def test_a_hand_off_the_face_is_brought_back_onto_its_point():
     assert np.allclose(pm._rejoin(near, p_face, n, p_o, size), p_face + P.preload * n)
 
 
+def test_box_reference_leads_the_box_but_does_not_hold_it_back():
+    """bound_box_reference: along the push at most box_lead ahead and BOX_BEHIND behind the
+    measured box, across it within box_lead (push direction 30 deg)."""
+    from kinopush.controller.push import BOX_BEHIND, bound_box_reference
+
+    n = np.array([math.cos(0.5), math.sin(0.5)])
+    t = np.array([-n[1], n[0]])
+    box = np.array([1.0, 2.0])
+    for along, across, want_a, want_c in ((0.2, 0.0, 0.05, 0.0), (-0.2, 0.0, -BOX_BEHIND, 0.0),
+                                          (0.02, 0.01, 0.02, 0.01), (0.0, -0.3, 0.0, -0.05)):
+        r = bound_box_reference(box + along * n + across * t, box, n, lead=0.05)
+        assert (r - box) @ n == pytest.approx(want_a) and (r - box) @ t == pytest.approx(want_c)
+
+
 def test_gait_helpers():
     assert stance_of_phase(0.1) == (0, 1) and stance_of_phase(0.6) == (1, 0)
     assert phase_at(0.9, 0.5) == pytest.approx(0.0, abs=1e-9) or phase_at(0.9, 0.5) == pytest.approx(1.0)

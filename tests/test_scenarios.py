@@ -409,12 +409,12 @@ def push_disturbance():
 
 def test_disturbance_box_let_go_re_approached_and_pushed_on(push_disturbance):
     """Paper: 120 N for 0.3 s on the 10 kg box while pushing (here lateral, at the box CoM, 6 s).
-    The box slides ~0.79 m sideways out from under the hands; the robot lets go, regains balance,
+    The box slides ~0.78 m sideways out from under the hands; the robot lets go, regains balance,
     asks the planner for a pose at the box's new place (a re-plan request), walks back behind it
-    (at v_reapproach, 0.4 m/s) and keeps pushing. Measured (14 s): box slides 0.79 m sideways and
-    turns 5.8 deg; let go at 6.28 s, contact again at 8.6 s, both hands held on it 1 s at 10.65 s;
-    box yaw <= 1.2 deg from 10 s on, <= 0.23 deg from 12 s; box pushed 0.39 m in the last 2 s;
-    roll/pitch <= 7.2 / 5.5 deg, trunk height within 0.035 m; torque ratio 0.87."""
+    (at v_reapproach, 0.4 m/s) and keeps pushing. Measured (14 s): box slides 0.78 m sideways and
+    turns 5.7 deg; let go at 6.28 s, contact again at 8.6 s, both hands held on it 1 s at 10.65 s;
+    box yaw <= 1.23 deg from 10 s on, <= 0.20 deg from 12 s; box pushed 0.40 m in the last 2 s;
+    roll/pitch <= 7.2 / 5.5 deg, trunk height within 0.035 m; torque ratio 0.88."""
     sc, r, a = push_disturbance
     assert len(sc.disturbance) == 1
     d = sc.disturbance[0]

@@ -16,7 +16,8 @@ States (:class:`PushState`) and transitions, all timed in simulation seconds:
   the feet from the nominal offsets to the pose's (the pose leans on the box, which balances only
   with the hands pushing). -> PUSH.
 - PUSH: the box reference integrates the commanded velocity (or follows the position
-  waypoints; the speed ramps up at ``a_push``), kept within ``box_lead`` of the measured box; the
+  waypoints; the speed ramps up at ``a_push``), at most ``box_lead`` ahead of the measured box and
+  BOX_BEHIND behind it (``bound_box_reference``); the
   CoM reference = the pose's CoM-box offset from the measured box (``com_follows_box`` = 1; 0:
   from the box reference). A hand off the face (slid over the lid or past an edge) is brought
   back onto its face point (``_rejoin``). -> RECOVER when both hands have been off the face for ``t_lost``,
@@ -55,6 +56,23 @@ class PushState(enum.IntEnum):
 #: m, foot site to the tip of the toe (the foot capsule ends 0.09 m ahead of the ankle axis,
 #: radius 0.01 m: models/hector/hector.xml, class foot)
 TOE_REACH = 0.10
+#: m, how far the box reference may fall behind the measured box along the push
+BOX_BEHIND = 0.01
+
+
+def bound_box_reference(p_ref, p_box, n, *, lead: float) -> np.ndarray:
+    """The box position reference (2,) (W, m) kept near the measured box ``p_box``: along the push
+    direction ``n`` (unit, horizontal) at most ``lead`` ahead and ``BOX_BEHIND`` behind it; across
+    it within ``lead``. A box that runs ahead drags its reference along, so the MPC slows it
+    instead of pulling it back: pulled back, a heavy, grippy box stopped, stuck, and the robot
+    leaning on it walked into it (sweep seed 2024 #31: the trunk on the box, 131 N)."""
+    e = np.asarray(p_ref, float) - p_box
+    e_n = float(e @ n)
+    e_t = e - e_n * n
+    nt = float(np.linalg.norm(e_t))
+    if nt > lead:
+        e_t *= lead / nt
+    return p_box + float(np.clip(e_n, -BOX_BEHIND, lead)) * n + e_t
 
 
 @dataclass
@@ -245,7 +263,7 @@ class PushMachine:
                 refs.p_o_des[:2] += v_o_ref[:2] * dtc
             else:
                 refs.p_o_des[:2] = p_path
-            refs.p_o_des[:2] = p_o[:2] + np.clip(refs.p_o_des[:2] - p_o[:2], -P.box_lead, P.box_lead)
+            refs.p_o_des[:2] = bound_box_reference(refs.p_o_des[:2], p_o[:2], n_o[:2], lead=P.box_lead)
             if loco_manip:
                 # the pose is a relation to the box where it is: the CoM reference is the pose's
                 # offset from the measured box, led by a share (1 - com_follows_box) of the box's
