@@ -37,3 +37,21 @@ def test_tilt_and_torque_at_limit_are_counted():
     c = trajectory_checks(a)
     assert c["tau_at_limit_ticks"] == 3 and not c["fell"]
     assert trajectory_checks(_traj([0.5] * 3, tau_ratio=0.9))["tau_at_limit_ticks"] == 0
+
+
+def test_disturbance_grid_options_are_validated(capsys):
+    """--forces / --starts: a bad value exits 2 naming the option and its range; good values
+    change the grid's cases (no run: --only matches none)."""
+    import pytest
+
+    from kinopush.controller.robustness import cases, main_robustness
+
+    for argv, want in ((["--forces", "80,400"], "--forces '80,400': 400 is outside the allowed range [1, 300] N"),
+                       (["--starts", "1"], "--starts '1': 1 is outside the allowed range [2, 12] s"),
+                       (["--forces", "a"], "--forces 'a': a comma-separated list of numbers")):
+        with pytest.raises(SystemExit) as e:
+            main_robustness(["disturbance", *argv])
+        assert e.value.code == 2 and want in capsys.readouterr().err
+    names = [c[1] for c in cases("disturbance", rate_deg_s=6.0, forces=(100.0,), starts=(4.5, 7.5))]
+    assert names == ["100N +y at 4.5s", "100N +y at 7.5s", "100N -y at 4.5s", "100N -y at 7.5s"]
+    assert len(cases("disturbance", rate_deg_s=6.0)) == 18

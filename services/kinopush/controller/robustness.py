@@ -4,7 +4,7 @@ Grids (each row one deterministic in-process run, scored from its recorded traje
 
 - ``disturbance``: the 10 kg push of ``push_disturbance.toml`` (0.5 m cube, mu_g 0.5, 0.2 m/s),
   18 s, with a force on the box of 80, 120 or 150 N for 0.3 s toward +y or -y, starting at 3, 6
-  or 9 s (18 runs). Pass: no fall, both hands back on the face and pushing for >= 1 s within
+  or 9 s (18 runs; ``--forces`` / ``--starts`` for other values). Pass: no fall, both hands back on the face and pushing for >= 1 s within
   6 s of the force's end, box >= 1.5 m ahead (x) of its start.
 - ``turn``: final box yaw +45, -45, +90, -90 deg with three 0.5 m cubes (6 kg mu_g 0.3, 10 kg
   0.4, 14 kg 0.5), the yaw ramp from 4 s at ``--rate`` deg/s, then 5 s held (12 runs). Pass: no
@@ -111,14 +111,19 @@ def height_reference(sc, plan, t) -> np.ndarray | None:
 
 
 # ---------------------------------------------------------------------------------- grids
-def disturbance_cases():
+#: the disturbance grid's forces (N) and start times (s): the issue's acceptance grid
+DIST_FORCES = (80.0, 120.0, 150.0)
+DIST_STARTS = (3.0, 6.0, 9.0)
+
+
+def disturbance_cases(forces=DIST_FORCES, starts=DIST_STARTS):
     from kinopush.scenario import load_scenario
 
     base = load_scenario(SCENARIOS / "push_disturbance.toml")
     out = []
-    for f in (80.0, 120.0, 150.0):
+    for f in forces:
         for sgn in (1, -1):
-            for t0 in (3.0, 6.0, 9.0):
+            for t0 in starts:
                 name = f"{f:.0f}N {'+y' if sgn > 0 else '-y'} at {t0:g}s"
                 sc = base.with_overrides(run={"duration": 18.0, "name": "robust_disturbance"},
                                          command={"velocity": [0.2, 0.0, 0.0]},
@@ -260,9 +265,21 @@ def _parse_set(items) -> dict:
     return out
 
 
-def cases(grid: str, *, rate_deg_s: float):
-    return {"disturbance": disturbance_cases, "turn": lambda: turn_cases(rate_deg_s),
+def cases(grid: str, *, rate_deg_s: float, forces=DIST_FORCES, starts=DIST_STARTS):
+    return {"disturbance": lambda: disturbance_cases(forces, starts), "turn": lambda: turn_cases(rate_deg_s),
             "neighbours": neighbour_cases, "walk": walk_cases}[grid]()
+
+
+def _floats(text: str, *, name: str, lo: float, hi: float, unit: str, ap) -> tuple:
+    """A comma-separated list of numbers in [lo, hi] (a CLI option), or an argparse error naming it."""
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        ap.error(f"{name} {text!r}: a comma-separated list of numbers")
+    bad = [v for v in vals if not (lo <= v <= hi)]
+    if bad:
+        ap.error(f"{name} {text!r}: {bad[0]:g} is outside the allowed range [{lo:g}, {hi:g}] {unit}")
+    return vals
 
 
 def format_rows(rows) -> str:
@@ -284,6 +301,10 @@ def main_robustness(argv=None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="parallel runs, 1-64")
     ap.add_argument("--only", default=None, help="run only rows whose name contains this")
     ap.add_argument("--json", type=Path, default=None, help="also write the rows to this file")
+    ap.add_argument("--forces", default=None, metavar="N,N,..",
+                    help="disturbance grid: forces (N, each in [1, 300]; default 80,120,150)")
+    ap.add_argument("--starts", default=None, metavar="S,S,..",
+                    help="disturbance grid: start times (s, each in [2, 12]; default 3,6,9)")
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                     help="override a ControllerParams field (what-if studies; repeatable)")
     a = ap.parse_args(argv)
@@ -292,8 +313,11 @@ def main_robustness(argv=None) -> int:
         ap.error(f"--rate {a.rate}: allowed in [5, 20] deg/s")
     if not (1 <= a.jobs <= 64):
         ap.error(f"--jobs {a.jobs}: allowed in [1, 64]")
+    forces = DIST_FORCES if a.forces is None else _floats(a.forces, name="--forces", lo=1.0, hi=300.0, unit="N", ap=ap)
+    starts = DIST_STARTS if a.starts is None else _floats(a.starts, name="--starts", lo=2.0, hi=12.0, unit="s", ap=ap)
     grids = ("disturbance", "turn", "neighbours", "walk") if a.grid == "all" else (a.grid,)
-    cs = [c for g in grids for c in cases(g, rate_deg_s=a.rate) if a.only is None or a.only in c[1]]
+    cs = [c for g in grids for c in cases(g, rate_deg_s=a.rate, forces=forces, starts=starts)
+          if a.only is None or a.only in c[1]]
     jobs = [(c, over) for c in cs]
     if a.jobs == 1:
         rows = [_run_case(j) for j in jobs]
