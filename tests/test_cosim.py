@@ -114,6 +114,23 @@ def test_jacobi_with_the_motor_command_through_the_cosimulation_equals_the_inpro
     assert trajectory_arrays(mp_states)["p_WO"][-1, 0] - mp_states[0].p_WO[0] > 0.05  # touched it
 
 
+def test_a_longer_communication_step_through_the_cosimulation_equals_the_inprocess_run(tmp_path):
+    """A 4 ms communication step over the 1 ms physics step, motor command: over Zenoh the plant
+    ticks (and the services exchange state and commands) every 4 ms, bit for bit the in-process
+    trajectory (3 s of the 10 kg push)."""
+    from kinopush.scenario import with_comm_step
+
+    sc = with_comm_step(load_scenario(ROOT / "scenarios" / "push_10kg.toml").with_overrides(
+        run={"duration": 3.0}, mapper={"command": "motor_pd"}), 0.004)
+    summary = run_multiprocess(sc, run_dir=tmp_path / "mp")
+    assert summary["error"] is None and summary["ticks"] == sc.n_ticks == 750
+    rec = read_recording(tmp_path / "mp")
+    mp_states = sorted({s.tick: s for s in rec[f"kinopush/{sc.run.name}/plant/state"]}.values(),
+                       key=lambda s: s.tick)
+    ip = run_inprocess(sc)
+    assert np.array_equal(state_matrix(mp_states), state_matrix(ip.states))
+
+
 def test_killing_the_controller_ends_the_run_naming_it(tmp_path):
     sc = load_scenario(STAND).with_overrides(run={"duration": 30.0, "name": "killtest"})
     ep = f"tcp/127.0.0.1:{__import__('kinopush.launcher', fromlist=['free_port']).free_port()}"

@@ -60,3 +60,26 @@ def test_push_10kg_with_the_motor_command_in_jacobi_coupling():
     assert np.max(np.abs(z - z[0])) < 0.05 and np.degrees(np.max(np.abs(a["rpy_WB"][:, :2]))) < 10.0
     assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
     assert np.max(a["f_body_box_N"]) < BODY_TOUCH_N
+
+
+@pytest.mark.slow
+def test_push_10kg_with_a_4ms_communication_step():
+    """A communication step of 4 ms over the 1 ms physics step (kinopush.scenario.with_comm_step):
+    the mapper's motor command holds for 4 physics steps, its PD evaluated at each. The 10 kg
+    push still moves the box >= 2 m straight, upright, torques within the limits, only the hands
+    touch the box (measured: 2.05 m, roll/pitch 2.6 deg)."""
+    from kinopush.scenario import with_comm_step
+    from kinopush.sweep import BODY_TOUCH_N
+
+    sc = with_comm_step(load_scenario(ROOT / "scenarios" / "push_10kg.toml").with_overrides(
+        mapper={"command": "motor_pd"}), 0.004)
+    r = run_inprocess(sc)
+    assert len(r.states) == sc.n_ticks + 1 and r.states[-1].t == pytest.approx(sc.run.duration)
+    a = trajectory_arrays(r.states, r.diags)
+    d = a["p_WO"][-1, :2] - a["p_WO"][0, :2]
+    assert d[0] >= 2.0 and abs(d[1]) < 0.1
+    assert np.degrees(np.max(np.abs(a["yaw_WO"]))) < 5.0
+    z = a["p_WB"][:, 2]
+    assert np.max(np.abs(z - z[0])) < 0.05 and np.degrees(np.max(np.abs(a["rpy_WB"][:, :2]))) < 10.0
+    assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
+    assert np.max(a["f_body_box_N"]) < BODY_TOUCH_N

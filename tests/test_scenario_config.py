@@ -133,3 +133,25 @@ def test_bad_fmu_parameter_exits_2(tmp_path, capsys):
     f.write_text('[plant]\nfriction = "fmu"\nc_viscous = -1.0\n')
     assert main(["validate", str(f)]) == 2
     assert "plant.c_viscous" in capsys.readouterr().err
+
+
+def test_a_communication_step_is_a_whole_number_of_physics_steps_dividing_the_controller_period():
+    """with_comm_step (kinopush bench run / report --comm-step): the plant tick grows, the physics
+    step stays; a step that is not a whole multiple of it, does not divide the controller period
+    (25 Hz: 40 ms) or leaves plant.dt's range raises ScenarioError naming plant.dt."""
+    from kinopush.scenario import ScenarioError, with_comm_step
+
+    base = load_scenario(ROOT / "scenarios" / "push_10kg.toml")
+    sc = with_comm_step(base, 0.004)
+    assert (sc.plant.dt, sc.plant.substeps) == (0.004, 4) and sc.decimation == 10
+    assert sc.plant.dt / sc.plant.substeps == base.plant.dt / base.plant.substeps
+    assert with_comm_step(base, 0.001) == base
+    for step, allowed in ((0.003, "a divisor of the controller period (40 ms)"),
+                          (0.0045, "a whole multiple of the physics step (1 ms)"),
+                          (0.0, "a whole multiple of the physics step (1 ms)")):
+        with pytest.raises(ScenarioError) as e:
+            with_comm_step(base, step)
+        assert e.value.field == "plant.dt" and e.value.allowed == allowed
+    with pytest.raises(ScenarioError) as e:
+        with_comm_step(base, 0.008)      # divides 40 ms, but over plant.dt's bound (5 ms)
+    assert e.value.field == "plant.dt"

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import tempfile
 from pathlib import Path
 
@@ -140,6 +141,9 @@ def main_bench_run(argv=None) -> int:
     ap.add_argument("--mapper-command", choices=("torque", "motor_pd"), default=None,
                     help="override mapper.command")
     ap.add_argument("--round-trips", type=int, default=5000)
+    ap.add_argument("--comm-step", type=float, default=None, metavar="S",
+                    help="communication step (plant tick, s) over the scenario's physics step: the "
+                         "command holds for the tick, the motor PD runs at every physics step")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--realtime", action="store_true",
                     help="also run the scenario in real-time mode: its real-time factor and deadline misses")
@@ -151,6 +155,14 @@ def main_bench_run(argv=None) -> int:
             return 2
     over = {"mapper": {"command": a.mapper_command}} if a.mapper_command else {}
     base = _scenario(a.scenario, a.duration, **over)
+    if a.comm_step is not None:
+        from kinopush.scenario import ScenarioError, with_comm_step
+
+        try:
+            base = with_comm_step(base, a.comm_step)
+        except ScenarioError as e:
+            print(f"kinopush bench run: --comm-step: {e}", file=sys.stderr)
+            return 2
     rtt = [bare_round_trip(n=a.round_trips)]
     ip_runs, mp_runs = [], {c: [] for c in couplings}
     with tempfile.TemporaryDirectory() as tmp:
@@ -182,7 +194,7 @@ def main_bench_run(argv=None) -> int:
     t = ip_runs[-1]["timings"]
     out = {
         "scenario": base.run.name, "sim_time_s": base.run.duration, "repeat": a.repeat,
-        "mapper_command": base.mapper.command,
+        "mapper_command": base.mapper.command, "comm_step_s": base.plant.dt, "substeps": base.plant.substeps,
         "round_trip_ms": {"before": rtt[0], "after": rtt[1], "median": rt_ms, "with_tick_gaps": rt_gap},
         "inprocess": {"rtf": float(np.median([r["rtf"] for r in ip_runs])), "tick_ms": ip_tick,
                       "rtf_steady": base.plant.dt * 1e3 / ip_tick,
@@ -206,7 +218,8 @@ def main_bench_run(argv=None) -> int:
         print(json.dumps(out, indent=2))
         return 0
     print(f"benchmark: {base.run.name}, {base.run.duration:.1f} s simulated, {a.repeat} run(s) per "
-          f"runner, mapper.command = {base.mapper.command}")
+          f"runner, mapper.command = {base.mapper.command}, communication step {base.plant.dt * 1e3:g} ms "
+          f"({base.plant.substeps} physics step(s) of {base.plant.dt / base.plant.substeps * 1e3:g} ms)")
     r0, r1 = rtt
     print(f"  bare Zenoh round trip (2 processes)   median {rt_ms:.3f} ms   (before {r0['median']:.3f} / "
           f"after {r1['median']:.3f}; p99 {r0['p99']:.3f} / {r1['p99']:.3f} ms)")

@@ -295,6 +295,23 @@ def _cross_checks(sc: Scenario) -> None:
         raise ScenarioError("controller.rate_hz", sc.controller.rate_hz, f"<= 1/plant.dt ({1 / sc.plant.dt:g} Hz)")
 
 
+def with_comm_step(sc: Scenario, step_s: float) -> Scenario:
+    """``sc`` with a communication step (the plant tick, s) of ``step_s`` over the same physics step
+    (``plant.dt / plant.substeps``), as an FMI master's communication step: the mapper's command
+    holds for the tick and the plant's motor PD (``mapper.command = "motor_pd"``) is evaluated at
+    every physics step. Raises :class:`ScenarioError` (field ``plant.dt``) unless ``step_s`` is a
+    whole multiple of the physics step, within plant.dt's range, and divides the controller period."""
+    phys = sc.plant.dt / sc.plant.substeps
+    n = round(float(step_s) / phys)
+    if n < 1 or abs(n * phys - float(step_s)) > 1e-9 * max(1.0, n):
+        raise ScenarioError("plant.dt", step_s, f"a whole multiple of the physics step ({phys * 1e3:g} ms)")
+    period = 1.0 / sc.controller.rate_hz
+    ticks = period / (n * phys)
+    if abs(ticks - round(ticks)) > 1e-6:
+        raise ScenarioError("plant.dt", step_s, f"a divisor of the controller period ({period * 1e3:g} ms)")
+    return sc.with_overrides(plant={"dt": n * phys, "substeps": n})
+
+
 def shipped_scenarios() -> list[str]:
     """Names of the scenarios that ship with the package (``kinopush run NAME``)."""
     from kinopush import SHARE_DIR

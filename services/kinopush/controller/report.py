@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 from pathlib import Path
 
 from kinopush import SHARE_DIR
@@ -149,7 +150,7 @@ def format_table(rows) -> str:
 
 def main_report(argv=None) -> int:
     from kinopush.runner import run_inprocess
-    from kinopush.scenario import load_scenario
+    from kinopush.scenario import ScenarioError, load_scenario, with_comm_step
 
     ap = argparse.ArgumentParser(prog="kinopush report")
     ap.add_argument("--quick", action="store_true", help="4 s per run (smoke test)")
@@ -157,6 +158,8 @@ def main_report(argv=None) -> int:
     ap.add_argument("--scenarios", default=str(SHARE_DIR / "scenarios"))
     ap.add_argument("--coupling", choices=("gauss-seidel", "jacobi"), help="override run.coupling")
     ap.add_argument("--mapper-command", choices=("torque", "motor_pd"), help="override mapper.command")
+    ap.add_argument("--comm-step", type=float, default=None, metavar="S",
+                    help="communication step (plant tick, s) over each scenario's physics step")
     a = ap.parse_args(argv)
     variant = {k: v for k, v in (("run", {"coupling": a.coupling}),
                                  ("mapper", {"command": a.mapper_command})) if next(iter(v.values()))}
@@ -169,6 +172,12 @@ def main_report(argv=None) -> int:
             sc = sc.with_overrides(**variant)
         if ov:
             sc = sc.with_overrides(**ov)
+        if a.comm_step is not None:
+            try:
+                sc = with_comm_step(sc, a.comm_step)
+            except ScenarioError as e:
+                print(f"kinopush report: --comm-step: {e}", file=sys.stderr)
+                return 2
         r = run_inprocess(sc)
         rows.append(outcome(name, r))
         print(format_table(rows[-1:]).splitlines()[-1], flush=True)
