@@ -42,16 +42,11 @@ def test_motor_command_gives_the_torque_at_its_state_with_swing_and_hand_gains()
     assert swing_seen > 500
 
 
-@pytest.mark.slow
-def test_push_10kg_with_the_motor_command_in_jacobi_coupling():
-    """Both new settings together (one tick of delay, joint gains on the swing legs and hands):
-    the 10 kg push still moves the box >= 2 m straight, upright, torques within the limits,
-    only the hands touch the box."""
+def _pushes_2m_straight_upright(r):
+    """The box >= 2 m ahead, < 0.1 m sideways, yaw < 5 deg; the trunk within 0.05 m of its start
+    height and roll/pitch < 10 deg; torques within the limits; only the hands touch the box."""
     from kinopush.sweep import BODY_TOUCH_N
 
-    sc = load_scenario(ROOT / "scenarios" / "push_10kg.toml").with_overrides(
-        run={"coupling": "jacobi"}, mapper={"command": "motor_pd"})
-    r = run_inprocess(sc)
     a = trajectory_arrays(r.states, r.diags)
     d = a["p_WO"][-1, :2] - a["p_WO"][0, :2]
     assert d[0] >= 2.0 and abs(d[1]) < 0.1
@@ -60,6 +55,17 @@ def test_push_10kg_with_the_motor_command_in_jacobi_coupling():
     assert np.max(np.abs(z - z[0])) < 0.05 and np.degrees(np.max(np.abs(a["rpy_WB"][:, :2]))) < 10.0
     assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
     assert np.max(a["f_body_box_N"]) < BODY_TOUCH_N
+
+
+@pytest.mark.slow
+def test_push_10kg_with_the_motor_command_in_jacobi_coupling():
+    """Both new settings together (one tick of delay, joint gains on the swing legs and hands):
+    the 10 kg push still moves the box >= 2 m straight, upright, torques within the limits,
+    only the hands touch the box."""
+
+    sc = load_scenario(ROOT / "scenarios" / "push_10kg.toml").with_overrides(
+        run={"coupling": "jacobi"}, mapper={"command": "motor_pd"})
+    _pushes_2m_straight_upright(run_inprocess(sc))
 
 
 @pytest.mark.slow
@@ -69,17 +75,9 @@ def test_push_10kg_with_a_4ms_communication_step():
     push still moves the box >= 2 m straight, upright, torques within the limits, only the hands
     touch the box (measured: 2.05 m, roll/pitch 2.6 deg)."""
     from kinopush.scenario import with_comm_step
-    from kinopush.sweep import BODY_TOUCH_N
 
     sc = with_comm_step(load_scenario(ROOT / "scenarios" / "push_10kg.toml").with_overrides(
         mapper={"command": "motor_pd"}), 0.004)
     r = run_inprocess(sc)
     assert len(r.states) == sc.n_ticks + 1 and r.states[-1].t == pytest.approx(sc.run.duration)
-    a = trajectory_arrays(r.states, r.diags)
-    d = a["p_WO"][-1, :2] - a["p_WO"][0, :2]
-    assert d[0] >= 2.0 and abs(d[1]) < 0.1
-    assert np.degrees(np.max(np.abs(a["yaw_WO"]))) < 5.0
-    z = a["p_WB"][:, 2]
-    assert np.max(np.abs(z - z[0])) < 0.05 and np.degrees(np.max(np.abs(a["rpy_WB"][:, :2]))) < 10.0
-    assert np.max(np.abs(a["tau"]) / TAU_MAX) <= 1.0 + 1e-9
-    assert np.max(a["f_body_box_N"]) < BODY_TOUCH_N
+    _pushes_2m_straight_upright(r)

@@ -155,3 +155,16 @@ def test_a_communication_step_is_a_whole_number_of_physics_steps_dividing_the_co
     with pytest.raises(ScenarioError) as e:
         with_comm_step(base, 0.008)      # divides 40 ms, but over plant.dt's bound (5 ms)
     assert e.value.field == "plant.dt"
+
+
+def test_a_bad_comm_step_option_exits_2_naming_it(capsys):
+    """kinopush bench run / report --comm-step: validated against the scenario before any run."""
+    from kinopush.bench import main_bench_run
+    from kinopush.controller.report import main_report
+
+    for main, prog in ((main_bench_run, "kinopush bench run"), (main_report, "kinopush report")):
+        with pytest.raises(SystemExit) as e:
+            main(["--comm-step", "0.003"])
+        assert e.value.code == 2
+        assert (f"{prog}: --comm-step: scenario field 'plant.dt' = 0.003: allowed a divisor of the "
+                "controller period (40 ms)") in capsys.readouterr().err

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 import tempfile
 from pathlib import Path
 
@@ -130,7 +129,7 @@ def main_bench_run(argv=None) -> int:
     the bare Zenoh round trip, and the per-tick overhead as a multiple of it (one run)."""
     from kinopush.launcher import run_multiprocess
     from kinopush.runner import run_inprocess
-    from kinopush.scenario import COUPLINGS
+    from kinopush.scenario import COUPLINGS, comm_step_option
 
     ap = argparse.ArgumentParser(prog="kinopush bench run")
     ap.add_argument("--scenario", default=str(ROOT_SCENARIO))
@@ -155,14 +154,7 @@ def main_bench_run(argv=None) -> int:
             return 2
     over = {"mapper": {"command": a.mapper_command}} if a.mapper_command else {}
     base = _scenario(a.scenario, a.duration, **over)
-    if a.comm_step is not None:
-        from kinopush.scenario import ScenarioError, with_comm_step
-
-        try:
-            base = with_comm_step(base, a.comm_step)
-        except ScenarioError as e:
-            print(f"kinopush bench run: --comm-step: {e}", file=sys.stderr)
-            return 2
+    base = comm_step_option(base, a.comm_step, prog="kinopush bench run")
     rtt = [bare_round_trip(n=a.round_trips)]
     ip_runs, mp_runs = [], {c: [] for c in couplings}
     with tempfile.TemporaryDirectory() as tmp:

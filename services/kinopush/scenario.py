@@ -8,6 +8,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import re
+import sys
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -310,6 +311,18 @@ def with_comm_step(sc: Scenario, step_s: float) -> Scenario:
     if abs(ticks - round(ticks)) > 1e-6:
         raise ScenarioError("plant.dt", step_s, f"a divisor of the controller period ({period * 1e3:g} ms)")
     return sc.with_overrides(plant={"dt": n * phys, "substeps": n})
+
+
+def comm_step_option(sc: Scenario, step_s: float | None, *, prog: str) -> Scenario:
+    """:func:`with_comm_step` for a CLI's ``--comm-step`` (None: ``sc`` unchanged); a bad step
+    prints the field, the value and the allowed values and exits 2."""
+    if step_s is None:
+        return sc
+    try:
+        return with_comm_step(sc, step_s)
+    except ScenarioError as e:
+        print(f"{prog}: --comm-step: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 def shipped_scenarios() -> list[str]:

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import sys
 from pathlib import Path
 
 from kinopush import SHARE_DIR
@@ -150,7 +149,7 @@ def format_table(rows) -> str:
 
 def main_report(argv=None) -> int:
     from kinopush.runner import run_inprocess
-    from kinopush.scenario import ScenarioError, load_scenario, with_comm_step
+    from kinopush.scenario import comm_step_option, load_scenario
 
     ap = argparse.ArgumentParser(prog="kinopush report")
     ap.add_argument("--quick", action="store_true", help="4 s per run (smoke test)")
@@ -172,12 +171,7 @@ def main_report(argv=None) -> int:
             sc = sc.with_overrides(**variant)
         if ov:
             sc = sc.with_overrides(**ov)
-        if a.comm_step is not None:
-            try:
-                sc = with_comm_step(sc, a.comm_step)
-            except ScenarioError as e:
-                print(f"kinopush report: --comm-step: {e}", file=sys.stderr)
-                return 2
+        sc = comm_step_option(sc, a.comm_step, prog="kinopush report")
         r = run_inprocess(sc)
         rows.append(outcome(name, r))
         print(format_table(rows[-1:]).splitlines()[-1], flush=True)
