@@ -1,4 +1,5 @@
 """The motor-level command (JointCommand v2: q, qd, kp, kd, tau per joint) and the couplings."""
+import re
 from pathlib import Path
 
 import numpy as np
@@ -81,3 +82,14 @@ def test_push_10kg_with_a_4ms_communication_step():
     r = run_inprocess(sc)
     assert len(r.states) == sc.n_ticks + 1 and r.states[-1].t == pytest.approx(sc.run.duration)
     _pushes_2m_straight_upright(r)
+
+
+def test_mapper_params_reject_a_touchdown_outside_its_range():
+    """MapperParams.swing_touchdown in [0.5, 1] (fraction of the swing), touchdown_depth in
+    [0, 0.05] m: anything else is refused, naming the field and the range."""
+    for kw, want in (({"swing_touchdown": 0.3}, "swing_touchdown: 0.3; allowed: [0.5, 1]"),
+                     ({"swing_touchdown": 1.2}, "swing_touchdown: 1.2; allowed: [0.5, 1]"),
+                     ({"touchdown_depth": -0.01}, "touchdown_depth: -0.01; allowed: [0, 0.05] m")):
+        with pytest.raises(ValueError, match=re.escape(want)):
+            MapperParams(**kw)
+    assert MapperParams().swing_touchdown == 0.85 and MapperParams().touchdown_depth == 0.01

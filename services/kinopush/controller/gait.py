@@ -68,12 +68,12 @@ def clamp_foothold(p_xy, limit) -> np.ndarray:
 
 def swing_point(p0, p1, s: float, *, height: float, duration: float, s_touchdown: float = 1.0):
     """Swing-foot position and velocity at progress s: cubic in xy, bump in z, both complete at
-    ``s_touchdown`` (then held at p1, which may lie below the ground: the foot is on it before
-    the stance starts, instead of arriving late and being slammed down by the stance torques)."""
+    ``s_touchdown`` (in (0, 1]; then held at p1, which may lie below the ground: the foot is on
+    it before the stance starts, instead of arriving late and being slammed down by the stance
+    torques)."""
     s = min(max(s, 0.0), 1.0)
-    std = min(max(float(s_touchdown), 0.5), 1.0)
-    dur = duration * std
-    s = min(s / std, 1.0)
+    dur = duration * s_touchdown
+    s = min(s / s_touchdown, 1.0)
     p0 = np.asarray(p0, float)
     p1 = np.asarray(p1, float)
     b = 3 * s * s - 2 * s ** 3

@@ -68,6 +68,11 @@ class MapperParams:
     def __post_init__(self):
         if self.command not in ("torque", "motor_pd"):
             raise ValueError(f"MapperParams.command: {self.command!r}; allowed: 'torque', 'motor_pd'")
+        if not 0.5 <= self.swing_touchdown <= 1.0:
+            raise ValueError(f"MapperParams.swing_touchdown: {self.swing_touchdown!r}; allowed: [0.5, 1] "
+                             "(fraction of the swing)")
+        if not 0.0 <= self.touchdown_depth <= 0.05:
+            raise ValueError(f"MapperParams.touchdown_depth: {self.touchdown_depth!r}; allowed: [0, 0.05] m")
 
     @classmethod
     def from_scenario(cls, sc) -> "MapperParams":
