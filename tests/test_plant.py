@@ -1,4 +1,6 @@
 """Plant core: motor-limit clip, disturbances, determinism, friction backends."""
+import re
+
 import numpy as np
 import pytest
 
@@ -215,3 +217,21 @@ def test_negative_gains_are_rejected_naming_the_field():
     with pytest.raises(ValueError, match="JointCommand.kd"):
         validate_command(T.make(tick=1, kd=kp))
     validate_command(T.make(tick=1, kp=np.ones(16)))  # (no error)
+
+
+def test_a_bad_motor_command_field_is_named_with_every_field_given():
+    p = PlantCore(scenario=_sc())
+    p.reset()
+    z, one = np.zeros(16), np.ones(16)
+    bad_qd = one.copy()
+    bad_qd[3] = np.nan
+    neg_kd = one.copy()
+    neg_kd[0] = -0.5
+    for kw, want in (({"q": np.zeros(15)}, "q must be 16 finite values"),
+                     ({"qd": bad_qd}, "qd must be 16 finite values"),
+                     ({"kp": [[1.0] * 16]}, "kp must be 16 finite values"),
+                     ({"kd": neg_kd}, "kp and kd must be >= 0")):
+        args = {"q": z, "qd": z, "kp": one, "kd": one, **kw}
+        with pytest.raises(ValueError, match=re.escape(want)):
+            p.step(tau=z, **args)
+    assert p.tick == 0  # nothing was stepped

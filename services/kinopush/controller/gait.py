@@ -42,17 +42,30 @@ def foothold(*, p_c, v_c, v_des, offset, t_remaining: float, stance_time: float 
 
     p_des = p_c(td) + (p_f_opt - p_c_opt) + v_c T_st / 2 + k (v_c - v_des), where p_c(td) =
     p_c + v_c t_remaining is the CoM predicted at touchdown (horizontal components; z = 0).
+    Arrays (m, m/s, W); :func:`foothold_xy` is the same on floats.
     """
-    p_c = np.asarray(p_c, float)
-    v = np.asarray(v_c, float)[:2]
-    vd = np.asarray(v_des, float)[:2]
-    base = p_c[:2] + v * t_remaining
-    step = np.asarray(offset, float)[:2] + v * stance_time / 2 + k * (v - vd)
-    d = step - np.asarray(offset, float)[:2]
-    n = np.linalg.norm(d)
+    p_c, v, vd, off = (np.asarray(x, float).tolist() for x in (p_c, v_c, v_des, offset))
+    x, y = foothold_xy(p_c[0], p_c[1], v[0], v[1], (vd[0], vd[1]), (off[0], off[1]), t_remaining,
+                       stance_time=stance_time, k=k)
+    return np.array([x, y, 0.0])
+
+
+def foothold_xy(c_x: float, c_y: float, v_x: float, v_y: float, v_des_xy, offset_xy,
+                t_remaining: float, *, stance_time: float = SWING_TIME,
+                k: float = K_RAIBERT) -> tuple[float, float]:
+    """:func:`foothold`'s horizontal (x, y), m, W, from the CoM position (c_x, c_y) and velocity
+    (v_x, v_y), the desired velocity and the pose offset as (x, y) pairs: the mapper's 1 kHz loop
+    (Python floats: the same IEEE operations as the array form, so the same bits)."""
+    vd_x, vd_y = v_des_xy
+    o_x, o_y = offset_xy
+    s_x = o_x + v_x * stance_time / 2 + k * (v_x - vd_x)
+    s_y = o_y + v_y * stance_time / 2 + k * (v_y - vd_y)
+    d = np.array([s_x - o_x, s_y - o_y])
+    n = math.sqrt(d.dot(d))  # == np.linalg.norm(d) (its code for a vector)
     if n > MAX_STEP:
-        step = np.asarray(offset, float)[:2] + d * MAX_STEP / n
-    return np.array([base[0] + step[0], base[1] + step[1], 0.0])
+        s_x = o_x + d[0] * MAX_STEP / n
+        s_y = o_y + d[1] * MAX_STEP / n
+    return (c_x + v_x * t_remaining) + s_x, (c_y + v_y * t_remaining) + s_y
 
 
 def clamp_foothold(p_xy, limit) -> np.ndarray:
@@ -60,28 +73,38 @@ def clamp_foothold(p_xy, limit) -> np.ndarray:
     [n_x, n_y, d], unit n, W; MpcWrench.foot_limit_W): along -n, so its lateral position stays.
     The no-limit value [0, 0, 0] leaves every foothold unchanged."""
     p = np.asarray(p_xy, float)
-    e = float(limit[0] * p[0] + limit[1] * p[1] - limit[2])
+    q = clamp_foothold_xy(p.tolist(), np.asarray(limit, float).tolist())
+    return p if q is None else np.array(q)
+
+
+def clamp_foothold_xy(p_xy, limit):
+    """:func:`clamp_foothold` on floats: the moved (x, y), or ``p_xy`` itself when inside."""
+    e = limit[0] * p_xy[0] + limit[1] * p_xy[1] - limit[2]
     if e <= 0.0:
-        return p
-    return np.array([p[0] - e * limit[0], p[1] - e * limit[1]])
+        return p_xy
+    return (p_xy[0] - e * limit[0], p_xy[1] - e * limit[1])
 
 
 def swing_point(p0, p1, s: float, *, height: float, duration: float, s_touchdown: float = 1.0):
     """Swing-foot position and velocity at progress s: cubic in xy, bump in z, both complete at
     ``s_touchdown`` (in (0, 1]; then held at p1, which may lie below the ground: the foot is on
     it before the stance starts, instead of arriving late and being slammed down by the stance
-    torques)."""
+    torques). Arrays (3,), m and m/s; :func:`swing_point_lists` is the same on floats."""
+    p, v = swing_point_lists(np.asarray(p0, float).tolist(), np.asarray(p1, float).tolist(), s,
+                             height=height, duration=duration, s_touchdown=s_touchdown)
+    return np.array(p), np.array(v)
+
+
+def swing_point_lists(p0, p1, s: float, *, height: float, duration: float, s_touchdown: float = 1.0):
+    """:func:`swing_point` with p0, p1 as 3 floats each; returns two lists of 3 floats."""
     s = min(max(s, 0.0), 1.0)
     dur = duration * s_touchdown
     s = min(s / s_touchdown, 1.0)
-    p0 = np.asarray(p0, float)
-    p1 = np.asarray(p1, float)
     b = 3 * s * s - 2 * s ** 3
     db = (6 * s - 6 * s * s) / dur
-    p = p0 + (p1 - p0) * b
-    v = (p1 - p0) * db
     bump = 16 * s * s * (1 - s) ** 2
     dbump = 16 * (2 * s * (1 - s) ** 2 - 2 * s * s * (1 - s)) / dur
-    p[2] = p0[2] + (p1[2] - p0[2]) * b + height * bump
-    v[2] = (p1[2] - p0[2]) * db + height * dbump
+    d = [p1[i] - p0[i] for i in range(3)]
+    p = [p0[0] + d[0] * b, p0[1] + d[1] * b, p0[2] + d[2] * b + height * bump]
+    v = [d[0] * db, d[1] * db, d[2] * db + height * dbump]
     return p, v

@@ -24,7 +24,7 @@ import math
 import numpy as np
 import pinocchio as pin
 
-from kinopush.controller.gait import SWING_TIME, clamp_foothold, foothold, swing_point
+from kinopush.controller.gait import SWING_TIME, clamp_foothold_xy, foothold_xy, swing_point_lists
 from kinopush.mapper.motor import JointPD, torque_command
 from kinopush.models import NJ
 from kinopush.robot import PinRobot, Rz
@@ -105,7 +105,15 @@ class MapperCore:
         self.prev_stance = [1, 1]
         self.p_lift = [None, None]
         self.LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-        self.last = {}
+        self._wt = None  # the terms of the last wrench (_terms)
+
+    def _terms(self, wrench) -> "_WrenchTerms":
+        """The wrench's numbers in the form the 1 kHz loop uses (cached: a wrench holds for its
+        controller period, 40 ticks at 25 Hz)."""
+        t = self._wt
+        if t is None or t.wrench is not wrench:
+            t = self._wt = _WrenchTerms(wrench)
+        return t
 
     def step(self, *, state, wrench, plan=None):
         r = self.robot
@@ -120,15 +128,16 @@ class MapperCore:
         tau = r.gravity_torques()[6:]  # (a fresh copy)
         if wrench is None:
             return torque_command(int(state.tick), tau)
+        wt = self._terms(wrench)
         jpd = self.joint_pd
         if jpd is not None:
             jpd.reset()
-        stance = [int(round(x)) for x in np.asarray(wrench.stance).tolist()]
-        T = float(wrench.gait_period)
+        stance = wt.stance
+        T = wt.gait_period
         if T > 0:
-            phase0 = float(wrench.phase)
-            phase = phase0 + (state.tick - wrench.tick) * self.dt / T
-            if phase >= (math.floor(phase0 * 2.0) + 1) * 0.5:
+            phase0 = wt.phase
+            phase = phase0 + (state.tick - wt.tick) * self.dt / T
+            if phase >= wt.phase_end:
                 # past the end of the wrench's half gait cycle: its stance flags are stale (a
                 # wrench one tick old in Jacobi coupling, a late one in real time). Hold the
                 # swing at its end (the touchdown target) until a wrench with the new stance
@@ -139,22 +148,15 @@ class MapperCore:
                 s_sw = (phase % 0.5) / 0.5
         else:
             phase, s_sw = 0.0, 0.0
-        need_com = 0 in stance
-        if need_com:
+        oMf = data.oMf
+        LWA = self.LWA
+        if 0 in stance:
             # data already holds the kinematics of (q, v) (r.update): no second forward pass
             pin.centerOfMass(model, data, pin.KinematicLevel.VELOCITY, True)
             com, vcom = data.com[0], data.vcom[0]
-        oMf = data.oMf
-        LWA = self.LWA
-        F_foot = np.asarray(wrench.F_foot_W).tolist()
-        M_foot = np.asarray(wrench.M_foot).tolist()
-        yaw_des = float(wrench.yaw_des)
-        v_des = np.asarray(wrench.v_des_W)
-        offs = np.asarray(wrench.p_com_offset_foot).reshape(2, 3)
-        F_hand = np.asarray(wrench.F_hand_W)
-        foot_lim = np.asarray(wrench.foot_limit_W)
-        foot_lim = foot_lim if foot_lim[0] != 0.0 or foot_lim[1] != 0.0 else None
-        for m, s in enumerate(SIDES):
+            c_x, c_y = com[0], com[1]
+            vc_x, vc_y = vcom[0], vcom[1]
+        for m in (0, 1):
             fid = self._foot_fid[m]
             J = pin.getFrameJacobian(model, data, fid, LWA)[:, 6 + 5 * m:11 + 5 * m]
             X = oMf[fid]
@@ -162,58 +164,91 @@ class MapperCore:
             if stance[m]:
                 yaw_f = math.atan2(Rf[1, 0], Rf[0, 0])
                 c, sn = math.cos(yaw_f), math.sin(yaw_f)
-                My, Mz = M_foot[2 * m], M_foot[2 * m + 1]
-                w = np.array([F_foot[3 * m], F_foot[3 * m + 1], F_foot[3 * m + 2], -sn * My, c * My, Mz])
+                fx, fy, fz, My, Mz = wt.foot[m]
+                w = np.array([fx, fy, fz, -sn * My, c * My, Mz])
                 tau[5 * m:5 * m + 5] -= J.T @ w
                 self.p_lift[m] = None
             else:
                 p = X.translation
                 if self.p_lift[m] is None or self.prev_stance[m] == 1:
-                    self.p_lift[m] = p.copy()
+                    self.p_lift[m] = p.tolist()
                 t_rem = (1.0 - s_sw) * SWING_TIME
-                p1 = foothold(p_c=com, v_c=vcom, v_des=v_des, offset=offs[m], t_remaining=t_rem)
-                p1[2] = -self.params.touchdown_depth
-                if foot_lim is not None:
-                    p1[:2] = clamp_foothold(p1[:2], foot_lim)
-                pd, vd = swing_point(self.p_lift[m], p1, s_sw, height=self.h_sw, duration=SWING_TIME,
-                                     s_touchdown=self.params.swing_touchdown)
+                p1 = foothold_xy(c_x, c_y, vc_x, vc_y, wt.v_des_xy, wt.offs_xy[m], t_rem)
+                if wt.foot_lim is not None:
+                    p1 = clamp_foothold_xy(p1, wt.foot_lim)
+                pd, vd = swing_point_lists(self.p_lift[m], (p1[0], p1[1], -self.params.touchdown_depth),
+                                           s_sw, height=self.h_sw, duration=SWING_TIME,
+                                           s_touchdown=self.params.swing_touchdown)
+                pd, vd = np.array(pd), np.array(vd)
                 vel = pin.getFrameVelocity(model, data, fid, LWA)
-                F = self.kp_sw * (pd - p) + self.kd_sw * (vd - vel.linear)
-                Rd = Rz(yaw_des)
-                e = Rf @ pin.log3(Rf.T @ Rd)
-                M = self.kp_rot * e - self.kd_rot * vel.angular
-                tau[5 * m:5 * m + 5] += J.T @ np.concatenate([F, M])
+                e_p, e_v = pd - p, vd - vel.linear
+                F = self.kp_sw * e_p + self.kd_sw * e_v
+                e = Rf @ pin.log3(Rf.T @ wt.R_des)
+                omega = vel.angular
+                M = self.kp_rot * e - self.kd_rot * omega
+                tau[5 * m:5 * m + 5] += J.T @ np.concatenate((F, M))
                 if jpd is not None:
-                    jpd.add_swing(5 * m, J, pd - p, vd - vel.linear, e, vel.angular)
-                self.last[f"swing_{s}"] = (pd, p.copy())
+                    jpd.add_swing(5 * m, J, e_p, e_v, e, omega)
         self.prev_stance = stance
-        p_hd = np.asarray(wrench.p_hand_des_W).reshape(2, 3)
         for n in (0, 1):
             fid = self._hand_fid[n]
             J = pin.getFrameJacobian(model, data, fid, LWA)[:3, 16 + 3 * n:19 + 3 * n]
-            p = oMf[fid].translation
+            e_p = wt.p_hand_des[n] - oMf[fid].translation
             vh = pin.getFrameVelocity(model, data, fid, LWA).linear
-            Fpd = self.kp_h * (p_hd[n] - p) - self.kd_h * vh
+            Fpd = self.kp_h * e_p - self.kd_h * vh
             npd = math.sqrt(Fpd.dot(Fpd))  # == np.linalg.norm(Fpd) (its code for a vector)
             if npd > self.f_pd_max:  # unreachable targets must not yank the trunk
                 Fpd *= self.f_pd_max / npd
-            Ff = F_hand[3 * n:3 * n + 3]
-            fn = float(np.hypot(Ff[0], Ff[1]))
-            nrm = None
-            if fn > 1.0:
+            nrm = wt.hand_normal[n]
+            if nrm is not None:
                 # in contact (the MPC commands a contact force): force control along the face,
                 # the PD acts only along the face normal (hybrid force/position control)
-                nrm = np.array([Ff[0] / fn, Ff[1] / fn, 0.0])
                 Fpd = float(Fpd @ nrm) * nrm
-            F = Ff + Fpd
-            tau[10 + 3 * n:13 + 3 * n] += J.T @ F
+            tau[10 + 3 * n:13 + 3 * n] += J.T @ (wt.F_hand[n] + Fpd)
             if jpd is not None:
-                jpd.add_hand(10 + 3 * n, J, p_hd[n] - p, vh,
+                jpd.add_hand(10 + 3 * n, J, e_p, vh,
                              scale=min(1.0, self.f_pd_max / npd) if npd else 1.0,
                              normal=nrm, tangential=0.0)
         damp = self.params.arm_damping
-        tau[10:] -= damp * np.asarray(state.qd)[10:]
+        qd = state.qd
+        tau[10:] -= damp * qd[10:]
         if jpd is not None:
-            jpd.add_joint_damping(slice(10, NJ), damp, np.asarray(state.qd))
-            return jpd.command(int(state.tick), tau, state.q, state.qd)
+            jpd.add_joint_damping(slice(10, NJ), damp, qd)
+            return jpd.command(int(state.tick), tau, state.q, qd)
         return torque_command(int(state.tick), tau)
+
+
+class _WrenchTerms:
+    """An MpcWrench's numbers as the mapper's loop uses them: Python floats for the scalar
+    arithmetic, small arrays for the vector algebra (the same values, so the same bits)."""
+
+    __slots__ = ("wrench", "stance", "gait_period", "phase", "tick", "phase_end", "foot", "R_des",
+                 "v_des_xy", "offs_xy", "foot_lim", "F_hand", "hand_normal", "p_hand_des")
+
+    def __init__(self, wrench):
+        self.wrench = wrench
+        self.stance = [int(round(x)) for x in np.asarray(wrench.stance).tolist()]
+        self.gait_period = float(wrench.gait_period)
+        self.phase = float(wrench.phase)
+        self.tick = wrench.tick
+        #: the phase at which the wrench's half gait cycle ends
+        self.phase_end = (math.floor(self.phase * 2.0) + 1) * 0.5
+        F = np.asarray(wrench.F_foot_W).tolist()
+        M = np.asarray(wrench.M_foot).tolist()
+        #: per foot: (F_x, F_y, F_z, M_y, M_z), the line-foot wrench
+        self.foot = [(F[3 * m], F[3 * m + 1], F[3 * m + 2], M[2 * m], M[2 * m + 1]) for m in (0, 1)]
+        self.R_des = Rz(float(wrench.yaw_des))
+        v = np.asarray(wrench.v_des_W).tolist()
+        self.v_des_xy = (v[0], v[1])
+        o = np.asarray(wrench.p_com_offset_foot).tolist()
+        self.offs_xy = [(o[3 * m], o[3 * m + 1]) for m in (0, 1)]
+        lim = np.asarray(wrench.foot_limit_W).tolist()
+        self.foot_lim = lim if lim[0] != 0.0 or lim[1] != 0.0 else None
+        Fh = np.asarray(wrench.F_hand_W, dtype=float)
+        self.F_hand = [Fh[0:3].copy(), Fh[3:6].copy()]
+        #: per hand: the face normal (unit, horizontal) while the MPC commands a contact force
+        self.hand_normal = []
+        for Ff in self.F_hand:
+            fn = float(np.hypot(Ff[0], Ff[1]))
+            self.hand_normal.append(np.array([Ff[0] / fn, Ff[1] / fn, 0.0]) if fn > 1.0 else None)
+        self.p_hand_des = np.asarray(wrench.p_hand_des_W, dtype=float).reshape(2, 3).copy()
