@@ -404,8 +404,10 @@ class Recorder:
             with self._lock:
                 self._add(key, ch, data, msg, sim_time_s, now)
 
-    def write_message(self, key: str, msg, *, sim_time_s: float) -> None:
-        """Record a message built in this process (trusted: the in-process runner)."""
+    def write_message(self, key: str, msg, *, sim_time_s: float, log_time_ns: int | None = None) -> None:
+        """Record a message built in this process (trusted: the in-process runner) at simulation
+        time ``sim_time_s`` (s); ``log_time_ns``: when it was given (ns since the epoch), default
+        now (a recorder process passes the time its parent gave the message)."""
         data = ENCODING.encode(None, msg)
         with self._lock:
             if self._closed:
@@ -413,7 +415,8 @@ class Recorder:
             ch = self._channel(key)
             if ch is None:
                 raise KeyError(f"{key} is not a key of the manifest")
-            self._add(key, ch[0], data, msg, sim_time_s, time.time_ns())
+            self._add(key, ch[0], data, msg, sim_time_s,
+                      time.time_ns() if log_time_ns is None else log_time_ns)
 
     def _fox_channel(self, topic: str) -> int:
         ch = self._fox_channels.get(topic)
