@@ -68,12 +68,24 @@ def _rt(msg):
     return decode(msg.encode(), expected=msg.TYPE.name)
 
 
+#: where run_inprocess records: a child process (off the tick loop), or inline in the loop
+RECORD_IN = ("process", "inline")
+
+
 def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = True,
-                  cores=None, progress=None) -> RunResult:
+                  cores=None, progress=None, record_in: str = "process") -> RunResult:
     """Run ``sc`` to its duration in this process; optionally record to ``run_dir`` (with the
     judged summary). SIGINT/SIGTERM (main thread) end the run after the current tick, with the
     recording finished and ``error`` = 'interrupted (...)'. ``progress``: a
-    :class:`kinopush.progress.RunProgress`, updated every 100 ticks."""
+    :class:`kinopush.progress.RunProgress`, updated every 100 ticks.
+
+    ``record_in``: "process" (default) records in a child process
+    (:class:`kinopush.recorder_process.RecorderProcess`: the loop only hands over the wire
+    frames); "inline" encodes and writes in the loop (a :class:`kinopush.recording.Recorder`:
+    where no child process can be started). Both write the same file. A recorder process that
+    fails raises :class:`kinopush.recorder_process.RecorderProcessError` (a RuntimeError)."""
+    if record_in not in RECORD_IN:
+        raise ValueError(f"record_in: {record_in!r} is not one of {list(RECORD_IN)}")
     from kinopush.controller.preview import preview_message
     from kinopush.recording import Recorder, StopSignals
     from kinopush.tasks import uses_pose_plan
@@ -84,8 +96,14 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
     keys = {n: man.expr(*n.split("/"), run=run) for n in (
         "supervisor/task", "supervisor/run", "planner/plan", "plant/state", "plant/diag",
         "controller/wrench", "controller/plan_request", "controller/preview", "mapper/joint_cmd")}
-    rec = Recorder.create(run_dir, scenario=sc, metadata={"runner": "inprocess"}) \
-        if run_dir is not None else None
+    rec = None
+    if run_dir is not None:
+        if record_in == "process":
+            from kinopush.recorder_process import RecorderProcess
+
+            rec = RecorderProcess.create(run_dir, scenario=sc, metadata={"runner": "inprocess"})
+        else:
+            rec = Recorder.create(run_dir, scenario=sc, metadata={"runner": "inprocess"})
     res = RunResult(scenario=sc, wall_s=0.0, sim_s=0.0, ticks=0, plan=None, run_dir=run_dir)
     t_ctrl, t_map, t_plant = [], [], []
 

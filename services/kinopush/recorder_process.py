@@ -1,0 +1,244 @@
+"""A run's :class:`~kinopush.recording.Recorder` in a child process: recording off the tick loop.
+
+The in-process runner (:func:`kinopush.runner.run_inprocess`) hands every message to
+:meth:`RecorderProcess.write_message`, which keeps only its wire frame (``msg.encode()``: the
+codec is exact), its key, its simulation time and the wall clock, a few microseconds. Batches of
+them go through a socket pair to a child process (``python -m kinopush.recorder_process``: a
+clean interpreter, nothing of the parent's threads or MuJoCo state, and unlike multiprocessing's
+spawn it does not re-run the parent's main script) that decodes each frame and writes it with
+:meth:`Recorder.write_message` exactly as the runner would have in its own process: the same
+channels, publish and log times, sequence numbers and Foxglove channels, in the order given.
+Protobuf encoding, the MCAP writer and the Foxglove scene (~75 us a tick) run on the other core.
+
+A feeder thread of the parent does the sending (pickling a batch, writing the pipe: blocking when
+the child is behind, or still starting), so the tick loop only appends to a list. Failures are
+never silent: a child that died (killed, an exception) is found at the next batch or at
+:meth:`RecorderProcess.close`, which raise :class:`RecorderProcessError` naming the run
+directory, the child's exit code and its exception; its file then has no footer (read_recording:
+``complete`` False) and no summary.json. The child runs in its own session and ignores SIGINT,
+so a Ctrl-C in the terminal reaches only the parent, which stops the run and closes the
+recording; a parent that vanishes closes the pipe, and the child finishes the file with what it
+was sent.
+"""
+from __future__ import annotations
+
+import datetime
+import logging
+import os
+import queue
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from multiprocessing.connection import Connection
+from pathlib import Path
+
+from kinopush.scenario import Scenario
+
+log = logging.getLogger("kinopush.recording")
+
+#: messages per batch sent to the child (~120 ticks of a push run)
+BATCH = 256
+#: batches the parent holds while the child is behind; then write_message blocks (bounded memory)
+MAX_BATCHES = 64
+#: s, how long a failed child may take to exit before its exit code is read
+EXIT_TIMEOUT_S = 10.0
+
+
+class RecorderProcessError(RuntimeError):
+    """The recorder process failed: the recording of ``run_dir`` is incomplete."""
+
+    def __init__(self, message: str, *, run_dir: Path, exitcode: int | None):
+        super().__init__(message)
+        self.run_dir = run_dir
+        self.exitcode = exitcode
+
+
+class RecorderProcess:
+    """What :meth:`Recorder.create` makes, in a child process; :meth:`write_message` and
+    :meth:`close` as the Recorder's. One thread (the runner's) writes."""
+
+    def __init__(self, run_dir: Path, *, scenario: Scenario, metadata: dict | None = None,
+                 batch: int = BATCH):
+        self.run_dir = Path(run_dir)
+        # an unusable directory fails here, before the run, as with the Recorder
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        # the start is stamped here: the parent logs messages before the child is up
+        md = {"started_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+              **(metadata or {})}
+        ours, theirs = socket.socketpair()
+        env = dict(os.environ)
+        pkg_root = str(Path(__file__).resolve().parents[1])   # kinopush importable as here
+        env["PYTHONPATH"] = os.pathsep.join(p for p in (pkg_root, env.get("PYTHONPATH")) if p)
+        try:
+            with _sigint_ignored():   # inherited through exec: no window before _serve ignores it
+                self._proc = subprocess.Popen(
+                    [sys.executable, "-m", "kinopush.recorder_process", str(theirs.fileno())],
+                    pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL, env=env,
+                    start_new_session=True)
+        except BaseException:
+            ours.close()
+            raise
+        finally:
+            theirs.close()   # the child's end lives in the child only: its exit closes the pipe
+        self._conn = Connection(ours.detach())
+        self._batch = batch
+        self._buf: list = []
+        self._queue: queue.Queue = queue.Queue(maxsize=MAX_BATCHES)
+        self._queue.put((str(self.run_dir), scenario, md))   # the child's first item: its Recorder
+        self._failure: RecorderProcessError | None = None
+        self._closed = False
+        #: messages written, known after :meth:`close`
+        self.count = 0
+        self._feeder = threading.Thread(target=self._feed, name="recorder-feed", daemon=True)
+        self._feeder.start()
+
+    @classmethod
+    def create(cls, run_dir: Path, *, scenario: Scenario, metadata: dict | None = None) -> "RecorderProcess":
+        """A recorder process writing what ``Recorder.create(run_dir, scenario=scenario,
+        metadata=metadata)`` would (scenario.toml, the run's metadata, Foxglove channels)."""
+        return cls(run_dir, scenario=scenario, metadata=metadata)
+
+    @property
+    def pid(self) -> int:
+        """Process id of the child."""
+        return self._proc.pid
+
+    def write_message(self, key: str, msg, *, sim_time_s: float) -> None:
+        """Record ``msg`` on ``key`` at simulation time ``sim_time_s`` (s), logged now (wall
+        clock). Raises :class:`RecorderProcessError` once the child is found dead."""
+        if self._closed:
+            return
+        buf = self._buf
+        buf.append((key, msg.encode(), sim_time_s, time.time_ns()))
+        if len(buf) >= self._batch:
+            if self._failure is not None:
+                raise self._failure
+            self._queue.put(buf)
+            self._buf = []
+
+    def _feed(self) -> None:
+        while (batch := self._queue.get()) is not None:
+            if self._failure is None:
+                try:
+                    self._conn.send(batch)
+                except OSError:   # the child closed its end: it died
+                    self._failure = self._failed()
+
+    def _failed(self, reply=None) -> RecorderProcessError:
+        """The error of a child that failed; reads its report (("error", text)) if it sent one."""
+        try:
+            if reply is None and self._conn.poll(0):
+                reply = self._conn.recv()
+        except (OSError, EOFError):
+            pass
+        try:
+            code = self._proc.wait(timeout=EXIT_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            code = None
+        how = (f"killed by {signal.Signals(-code).name}" if code is not None and code < 0
+               else f"exit code {code}" if code is not None else "did not exit")
+        text = reply[1] if isinstance(reply, tuple) and reply[0] == "error" else "no error reported"
+        return RecorderProcessError(f"recorder process of {self.run_dir} failed ({how}): {text}; "
+                                    f"the recording is incomplete", run_dir=self.run_dir, exitcode=code)
+
+    def close(self, *, summary: dict | None = None) -> None:
+        """Send what is left and ``summary``; wait until the child has written everything,
+        finished the file and written summary.json (as :meth:`Recorder.close`), and exited.
+        Raises :class:`RecorderProcessError` if it failed. Idempotent."""
+        if self._closed:
+            if self._failure is not None:
+                raise self._failure
+            return
+        self._closed = True
+        try:
+            if self._buf:
+                self._queue.put(self._buf)
+                self._buf = []
+            self._queue.put(None)
+            self._feeder.join()
+            if self._failure is None:
+                reply = None
+                try:
+                    self._conn.send(("close", summary))
+                    reply = self._conn.recv()   # EOFError: it died
+                except (OSError, EOFError):
+                    pass
+                ok = isinstance(reply, tuple) and reply[0] == "ok"
+                if ok:
+                    self.count = reply[1]
+                    try:
+                        ok = self._proc.wait(timeout=EXIT_TIMEOUT_S) == 0
+                    except subprocess.TimeoutExpired:
+                        ok = False
+                if not ok:
+                    self._failure = self._failed(reply)
+        finally:
+            self._conn.close()   # a child still waiting sees the end and exits
+        if self._failure is not None:
+            raise self._failure
+
+
+class _sigint_ignored:
+    """SIGINT ignored in the block (main thread only; elsewhere a no-op)."""
+
+    def __enter__(self):
+        self._old = None
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    def __exit__(self, *exc):
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+        return False
+
+
+def _serve(conn: Connection) -> None:
+    """The child: receives (run_dir, scenario, metadata), then writes the batches it receives
+    until ("close", summary), or until the parent is gone (then the file is finished with what it
+    was sent, without a summary)."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)   # the parent decides when the recording ends
+    from kinopush.protocol import decode, load_manifest
+    from kinopush.recording import Recorder
+
+    try:
+        run_dir, scenario, metadata = conn.recv()
+        rec = Recorder.create(Path(run_dir), scenario=scenario, metadata=metadata)
+        man = load_manifest()
+        types: dict[str, str] = {}
+        summary = None
+        while True:
+            try:
+                item = conn.recv()
+            except EOFError:
+                break
+            if isinstance(item, tuple):   # ("close", summary)
+                summary = item[1]
+                break
+            for key, data, sim_time_s, log_time_ns in item:
+                tname = types.get(key)
+                if tname is None:
+                    tname = man.type_for_expr(key)
+                    if tname is None:
+                        raise KeyError(f"{key} is not a key of the manifest")
+                    types[key] = tname
+                rec.write_message(key, decode(data, expected=tname), sim_time_s=sim_time_s,
+                                  log_time_ns=log_time_ns)
+        rec.close(summary=summary)
+    except BaseException as exc:   # reported to the parent; the file keeps no footer
+        log.exception("recorder process of %s failed", run_dir)
+        try:
+            conn.send(("error", f"{type(exc).__name__}: {exc}"))
+        except OSError:
+            pass
+        sys.exit(1)
+    try:
+        conn.send(("ok", rec.count))
+    except OSError:
+        pass
+
+
+if __name__ == "__main__":
+    _serve(Connection(int(sys.argv[1])))
