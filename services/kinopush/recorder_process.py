@@ -39,8 +39,9 @@ from kinopush.scenario import Scenario
 
 log = logging.getLogger("kinopush.recording")
 
-#: messages per batch sent to the child (~120 ticks of a push run)
-BATCH = 256
+#: messages per batch sent to the child (~30 ticks of a push run): what a parent killed by
+#: SIGKILL can lose at most
+BATCH = 64
 #: batches the parent holds while the child is behind; then write_message blocks (bounded memory)
 MAX_BATCHES = 64
 #: s, how long a failed child may take to exit before its exit code is read
@@ -126,6 +127,9 @@ class RecorderProcess:
                     self._conn.send(batch)
                 except OSError:   # the child closed its end: it died
                     self._failure = self._failed()
+                except Exception as exc:   # not sendable: stop the child, its file unfinished
+                    self._proc.kill()
+                    self._failure = self._failed(("error", f"cannot send to it: {type(exc).__name__}: {exc}"))
 
     def _failed(self, reply=None) -> RecorderProcessError:
         """The error of a child that failed; reads its report (("error", text)) if it sent one."""
@@ -203,6 +207,7 @@ def _serve(conn: Connection) -> None:
     from kinopush.protocol import decode, load_manifest
     from kinopush.recording import Recorder
 
+    run_dir = "?"
     try:
         run_dir, scenario, metadata = conn.recv()
         rec = Recorder.create(Path(run_dir), scenario=scenario, metadata=metadata)

@@ -1,0 +1,181 @@
+"""The in-process runner's recorder process (kinopush.recorder_process): it writes what the inline
+Recorder writes (every message, the same channels, times and sequence numbers), and its failures
+are never silent: a killed or failing child raises naming the run directory, an unfinished file
+stays incomplete; Ctrl-C does not reach it; a parent that vanishes leaves a finished file."""
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections import defaultdict
+from pathlib import Path
+
+import pytest
+
+from kinopush import recorder_process
+from kinopush.recorder_process import RecorderProcess, RecorderProcessError
+from kinopush.recording import _scan, read_recording
+from kinopush.runner import make_cores, run_inprocess
+from kinopush.scenario import load_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+PUSH = ROOT / "scenarios" / "push_10kg.toml"
+STAND = ROOT / "scenarios" / "stand.toml"
+
+
+def _records(run_dir):
+    """topic -> [(publish_time, sequence, log_time)] in file order, of every channel."""
+    topics, out = {}, defaultdict(list)
+    for kind, r in _scan(run_dir):
+        if kind == "channel":
+            topics[r.id] = r.topic
+        elif kind == "message":
+            out[topics[r.channel_id]].append((r.publish_time, r.sequence, r.log_time))
+    return out
+
+
+def _bits(msgs):
+    return [m.encode() for m in msgs]
+
+
+def test_recorder_process_writes_what_the_inline_recorder_writes(tmp_path):
+    sc = load_scenario(PUSH).with_overrides(run={"duration": 0.3})
+    res = run_inprocess(sc, run_dir=tmp_path / "process")
+    inline = run_inprocess(sc, run_dir=tmp_path / "inline", record_in="inline")
+    assert res.error is None and res.ticks == inline.ticks == 300
+    rec = read_recording(tmp_path / "process")
+    assert rec.complete and rec.unreadable == 0
+    key = "kinopush/push_10kg/"
+    # the run's own messages, in order, to the bit
+    assert _bits(rec[key + "plant/state"]) == _bits(res.states)
+    assert _bits(rec[key + "plant/diag"]) == _bits(res.diags)
+    assert _bits(rec[key + "controller/wrench"]) == _bits(res.wrenches)
+    assert _bits(rec[key + "mapper/joint_cmd"]) == _bits(res.commands)
+    assert _bits(rec[key + "planner/plan"]) == _bits([res.plan])
+    # the same channels as the inline recorder, each with the same publish times (sim time) and
+    # sequence numbers, the Foxglove ones too; log times in the order given
+    a, b = _records(tmp_path / "process"), _records(tmp_path / "inline")
+    assert set(a) == set(b) and {"/tf", "/scene/robot", "/scene/forces", "/scene/mpc"} <= set(a)
+    for topic in b:
+        if topic == "/scene/robot":   # re-sent every second of wall time: once in a run this short
+            assert len(a[topic]) >= 1
+            continue
+        assert [r[:2] for r in a[topic]] == [r[:2] for r in b[topic]], topic
+        assert [r[2] for r in a[topic]] == sorted(r[2] for r in a[topic]), topic
+    assert rec.message_count == read_recording(tmp_path / "inline").message_count
+    # the run's metadata (stamped by the parent), the scenario and the summary
+    ri = read_recording(tmp_path / "inline")
+    assert set(rec.metadata["kinopush.run"]) == set(ri.metadata["kinopush.run"])
+    assert rec.metadata["kinopush.run"]["runner"] == "inprocess"
+    assert rec.attachments["scenario.toml"] == ri.attachments["scenario.toml"]
+    assert (tmp_path / "process" / "scenario.toml").read_text() == rec.attachments["scenario.toml"].decode()
+    s = json.loads((tmp_path / "process" / "summary.json").read_text())
+    assert s["ticks"] == 300 and json.loads(rec.attachments["summary.json"]) == s
+    assert rec.metadata["kinopush.summary"]["ok"] == str(s["ok"]).lower()
+
+
+def test_record_in_is_validated(tmp_path):
+    with pytest.raises(ValueError, match="record_in: 'thread' is not one of"):
+        run_inprocess(load_scenario(STAND), run_dir=tmp_path, record_in="thread")
+
+
+def _capture_recorder(monkeypatch):
+    """The RecorderProcess run_inprocess creates, in a list."""
+    made = []
+    create = RecorderProcess.create.__func__
+
+    def capture(cls, *args, **kw):
+        made.append(create(cls, *args, **kw))
+        return made[-1]
+    monkeypatch.setattr(RecorderProcess, "create", classmethod(capture))
+    return made
+
+
+def _signal_at(plant, tick, action):
+    step = plant.step
+
+    def step_and_act(*, tau):
+        r = step(tau=tau)
+        if r.state.tick == tick:
+            action()
+        return r
+    plant.step = step_and_act
+
+
+def test_a_killed_recorder_process_fails_the_run_naming_it(tmp_path, monkeypatch):
+    made = _capture_recorder(monkeypatch)
+    sc = load_scenario(STAND).with_overrides(run={"duration": 1.0, "name": "killed"})
+    planner, controller, mapper, plant = cores = make_cores(sc)
+
+    def kill():
+        deadline = time.monotonic() + 60
+        while not (tmp_path / "run.mcap").exists() and time.monotonic() < deadline:
+            time.sleep(0.01)   # the child has started writing
+        os.kill(made[0].pid, signal.SIGKILL)
+    _signal_at(plant, 100, kill)
+    with pytest.raises(RuntimeError, match=rf"recorder process of {tmp_path} failed \(killed by SIGKILL\)"):
+        run_inprocess(sc, run_dir=tmp_path, cores=cores)
+    assert not (tmp_path / "summary.json").exists()
+    assert read_recording(tmp_path).complete is False
+
+
+def test_a_failing_recorder_process_reports_its_exception(tmp_path):
+    from kinopush.runner import _T
+
+    rec = RecorderProcess.create(tmp_path, scenario=load_scenario(STAND), metadata={})
+    rec.write_message("no/such/key", _T["PlanRequest"].make(seq=1, tick=0), sim_time_s=0.0)
+    with pytest.raises(RecorderProcessError, match="exit code 1.*KeyError.*no/such/key is not a key of the manifest") as e:
+        rec.close(summary={"ok": True})
+    assert e.value.run_dir == tmp_path and e.value.exitcode == 1
+    with pytest.raises(RecorderProcessError):   # still failed
+        rec.close()
+    assert not (tmp_path / "summary.json").exists()
+
+
+def test_ctrl_c_stops_the_run_not_its_recorder_process(tmp_path, monkeypatch):
+    """SIGINT to both processes (as a Ctrl-C in the terminal would): the child keeps recording,
+    the parent stops after the tick and closes the recording."""
+    made = _capture_recorder(monkeypatch)
+    sc = load_scenario(STAND).with_overrides(run={"duration": 1.0, "name": "ctrlc"})
+    planner, controller, mapper, plant = cores = make_cores(sc)
+
+    def ctrl_c():
+        os.kill(made[0].pid, signal.SIGINT)
+        os.kill(os.getpid(), signal.SIGINT)
+    _signal_at(plant, 100, ctrl_c)
+    res = run_inprocess(sc, run_dir=tmp_path, cores=cores)
+    assert res.error == "interrupted (Ctrl-C)" and res.ticks == 100
+    r = read_recording(tmp_path)
+    assert r.complete and r.unreadable == 0 and len(r["kinopush/ctrlc/plant/state"]) == 101
+    assert json.loads((tmp_path / "summary.json").read_text())["reasons"][0]["code"] == "interrupted"
+    assert made[0]._proc.returncode == 0
+
+
+PARENT = r'''
+import os, signal, sys, time
+from kinopush.recorder_process import RecorderProcess
+from kinopush.runner import _T
+from kinopush.scenario import load_scenario
+rec = RecorderProcess(sys.argv[1], scenario=load_scenario(sys.argv[2]), metadata={}, batch=1)
+for k in range(10):
+    rec.write_message("kinopush/stand/mapper/plan_request", _T["PlanRequest"].make(seq=k, tick=k), sim_time_s=k * 1e-3)
+time.sleep(0.5)   # the feeder sends the batches
+os.kill(os.getpid(), signal.SIGKILL)
+'''
+
+
+def test_a_parent_that_vanishes_leaves_a_finished_recording(tmp_path):
+    from kinopush.protocol import load_manifest
+
+    key = load_manifest().expr("controller", "plan_request", run="stand")
+    script = PARENT.replace("kinopush/stand/mapper/plan_request", key)
+    p = subprocess.run([sys.executable, "-c", script, str(tmp_path), str(STAND)], capture_output=True,
+                       text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(Path(recorder_process.__file__).parents[1])})
+    assert p.returncode == -signal.SIGKILL, p.stderr
+    deadline = time.monotonic() + 60
+    while not (r := read_recording(tmp_path)).complete and time.monotonic() < deadline:
+        time.sleep(0.05)   # the child finishes on its own
+    assert r.complete and r.unreadable == 0
+    assert [m.seq for m in r[key]] == list(range(10))
+    assert not (tmp_path / "summary.json").exists()   # no summary: the run never ended
