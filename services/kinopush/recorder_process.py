@@ -3,7 +3,7 @@
 The in-process runner (:func:`kinopush.runner.run_inprocess`) hands every message to
 :meth:`RecorderProcess.write_message`, which keeps only its wire frame (``msg.encode()``: the
 codec is exact), its key, its simulation time and the wall clock, a few microseconds. Batches of
-them go through a socket pair to a child process (``python -m kinopush.recorder_process``: a
+them go through a socket pair to a child process (``sys.executable``: a
 clean interpreter, nothing of the parent's threads or MuJoCo state, and unlike multiprocessing's
 spawn it does not re-run the parent's main script) that decodes each frame and writes it with
 :meth:`Recorder.write_message` exactly as the runner would have in its own process: the same
@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import datetime
 import logging
-import os
 import queue
 import signal
 import socket
@@ -70,15 +69,12 @@ class RecorderProcess:
         md = {"started_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
               **(metadata or {})}
         ours, theirs = socket.socketpair()
-        env = dict(os.environ)
-        pkg_root = str(Path(__file__).resolve().parents[1])   # kinopush importable as here
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (pkg_root, env.get("PYTHONPATH")) if p)
         try:
             with _sigint_ignored():   # inherited through exec: no window before _serve ignores it
                 self._proc = subprocess.Popen(
-                    [sys.executable, "-m", "kinopush.recorder_process", str(theirs.fileno())],
-                    pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL, env=env,
-                    start_new_session=True)
+                    [sys.executable, "-c", _BOOT, str(Path(__file__).resolve().parents[1]),
+                     str(theirs.fileno())],
+                    pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL, start_new_session=True)
         except BaseException:
             ours.close()
             raise
@@ -185,6 +181,17 @@ class RecorderProcess:
             raise self._failure
 
 
+#: the child's main: this kinopush importable (its directory on the path, if the parent put it
+#: there itself), then :func:`_serve` on the inherited socket
+_BOOT = ("import sys\n"
+         "root, fd = sys.argv[1], int(sys.argv[2])\n"
+         "if root not in sys.path:\n"
+         "    sys.path.insert(0, root)\n"
+         "from multiprocessing.connection import Connection\n"
+         "from kinopush.recorder_process import _serve\n"
+         "_serve(Connection(fd))\n")
+
+
 class _sigint_ignored:
     """SIGINT ignored in the block (main thread only; elsewhere a no-op)."""
 
@@ -243,7 +250,3 @@ def _serve(conn: Connection) -> None:
         conn.send(("ok", rec.count))
     except OSError:
         pass
-
-
-if __name__ == "__main__":
-    _serve(Connection(int(sys.argv[1])))
