@@ -7,7 +7,6 @@ import os
 import signal
 import subprocess
 import sys
-import time
 from collections import defaultdict
 from pathlib import Path
 
@@ -107,17 +106,12 @@ def test_a_killed_recorder_process_fails_the_run_naming_it(tmp_path, monkeypatch
     made = _capture_recorder(monkeypatch)
     sc = load_scenario(STAND).with_overrides(run={"duration": 1.0, "name": "killed"})
     planner, controller, mapper, plant = cores = make_cores(sc)
-
-    def kill():
-        deadline = time.monotonic() + 60
-        while not (tmp_path / "run.mcap").exists() and time.monotonic() < deadline:
-            time.sleep(0.01)   # the child has started writing
-        os.kill(made[0].pid, signal.SIGKILL)
-    _signal_at(plant, 100, kill)
+    _signal_at(plant, 100, lambda: os.kill(made[0].pid, signal.SIGKILL))
     with pytest.raises(RuntimeError, match=rf"recorder process of {tmp_path} failed \(killed by SIGKILL\)"):
         run_inprocess(sc, run_dir=tmp_path, cores=cores)
     assert not (tmp_path / "summary.json").exists()
-    assert read_recording(tmp_path).complete is False
+    # killed while starting (no file yet) or while writing (a file without its footer)
+    assert not (tmp_path / "run.mcap").exists() or read_recording(tmp_path).complete is False
 
 
 def test_a_failing_recorder_process_reports_its_exception(tmp_path):
@@ -153,14 +147,15 @@ def test_ctrl_c_stops_the_run_not_its_recorder_process(tmp_path, monkeypatch):
 
 
 PARENT = r'''
-import os, signal, sys, time
+import os, signal, sys
 from kinopush.recorder_process import RecorderProcess
 from kinopush.runner import _T
 from kinopush.scenario import load_scenario
 rec = RecorderProcess(sys.argv[1], scenario=load_scenario(sys.argv[2]), metadata={}, batch=1)
 for k in range(10):
     rec.write_message("kinopush/stand/mapper/plan_request", _T["PlanRequest"].make(seq=k, tick=k), sim_time_s=k * 1e-3)
-time.sleep(0.5)   # the feeder sends the batches
+rec._queue.put(None)
+rec._feeder.join()   # every batch is in the socket
 os.kill(os.getpid(), signal.SIGKILL)
 '''
 
@@ -172,10 +167,9 @@ def test_a_parent_that_vanishes_leaves_a_finished_recording(tmp_path):
     script = PARENT.replace("kinopush/stand/mapper/plan_request", key)
     p = subprocess.run([sys.executable, "-c", script, str(tmp_path), str(STAND)], capture_output=True,
                        text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(Path(recorder_process.__file__).parents[1])})
+    # run() returned at the end of the output: the child, which shares it, has exited too
     assert p.returncode == -signal.SIGKILL, p.stderr
-    deadline = time.monotonic() + 60
-    while not (r := read_recording(tmp_path)).complete and time.monotonic() < deadline:
-        time.sleep(0.05)   # the child finishes on its own
+    r = read_recording(tmp_path)
     assert r.complete and r.unreadable == 0
     assert [m.seq for m in r[key]] == list(range(10))
     assert not (tmp_path / "summary.json").exists()   # no summary: the run never ended

@@ -2,13 +2,14 @@
 
 The in-process runner (:func:`kinopush.runner.run_inprocess`) hands every message to
 :meth:`RecorderProcess.write_message`, which keeps only its wire frame (``msg.encode()``: the
-codec is exact), its key, its simulation time and the wall clock, a few microseconds. Batches of
-them go through a socket pair to a child process (``sys.executable``: a
-clean interpreter, nothing of the parent's threads or MuJoCo state, and unlike multiprocessing's
-spawn it does not re-run the parent's main script) that decodes each frame and writes it with
+codec is exact), its key, its simulation time and the wall clock: a few microseconds. Batches
+of them go through a socket pair to a child process (``sys.executable``: a clean interpreter,
+nothing of the parent's threads or MuJoCo state, and unlike multiprocessing's spawn it does not
+re-run the parent's main script) that decodes each frame and writes it with
 :meth:`Recorder.write_message` exactly as the runner would have in its own process: the same
 channels, publish and log times, sequence numbers and Foxglove channels, in the order given.
-Protobuf encoding, the MCAP writer and the Foxglove scene (~75 us a tick) run on the other core.
+The costly part (protobuf encoding, the MCAP writer with zstd, the Foxglove scene) runs on
+another core.
 
 A feeder thread of the parent does the sending (pickling a batch, writing the pipe: blocking when
 the child is behind, or still starting), so the tick loop only appends to a list. Failures are
@@ -18,7 +19,7 @@ directory, the child's exit code and its exception; its file then has no footer 
 ``complete`` False) and no summary.json. The child runs in its own session and ignores SIGINT,
 so a Ctrl-C in the terminal reaches only the parent, which stops the run and closes the
 recording; a parent that vanishes closes the pipe, and the child finishes the file with what it
-was sent.
+was sent (no summary: the run did not end).
 """
 from __future__ import annotations
 
@@ -39,10 +40,11 @@ from kinopush.scenario import Scenario
 log = logging.getLogger("kinopush.recording")
 
 #: messages per batch sent to the child (~30 ticks of a push run): what a parent killed by
-#: SIGKILL can lose at most
+#: SIGKILL loses while the child keeps up
 BATCH = 64
-#: batches the parent holds while the child is behind; then write_message blocks (bounded memory)
-MAX_BATCHES = 64
+#: batches the parent holds while the child is behind (e.g. still starting); then
+#: write_message blocks (bounded memory)
+MAX_BATCHES = 256
 #: s, how long a failed child may take to exit before its exit code is read
 EXIT_TIMEOUT_S = 10.0
 
