@@ -91,3 +91,36 @@ def test_coupling_schedules(k, dec, gs, j):
 
     assert (command_tick(k, "gauss-seidel"), wrench_tick(k, dec, "gauss-seidel")) == gs
     assert (command_tick(k, "jacobi"), wrench_tick(k, dec, "jacobi")) == j
+
+
+def test_lockstep_placement_pins_only_a_one_service_process_and_restores():
+    from kinopush.sched import lockstep_placement
+
+    before = os.sched_getaffinity(0)
+    assert lockstep_placement("plant", "gauss-seidel")[0] == "default"  # this process hosts many
+    assert os.sched_getaffinity(0) == before
+    # a process that runs one service (as `kinopush service` does): in a child, so that the test
+    # process is never pinned
+    import json
+    import subprocess
+    import sys
+
+    code = ("import json, os\nfrom kinopush import sched\nsched.one_service_process()\nout = {}\n"
+            "for svc, c in (('plant', 'gauss-seidel'), ('mapper', 'gauss-seidel'), ('mapper', 'jacobi'), "
+            "('supervisor', 'jacobi')):\n"
+            "    what, restore = sched.lockstep_placement(svc, c)\n"
+            "    out[svc + '/' + c] = [what, sorted(os.sched_getaffinity(0))]\n"
+            "    restore()\n"
+            "    out[svc + '/' + c].append(sorted(os.sched_getaffinity(0)))\n"
+            "print(json.dumps(out))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    out = json.loads(r.stdout)
+    cpus = sorted(before)
+    for k, (what, during, after) in out.items():
+        assert after == cpus, k  # restored
+        svc, coupling = k.split("/")
+        if len(cpus) < 2 or svc == "supervisor":
+            assert what == "default" and during == cpus, k
+        else:
+            slot = {"plant": 0, "mapper": 0 if coupling == "gauss-seidel" else 1}[svc]
+            assert what == f"CPU {cpus[slot]}" and during == [cpus[slot]], k

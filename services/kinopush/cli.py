@@ -218,6 +218,9 @@ def cmd_service(args) -> int:
         if t is not None:
             slog.info("connected to %s (zenoh %s)", args.connect, mode)
         return t
+    from kinopush.sched import one_service_process
+
+    one_service_process()   # this process is the service: lockstep may place it on a CPU
     try:
         # the first session fails in one line (exit 7) if no router answers within 3 s; the
         # sessions of later runs retry (a router restarted between runs)

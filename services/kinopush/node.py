@@ -323,11 +323,15 @@ class NodeContext:
                 src = expect.source or "the scenario file"
                 raise ServiceError(f"{src} does not match the run on the wire: " + "; ".join(diff),
                                    service=self.service)
-        if sc.run.timing == "realtime":  # until close(): see kinopush.sched
-            from kinopush.sched import realtime_scheduling
+        # until close(): see kinopush.sched
+        from kinopush.sched import lockstep_placement, realtime_scheduling
 
+        if sc.run.timing == "realtime":
             what, self._restore_sched = realtime_scheduling(self.service, sc.run.coupling)
             self.log.info("real-time scheduling: %s", what)
+        else:
+            what, self._restore_sched = lockstep_placement(self.service, sc.run.coupling)
+            self.log.info("lockstep CPU placement: %s", what)
         return sc, spec, task
 
     # -- liveliness ----------------------------------------------------------------------

@@ -13,8 +13,13 @@ plant and the mapper take turns, so they share one CPU (a hand-over then needs n
 idle CPU, which costs hundreds of microseconds in a virtual machine) and the controller gets the
 other. In Jacobi the kernel places them (pinned like Gauss-Seidel, or the plant and the mapper on
 a CPU each, missed more deadlines). Measured in services/kinopush/RESULTS-cosim.md.
-Lockstep runs keep the default scheduling (their result does not depend on it). The recorder
-thread runs at a higher nice value in every run (``kinopush.launcher``).
+Lockstep runs keep the default policy (their result does not depend on scheduling, only their
+speed does), but on a machine with at least two CPUs the services are placed on CPUs
+(:func:`lockstep_placement`): in Gauss-Seidel the plant and the mapper take turns, so they share
+CPU 0 (a hand-over then wakes no idle CPU) and the controller and planner take CPU 1; in Jacobi
+the plant and the mapper compute at the same time, so the plant takes CPU 0 and the mapper
+CPU 1 (with the controller and planner). The recorder thread runs at a higher nice value in every
+run (``kinopush.launcher``).
 """
 from __future__ import annotations
 
@@ -26,6 +31,23 @@ RT_PRIORITY = {"plant": 30, "mapper": 29, "controller": 28}
 RT_NICE = -5
 #: CPU slot (index into the CPUs this process may use) per coupling and service (none: not pinned)
 RT_CPU = {"gauss-seidel": {"plant": 0, "mapper": 0, "controller": 1}}
+
+
+#: True in a process that runs one service alone (``kinopush service``, set by
+#: :func:`one_service_process`): lockstep placement pins the whole process, so a process hosting
+#: several services (tests, threads) is never pinned
+_ONE_SERVICE = False
+
+
+def one_service_process() -> None:
+    """Declare that this process runs a single service (enables :func:`lockstep_placement`)."""
+    global _ONE_SERVICE
+    _ONE_SERVICE = True
+
+
+#: lockstep: CPU slot per coupling and service (none: not pinned)
+LOCKSTEP_CPU = {"gauss-seidel": {"plant": 0, "mapper": 0, "controller": 1, "planner": 1},
+                "jacobi": {"plant": 0, "mapper": 1, "controller": 1, "planner": 1}}
 
 
 def _threads() -> list[int]:
@@ -69,6 +91,32 @@ def realtime_scheduling(service: str, coupling: str):
             _try(os.sched_setscheduler, t, policy, param)
             _try(os.sched_setaffinity, t, cpus_t)
     return applied, restore
+
+
+def lockstep_placement(service: str, coupling: str):
+    """Pin every thread of this process (its Zenoh threads too; later threads inherit it) to the
+    service's CPU of :data:`LOCKSTEP_CPU`, when the process runs this service alone
+    (:func:`one_service_process`) and may use at least two CPUs. Returns
+    ``(what, restore)`` like :func:`realtime_scheduling` ("CPU 0" or "default")."""
+    slot = LOCKSTEP_CPU.get(coupling, {}).get(service)
+    if slot is None or not _ONE_SERVICE:
+        return "default", lambda: None
+    tids = _threads()
+    try:
+        before = {t: os.sched_getaffinity(t) for t in tids}
+    except (OSError, AttributeError):
+        return "default", lambda: None
+    cpus = sorted(before[tids[0]])
+    if len(cpus) < 2:
+        return "default", lambda: None
+    cpu = cpus[slot]
+    for t in tids:
+        _try(os.sched_setaffinity, t, {cpu})
+
+    def restore() -> None:
+        for t in _threads():
+            _try(os.sched_setaffinity, t, before.get(t, set(cpus)))
+    return f"CPU {cpu}", restore
 
 
 def _try(fn, *args) -> None:
