@@ -173,3 +173,21 @@ def test_a_parent_that_vanishes_leaves_a_finished_recording(tmp_path):
     assert r.complete and r.unreadable == 0
     assert [m.seq for m in r[key]] == list(range(10))
     assert not (tmp_path / "summary.json").exists()   # no summary: the run never ended
+
+
+def test_a_stuck_recorder_process_is_killed_at_close_and_named(tmp_path):
+    sc = load_scenario(STAND).with_overrides(run={"duration": 0.05})
+    rec = RecorderProcess(tmp_path / "r", scenario=sc, metadata={}, batch=1, close_timeout_s=0.5)
+    _p, _c, _m, plant = make_cores(sc)
+    rec.write_message(f"kinopush/{sc.run.name}/plant/state", plant.reset().state, sim_time_s=0.0)
+    os.kill(rec.pid, signal.SIGSTOP)   # alive, but it takes nothing more
+    try:
+        with pytest.raises(RecorderProcessError, match="did not finish the file within 0.5 s") as err:
+            rec.close(summary={"ok": True})
+        assert err.value.exitcode == -signal.SIGKILL and err.value.run_dir == tmp_path / "r"
+        assert not (tmp_path / "r" / "summary.json").exists()
+    finally:
+        try:
+            os.kill(rec.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass

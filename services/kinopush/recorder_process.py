@@ -47,6 +47,9 @@ BATCH = 64
 MAX_BATCHES = 256
 #: s, how long a failed child may take to exit before its exit code is read
 EXIT_TIMEOUT_S = 10.0
+#: s, how long :meth:`RecorderProcess.close` waits for the child to take the last batches and
+#: finish the file (it writes a full queue in a few seconds); then it is killed and reported
+CLOSE_TIMEOUT_S = 120.0
 
 
 class RecorderProcessError(RuntimeError):
@@ -63,7 +66,7 @@ class RecorderProcess:
     :meth:`close` as the Recorder's. One thread (the runner's) writes."""
 
     def __init__(self, run_dir: Path, *, scenario: Scenario, metadata: dict | None = None,
-                 batch: int = BATCH):
+                 batch: int = BATCH, close_timeout_s: float = CLOSE_TIMEOUT_S):
         self.run_dir = Path(run_dir)
         # an unusable directory fails here, before the run, as with the Recorder
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -84,6 +87,7 @@ class RecorderProcess:
             theirs.close()   # the child's end lives in the child only: its exit closes the pipe
         self._conn = Connection(ours.detach())
         self._batch = batch
+        self._close_timeout_s = float(close_timeout_s)
         self._buf: list = []
         self._queue: queue.Queue = queue.Queue(maxsize=MAX_BATCHES)
         self._queue.put((str(self.run_dir), scenario, md))   # the child's first item: its Recorder
@@ -149,7 +153,8 @@ class RecorderProcess:
     def close(self, *, summary: dict | None = None) -> None:
         """Send what is left and ``summary``; wait until the child has written everything,
         finished the file and written summary.json (as :meth:`Recorder.close`), and exited.
-        Raises :class:`RecorderProcessError` if it failed. Idempotent."""
+        Raises :class:`RecorderProcessError` if it failed, or did not finish within
+        ``close_timeout_s`` (then it is killed). Idempotent."""
         if self._closed:
             if self._failure is not None:
                 raise self._failure
@@ -160,14 +165,29 @@ class RecorderProcess:
                 self._queue.put(self._buf)
                 self._buf = []
             self._queue.put(None)
-            self._feeder.join()
+            deadline = time.monotonic() + self._close_timeout_s
+            self._feeder.join(self._close_timeout_s)
+            stuck = self._feeder.is_alive()   # a child alive but not reading: the send blocks
+            if stuck:
+                self._proc.kill()   # (the blocked send then fails: the feeder ends)
+                self._feeder.join()
+                self._failure = self._failed(("error", "it did not take the last batches within "
+                                                       f"{self._close_timeout_s:g} s (killed)"))
             if self._failure is None:
                 reply = None
                 try:
-                    self._conn.send(("close", summary))
-                    reply = self._conn.recv()   # EOFError: it died
+                    if not stuck:
+                        self._conn.send(("close", summary))
+                        if self._conn.poll(max(0.0, deadline - time.monotonic())):
+                            reply = self._conn.recv()   # EOFError: it died
+                        else:
+                            stuck = True
                 except (OSError, EOFError):
                     pass
+                if stuck:
+                    self._proc.kill()
+                    reply = ("error", f"it did not finish the file within {self._close_timeout_s:g} s "
+                                      "(killed)")
                 ok = isinstance(reply, tuple) and reply[0] == "ok"
                 if ok:
                     self.count = reply[1]
