@@ -230,7 +230,8 @@ def test_a_bad_motor_command_field_is_named_with_every_field_given():
     for kw, want in (({"q": np.zeros(15)}, "q must be 16 finite values"),
                      ({"qd": bad_qd}, "qd must be 16 finite values"),
                      ({"kp": [[1.0] * 16]}, "kp must be 16 finite values"),
-                     ({"kd": neg_kd}, "kp and kd must be >= 0")):
+                     ({"kd": neg_kd}, "kp and kd must be >= 0"),
+                     ({"kp": np.ones(8), "kd": np.ones(24)}, "kp must be 16 finite values")):
         args = {"q": z, "qd": z, "kp": one, "kd": one, **kw}
         with pytest.raises(ValueError, match=re.escape(want)):
             p.step(tau=z, **args)

@@ -73,8 +73,9 @@ def clamp_foothold(p_xy, limit) -> np.ndarray:
     [n_x, n_y, d], unit n, W; MpcWrench.foot_limit_W): along -n, so its lateral position stays.
     The no-limit value [0, 0, 0] leaves every foothold unchanged."""
     p = np.asarray(p_xy, float)
-    q = clamp_foothold_xy(p.tolist(), np.asarray(limit, float).tolist())
-    return p if q is None else np.array(q)
+    xy = p.tolist()
+    q = clamp_foothold_xy(xy, np.asarray(limit, float).tolist())
+    return p if q is xy else np.array(q)
 
 
 def clamp_foothold_xy(p_xy, limit):

@@ -223,14 +223,14 @@ class PlantCore:
         """(q, qd, kp, kd) as float64 arrays of the joints, or None when every gain is zero.
         Raises ValueError naming the field when one is missing, of the wrong length, not
         finite, or a gain is negative (a negative gain would drive the joint away)."""
-        if q is not None and qd is not None and kp is not None and kd is not None:
-            # one pass over the four (the 1 kHz path); any problem: the per-field checks below
-            # name the field
+        if all(getattr(v, "shape", None) == (NJ,) for v in (q, qd, kp, kd)):
+            # one pass over the four arrays (the 1 kHz path); any problem: the per-field checks
+            # below name the field
             try:
                 a = np.concatenate((q, qd, kp, kd), dtype=np.float64)
             except (ValueError, TypeError):
                 a = None
-            if a is not None and a.shape == (4 * NJ,) and np.isfinite(a).all():
+            if a is not None and np.isfinite(a).all():
                 g = a[2 * NJ:]
                 if not (g < 0).any():
                     if not g.any():
