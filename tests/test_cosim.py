@@ -275,6 +275,11 @@ def test_realtime_mode_runs_and_judges_its_deadline_misses(tmp_path):
     sc = load_scenario(STAND).with_overrides(run={"duration": 2.0, "timing": "realtime", "name": "rt"})
     summary = run_multiprocess(sc, run_dir=tmp_path)
     assert summary["error"] is None and summary["ticks"] == sc.n_ticks
+    # each service says what it was given: SCHED_FIFO (or not) and the CPU wake-up latency
+    # request (held, or the reason it could not be)
+    for svc in ("plant", "mapper", "controller"):
+        line = [l for l in (tmp_path / f"{svc}.log").read_text().splitlines() if "real-time scheduling:" in l]
+        assert len(line) == 1 and "CPU wake-up latency" in line[0], svc
     misses = summary["deadline_misses"]
     assert isinstance(misses, int) and misses >= 0
     late = misses > REALTIME_MISS_LIMIT * sc.n_ticks

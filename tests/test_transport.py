@@ -124,3 +124,54 @@ def test_lockstep_placement_pins_only_a_one_service_process_and_restores():
         else:
             slot = {"plant": 0, "mapper": 0 if coupling == "gauss-seidel" else 1}[svc]
             assert what == f"CPU {cpus[slot]}" and during == [cpus[slot]], k
+
+
+def _fds_on(path) -> int:
+    n = 0
+    for fd in os.listdir("/proc/self/fd"):
+        try:
+            n += os.readlink(f"/proc/self/fd/{fd}") == str(path)
+        except OSError:
+            pass
+    return n
+
+
+def test_cpu_latency_request_writes_the_value_holds_the_file_and_releases(tmp_path):
+    """The PM QoS request is an int32 written to the device, held while the file is open
+    (a regular file stands in for /dev/cpu_dma_latency); an unusable device changes nothing and
+    says why; a value out of range is refused."""
+    import struct
+
+    from kinopush.sched import cpu_latency_held, cpu_latency_request
+
+    dev = tmp_path / "cpu_dma_latency"
+    dev.write_bytes(b"")
+    what, release = cpu_latency_request(7, device=str(dev))
+    assert what == "CPU wake-up latency <= 7 us"
+    assert dev.read_bytes() == struct.pack("=i", 7) and _fds_on(dev) == 1
+    release()
+    release()  # idempotent
+    assert _fds_on(dev) == 0
+    what, release = cpu_latency_request(0, device=str(tmp_path / "missing"))
+    assert what.startswith("CPU wake-up latency default") and "missing" in what
+    release()
+    for bad in (-1, 2_000_000_001):
+        with pytest.raises(ValueError, match="0..2000000000"):
+            cpu_latency_request(bad, device=str(dev))
+    with cpu_latency_held(None) as lat:
+        assert lat is None
+
+
+@pytest.mark.parametrize("value", ["-1", "fast", "2000000001"])
+def test_cpu_latency_option_out_of_range_exits_2_naming_it(tmp_path, capsys, value):
+    from kinopush import SHARE_DIR
+    from kinopush.cli import main
+
+    argv = ["run", str(SHARE_DIR / "scenarios" / "stand.toml"), "--runner", "inprocess", "--out", str(tmp_path),
+            "--cpu-latency-us", value]
+    with pytest.raises(SystemExit) as ei:
+        main(argv)
+    assert ei.value.code == 2
+    err = capsys.readouterr().err
+    assert "--cpu-latency-us" in err and "0..2000000000" in err
+    assert not any(tmp_path.iterdir())  # nothing started, nothing written

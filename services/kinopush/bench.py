@@ -127,9 +127,8 @@ def bare_round_trip(*, n: int = 5000, spin_s: float = 0.0, timeout: float = 120.
 def main_bench_run(argv=None) -> int:
     """Real-time factor through the in-process runner and the multi-process run per coupling,
     the bare Zenoh round trip, and the per-tick overhead as a multiple of it (one run)."""
-    from kinopush.launcher import run_multiprocess
-    from kinopush.runner import run_inprocess
-    from kinopush.scenario import COUPLINGS, comm_step_option
+    from kinopush.scenario import COUPLINGS
+    from kinopush.sched import cpu_latency_held, latency_us_arg
 
     ap = argparse.ArgumentParser(prog="kinopush bench run")
     ap.add_argument("--scenario", default=str(ROOT_SCENARIO))
@@ -146,7 +145,19 @@ def main_bench_run(argv=None) -> int:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--realtime", action="store_true",
                     help="also run the scenario in real-time mode: its real-time factor and deadline misses")
+    ap.add_argument("--cpu-latency-us", type=latency_us_arg, default=None, metavar="US",
+                    help="hold a PM QoS CPU wake-up latency request of US microseconds for the whole "
+                         "benchmark, round trips included (kinopush.sched.cpu_latency_request)")
     a = ap.parse_args(argv)
+    with cpu_latency_held(a.cpu_latency_us) as lat:
+        return _bench_run(a, lat)
+
+
+def _bench_run(a, lat) -> int:
+    from kinopush.launcher import run_multiprocess
+    from kinopush.runner import run_inprocess
+    from kinopush.scenario import COUPLINGS, comm_step_option
+
     couplings = [c.strip() for c in a.couplings.split(",") if c.strip()]
     for c in couplings:
         if c not in COUPLINGS:
@@ -187,6 +198,7 @@ def main_bench_run(argv=None) -> int:
     out = {
         "scenario": base.run.name, "sim_time_s": base.run.duration, "repeat": a.repeat,
         "mapper_command": base.mapper.command, "comm_step_s": base.plant.dt, "substeps": base.plant.substeps,
+        "cpu_latency": lat,
         "round_trip_ms": {"before": rtt[0], "after": rtt[1], "median": rt_ms, "with_tick_gaps": rt_gap},
         "inprocess": {"rtf": float(np.median([r["rtf"] for r in ip_runs])), "tick_ms": ip_tick,
                       "rtf_steady": base.plant.dt * 1e3 / ip_tick,
@@ -211,7 +223,8 @@ def main_bench_run(argv=None) -> int:
         return 0
     print(f"benchmark: {base.run.name}, {base.run.duration:.1f} s simulated, {a.repeat} run(s) per "
           f"runner, mapper.command = {base.mapper.command}, communication step {base.plant.dt * 1e3:g} ms "
-          f"({base.plant.substeps} physics step(s) of {base.plant.dt / base.plant.substeps * 1e3:g} ms)")
+          f"({base.plant.substeps} physics step(s) of {base.plant.dt / base.plant.substeps * 1e3:g} ms)"
+          + (f", {lat} (held for the whole benchmark)" if lat else ""))
     r0, r1 = rtt
     print(f"  bare Zenoh round trip (2 processes)   median {rt_ms:.3f} ms   (before {r0['median']:.3f} / "
           f"after {r1['median']:.3f}; p99 {r0['p99']:.3f} / {r1['p99']:.3f} ms)")

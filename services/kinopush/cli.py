@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 from kinopush.scenario import COUPLINGS
+from kinopush.sched import latency_us_arg
 from kinopush.verdict import EXIT_BROKEN_PIPE, EXIT_CODES, EXIT_INPUT, EXIT_OK
 
 EXIT_FAIL, EXIT_DID_NOT_JOIN = EXIT_CODES["service_failed"], EXIT_CODES["did_not_join"]
@@ -40,6 +41,12 @@ def _run_id(value: str) -> str:
     if why:
         raise argparse.ArgumentTypeError(f"{value!r}: allowed {why}")
     return value
+
+
+CPU_LATENCY_HELP = ("hold a PM QoS request that every CPU wakes within US microseconds for the "
+                    "run (0: idle CPUs poll instead of halting; faster hand-overs between the "
+                    "processes, more idle power; needs write access to /dev/cpu_dma_latency). "
+                    "Real-time runs ask for 0 in each service anyway")
 
 
 def _warn_exposed(endpoint: str, what: str) -> None:
@@ -121,12 +128,21 @@ def _progress(sc, args):
 
 
 def cmd_run(args) -> int:
-    import shutil
-    import tempfile
+    from kinopush.sched import cpu_latency_held
 
     sc = _load(args.scenario, _overrides(args, with_name=False))
     sc, rd = _claim(args, sc)
     out = rd.path
+    with cpu_latency_held(args.cpu_latency_us) as lat:
+        if lat is not None:
+            print(f"kinopush run: {lat}", flush=True)
+        return _cmd_run(args, sc, rd, out)
+
+
+def _cmd_run(args, sc, rd, out) -> int:
+    import shutil
+    import tempfile
+
     try:
         if args.runner == "inprocess":
             from kinopush.runner import run_inprocess
@@ -464,6 +480,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--duration", type=float, help="override run.duration, s")
     r.add_argument("--timing", choices=("lockstep", "realtime"), help="override run.timing")
     r.add_argument("--coupling", choices=COUPLINGS, help="override run.coupling")
+    r.add_argument("--cpu-latency-us", type=latency_us_arg, metavar="US", help=CPU_LATENCY_HELP)
     r.add_argument("--listen", help=f"endpoint of the run's Zenoh router (default {DEFAULT_ENDPOINT}, "
                    "or a free loopback port if that is taken; the run prints it)")
     s = sub.add_parser("service", help="run one service process: it serves run after run, each "

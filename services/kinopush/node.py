@@ -324,11 +324,18 @@ class NodeContext:
                 raise ServiceError(f"{src} does not match the run on the wire: " + "; ".join(diff),
                                    service=self.service)
         # until close(): see kinopush.sched
-        from kinopush.sched import lockstep_placement, realtime_scheduling
+        from kinopush.sched import (RT_CPU_LATENCY_US, cpu_latency_request, lockstep_placement,
+                                    realtime_scheduling)
 
         if sc.run.timing == "realtime":
-            what, self._restore_sched = realtime_scheduling(self.service, sc.run.coupling)
-            self.log.info("real-time scheduling: %s", what)
+            what, restore_sched = realtime_scheduling(self.service, sc.run.coupling)
+            lat, release_lat = cpu_latency_request(RT_CPU_LATENCY_US)
+
+            def restore() -> None:
+                release_lat()
+                restore_sched()
+            self._restore_sched = restore
+            self.log.info("real-time scheduling: %s; %s", what, lat)
         else:
             what, self._restore_sched = lockstep_placement(self.service, sc.run.coupling)
             self.log.info("lockstep CPU placement: %s", what)

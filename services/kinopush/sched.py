@@ -20,10 +20,21 @@ CPU 0 (a hand-over then wakes no idle CPU) and the controller and planner take C
 the plant and the mapper compute at the same time, so the plant takes CPU 0 and the mapper
 CPU 1 (with the controller and planner). The recorder thread runs at a higher nice value in every
 run (``kinopush.launcher``).
+
+A real-time run also asks the kernel's PM QoS for a CPU wake-up latency of 0 us
+(:func:`cpu_latency_request`, as cyclictest does): idle CPUs then poll instead of halting. In a
+virtual machine a halted vCPU is woken through the host, and the thread it runs comes back with
+cold caches; on this project's 2-core VM a bare Zenoh round trip took 0.25 ms with halting and
+0.06 ms with polling, and the MPC update ran ~1.5x faster between the plant's and the mapper's
+ticks (RESULTS-cosim.md). A lockstep run asks for it only when told (``kinopush run
+--cpu-latency-us``); it costs idle power while held.
 """
 from __future__ import annotations
 
+import argparse
+import contextlib
 import os
+import struct
 
 #: SCHED_FIFO priority (1..99) per service; others keep the default policy
 RT_PRIORITY = {"plant": 30, "mapper": 29, "controller": 28}
@@ -117,6 +128,67 @@ def lockstep_placement(service: str, coupling: str):
         for t in _threads():
             _try(os.sched_setaffinity, t, before.get(t, set(cpus)))
     return f"CPU {cpu}", restore
+
+
+#: the kernel's PM QoS interface: a CPU wake-up latency (int32, us) written to it holds for the
+#: whole machine while the file stays open
+CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
+#: wake-up latency a real-time run asks for, us (0: idle CPUs poll)
+RT_CPU_LATENCY_US = 0
+#: the largest request (the kernel's PM QoS default, "no constraint")
+MAX_LATENCY_US = 2_000_000_000
+
+
+def cpu_latency_request(us: int, *, device: str = CPU_LATENCY_DEVICE):
+    """Hold a PM QoS request that every CPU wakes within ``us`` microseconds (0..2e9).
+
+    Returns ``(what, release)``: what was applied ("CPU wake-up latency <= 0 us", or "CPU
+    wake-up latency default (...)" naming why not: no such device, not permitted) and a function
+    that drops the request (idempotent; the kernel also drops it when the process exits). Needs
+    write access to ``device`` (root; in a container, the device passed in)."""
+    us = int(us)
+    if not 0 <= us <= MAX_LATENCY_US:
+        raise ValueError(f"cpu latency must be 0..{MAX_LATENCY_US} us, got {us}")
+    try:
+        fd = os.open(device, os.O_WRONLY)
+    except OSError as exc:
+        return f"CPU wake-up latency default ({device}: {exc.strerror or exc})", lambda: None
+    try:
+        os.write(fd, struct.pack("=i", us))
+    except OSError as exc:
+        os.close(fd)
+        return f"CPU wake-up latency default ({device}: {exc.strerror or exc})", lambda: None
+    held = [fd]
+
+    def release() -> None:
+        if held:
+            _try(os.close, held.pop())
+    return f"CPU wake-up latency <= {us} us", release
+
+
+def latency_us_arg(value: str) -> int:
+    """argparse type of ``--cpu-latency-us``: an integer 0..2000000000 (else exit 2, naming it)."""
+    try:
+        us = int(value)
+    except ValueError:
+        us = -1
+    if not 0 <= us <= MAX_LATENCY_US:
+        raise argparse.ArgumentTypeError(f"{value!r}: allowed an integer 0..{MAX_LATENCY_US} (us)")
+    return us
+
+
+@contextlib.contextmanager
+def cpu_latency_held(us: int | None):
+    """:func:`cpu_latency_request` for a ``with`` block; yields what was applied (None when
+    ``us`` is None: nothing asked)."""
+    if us is None:
+        yield None
+        return
+    what, release = cpu_latency_request(us)
+    try:
+        yield what
+    finally:
+        release()
 
 
 def _try(fn, *args) -> None:
