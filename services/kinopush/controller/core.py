@@ -491,21 +491,29 @@ class ControllerCore:
         st_of = [stance_of_phase(ph) if walking else (1, 1) for ph in phases]
         ws_prev = r["ws_prev"]
         x_pt = self.x_pt
+        # per stage i (row i: stage i + 1 of the horizon); the same element-wise operations,
+        # in the same order, as a loop over the stages would do
+        s1 = np.arange(1, N + 1, dtype=float)[:, None]
+        if not path_preview:
+            PC = refs.p_c_des + (v_c * dt) * s1
+            VC = np.broadcast_to(v_c, (N, 3)).copy()
+        else:
+            path = [self._path_at(t + (i + 1) * dt) for i in range(N)]
+            PC = np.tile(refs.p_c_des, (N, 1))
+            PC[:, :2] += np.array([p_i for p_i, _ in path]) - p_path
+            VC = np.zeros((N, 3))
+            VC[:, :2] = [v_i for _, v_i in path]
+        PC[:, 2] = r["z_ref"]
+        if ws_prev is not None:
+            PC[:, :2] = self.p_ws0 + np.array([w[0] for w in ws_prev])
+            VC = np.zeros((N, 3))
+            VC[:, :2] = [w[1][:2] for w in ws_prev]
+        ydt = yaw_rate * dt
+        yaw = yaw_des + ydt * s1[:, 0]
+        fh_cache = {}
         for i in range(N):
             st = st_of[i]
-            if not path_preview:
-                pc_i = refs.p_c_des + v_c * dt * (i + 1)
-                vc_i = v_c
-            else:
-                p_i, v_i = self._path_at(t + (i + 1) * dt)
-                pc_i = refs.p_c_des.copy()
-                pc_i[:2] += p_i - p_path
-                vc_i = np.array([v_i[0], v_i[1], 0.0])
-            pc_i[2] = r["z_ref"]
-            if ws_prev is not None:
-                pc_i[:2] = self.p_ws0 + ws_prev[i][0]
-                vc_i = np.array([ws_prev[i][1][0], ws_prev[i][1][1], 0.0])
-            yaw_i = yaw_des + yaw_rate * dt * (i + 1)
+            pc_i = PC[i]
             for m in range(2):
                 stance[i, m] = bool(st[m])
                 if not st[m]:
@@ -519,43 +527,47 @@ class ControllerCore:
                 k = i
                 while k > 0 and st_of[k - 1][m]:
                     k -= 1
-                t_rem = k * dt
-                pf = foothold(p_c=com, v_c=vcom, v_des=v_fh, offset=offsets[m], t_remaining=t_rem)
-                pf[:2] = clamp_foothold(pf[:2], r["foot_limit"])   # zeros: unchanged
-                fy = yaw_des + yaw_rate * t_rem
-                e = np.array([math.cos(fy), math.sin(fy), 0.0])
+                pts = fh_cache.get((m, k))
+                if pts is None:
+                    t_rem = k * dt
+                    pf = foothold(p_c=com, v_c=vcom, v_des=v_fh, offset=offsets[m], t_remaining=t_rem)
+                    pf[:2] = clamp_foothold(pf[:2], r["foot_limit"])   # zeros: unchanged
+                    fy = yaw_des + yaw_rate * t_rem
+                    e = np.array([math.cos(fy), math.sin(fy), 0.0])
+                    pts = fh_cache[(m, k)] = [pf + x_pt[j] * e for j in range(2)]
                 for j in range(2):
-                    r_p[i, m, j] = pf + x_pt[j] * e - pc_i
-            if path_preview and self.has_box:
-                po_i = refs.p_o_des.copy()
-                po_i[:2] += p_i - p_path
-                vo_i = np.array([v_i[0], v_i[1], 0.0])
-            else:
-                po_i = refs.p_o_des + v_o_ref * dt * (i + 1)
-                vo_i = v_o_ref
-            po_i[2] = est.p_o[2]
-            for n in range(2):
-                hc = hand_c[n] + (po_i - est.p_o)
-                r_h[i, n] = hc - pc_i
-                r_ho[i, n] = hc - po_i
-            box_yaw[i] = box_yaw_des + yaw_rate * dt * (i + 1)
-            sp = math.hypot(vo_i[0], vo_i[1])
-            if sp > 1e-6 and hand_on_mpc.any():
-                fric[i] = vo_i[:2] / sp
-            theta_c[i] = [est.rpy[0], est.rpy[1], yaw_i]
-            theta_o[i] = [est.rpy_o[0], est.rpy_o[1], box_yaw[i]]
-            xr = x_ref[i]
-            xr[0:3] = [0.0, self.pose.pitch, yaw_i]
-            xr[3:6] = pc_i
-            xr[6:9] = [0, 0, yaw_rate]
-            xr[9:12] = [vc_i[0], vc_i[1], 0.0]
-            xr[12:15] = [0, 0, box_yaw[i]]
-            xr[15:18] = po_i
-            xr[18:21] = [0, 0, yaw_rate]
-            xr[21:24] = [vo_i[0], vo_i[1], 0]
-            xr[24:27] = [0, 0, -GRAVITY]
-            F_ref[i, 0:3] = Fh[:, 0]
-            F_ref[i, 3:6] = Fh[:, 1]
+                    r_p[i, m, j] = pts[j] - pc_i
+        if path_preview and self.has_box:
+            PO = np.tile(refs.p_o_des, (N, 1))
+            PO[:, :2] += np.array([p_i for p_i, _ in path]) - p_path
+            VO = np.zeros((N, 3))
+            VO[:, :2] = [v_i for _, v_i in path]
+        else:
+            PO = refs.p_o_des + (v_o_ref * dt) * s1
+            VO = np.broadcast_to(v_o_ref, (N, 3))
+        PO[:, 2] = est.p_o[2]
+        HC = hand_c[None, :, :] + (PO - est.p_o)[:, None, :]
+        r_h[:] = HC - PC[:, None, :]
+        r_ho[:] = HC - PO[:, None, :]
+        box_yaw[:] = box_yaw_des + ydt * s1[:, 0]
+        if hand_on_mpc.any():
+            for i in range(N):
+                sp = math.hypot(VO[i, 0], VO[i, 1])
+                if sp > 1e-6:
+                    fric[i] = VO[i, :2] / sp
+        theta_c[:, 0], theta_c[:, 1], theta_c[:, 2] = est.rpy[0], est.rpy[1], yaw
+        theta_o[:, 0], theta_o[:, 1], theta_o[:, 2] = est.rpy_o[0], est.rpy_o[1], box_yaw
+        x_ref[:, 1], x_ref[:, 2] = self.pose.pitch, yaw
+        x_ref[:, 3:6] = PC
+        x_ref[:, 8] = yaw_rate
+        x_ref[:, 9:11] = VC[:, :2]
+        x_ref[:, 14] = box_yaw
+        x_ref[:, 15:18] = PO
+        x_ref[:, 20] = yaw_rate
+        x_ref[:, 21:23] = VO[:, :2]
+        x_ref[:, 26] = -GRAVITY
+        F_ref[:, 0:3] = Fh[:, 0]
+        F_ref[:, 3:6] = Fh[:, 1]
         robot = self.robot
         LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
         J_pt = np.zeros((2, 2, 3, 5))

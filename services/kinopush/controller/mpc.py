@@ -69,6 +69,7 @@ class LocoManipMPC:
         f = self.dyn_scale
         ic, rows = mdl.inputs, mdl.rows
         self._ic, self._rows = ic, rows
+        self._C_take = (rows[:, None] * NU + ic[None, :]).ravel()  # C[:, rows][:, :, ic], flat
         nus, ncs = len(ic), len(rows)
         Bp = mdl.B_vel_pattern()[:, ic]                        # (12, nus)
         live = np.zeros(24, bool)
@@ -140,7 +141,7 @@ class LocoManipMPC:
         A = mdl.A(sd)
         Bv = mdl.B_vel(sd, I_inv)
         C, lo, hi = mdl.constraints(sd, tau_offset)
-        V[:, :self.ncs, :self.nus] = C[:, rows][:, :, ic]
+        V[:, :self.ncs, :self.nus] = C.reshape(len(C), -1)[:, self._C_take].reshape(-1, self.ncs, self.nus)
         r_v, s_v = self._dyn_vel
         V[:, r_v, :self.nus] = -f * dt * Bv[:, s_v][:, :, ic]
         ir_, ic_, i_s, i_c = self._int
