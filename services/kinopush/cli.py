@@ -132,17 +132,17 @@ def cmd_run(args) -> int:
 
     sc = _load(args.scenario, _overrides(args, with_name=False))
     sc, rd = _claim(args, sc)
-    out = rd.path
     with cpu_latency_held(args.cpu_latency_us) as lat:
         if lat is not None:
             print(f"kinopush run: {lat}", flush=True)
-        return _cmd_run(args, sc, rd, out)
+        return _cmd_run(args, sc, rd)
 
 
-def _cmd_run(args, sc, rd, out) -> int:
+def _cmd_run(args, sc, rd) -> int:
     import shutil
     import tempfile
 
+    out = rd.path
     try:
         if args.runner == "inprocess":
             from kinopush.runner import run_inprocess

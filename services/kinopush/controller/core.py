@@ -499,10 +499,16 @@ class ControllerCore:
             VC = np.broadcast_to(v_c, (N, 3)).copy()
         else:
             path = [self._path_at(t + (i + 1) * dt) for i in range(N)]
-            PC = np.tile(refs.p_c_des, (N, 1))
-            PC[:, :2] += np.array([p_i for p_i, _ in path]) - p_path
+            d_path = np.array([p_i for p_i, _ in path]) - p_path
             VC = np.zeros((N, 3))
             VC[:, :2] = [v_i for _, v_i in path]
+
+            def along_path(p_des):
+                # the reference point moved with the path waypoints (each stage's own copy)
+                P = np.tile(p_des, (N, 1))
+                P[:, :2] += d_path
+                return P
+            PC = along_path(refs.p_c_des)
         PC[:, 2] = r["z_ref"]
         if ws_prev is not None:
             PC[:, :2] = self.p_ws0 + np.array([w[0] for w in ws_prev])
@@ -538,10 +544,7 @@ class ControllerCore:
                 for j in range(2):
                     r_p[i, m, j] = pts[j] - pc_i
         if path_preview and self.has_box:
-            PO = np.tile(refs.p_o_des, (N, 1))
-            PO[:, :2] += np.array([p_i for p_i, _ in path]) - p_path
-            VO = np.zeros((N, 3))
-            VO[:, :2] = [v_i for _, v_i in path]
+            PO, VO = along_path(refs.p_o_des), VC
         else:
             PO = refs.p_o_des + (v_o_ref * dt) * s1
             VO = np.broadcast_to(v_o_ref, (N, 3))
