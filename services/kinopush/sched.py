@@ -146,17 +146,15 @@ def cpu_latency_request(us: int, *, device: str = CPU_LATENCY_DEVICE):
     wake-up latency default (...)" naming why not: no such device, not permitted) and a function
     that drops the request (idempotent; the kernel also drops it when the process exits). Needs
     write access to ``device`` (root; in a container, the device passed in)."""
-    us = int(us)
-    if not 0 <= us <= MAX_LATENCY_US:
-        raise ValueError(f"cpu latency must be 0..{MAX_LATENCY_US} us, got {us}")
+    us = _checked_latency_us(us)
     try:
         fd = os.open(device, os.O_WRONLY)
+        try:
+            os.write(fd, struct.pack("=i", us))
+        except OSError:
+            os.close(fd)
+            raise
     except OSError as exc:
-        return f"CPU wake-up latency default ({device}: {exc.strerror or exc})", lambda: None
-    try:
-        os.write(fd, struct.pack("=i", us))
-    except OSError as exc:
-        os.close(fd)
         return f"CPU wake-up latency default ({device}: {exc.strerror or exc})", lambda: None
     held = [fd]
 
@@ -166,15 +164,20 @@ def cpu_latency_request(us: int, *, device: str = CPU_LATENCY_DEVICE):
     return f"CPU wake-up latency <= {us} us", release
 
 
+def _checked_latency_us(us) -> int:
+    """``us`` as an int in 0..MAX_LATENCY_US; ValueError naming the range otherwise."""
+    v = int(us)
+    if not 0 <= v <= MAX_LATENCY_US:
+        raise ValueError(f"cpu latency must be 0..{MAX_LATENCY_US} us, got {us}")
+    return v
+
+
 def latency_us_arg(value: str) -> int:
     """argparse type of ``--cpu-latency-us``: an integer 0..2000000000 (else exit 2, naming it)."""
     try:
-        us = int(value)
+        return _checked_latency_us(value)
     except ValueError:
-        us = -1
-    if not 0 <= us <= MAX_LATENCY_US:
-        raise argparse.ArgumentTypeError(f"{value!r}: allowed an integer 0..{MAX_LATENCY_US} (us)")
-    return us
+        raise argparse.ArgumentTypeError(f"{value!r}: allowed an integer 0..{MAX_LATENCY_US} (us)") from None
 
 
 @contextlib.contextmanager

@@ -496,7 +496,7 @@ class ControllerCore:
         s1 = np.arange(1, N + 1, dtype=float)[:, None]
         if not path_preview:
             PC = refs.p_c_des + (v_c * dt) * s1
-            VC = np.broadcast_to(v_c, (N, 3)).copy()
+            VC = np.broadcast_to(v_c, (N, 3))
         else:
             path = [self._path_at(t + (i + 1) * dt) for i in range(N)]
             d_path = np.array([p_i for p_i, _ in path]) - p_path
