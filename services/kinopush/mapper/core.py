@@ -88,8 +88,8 @@ class MapperCore:
         self.dt = params.dt
         self.robot = PinRobot.load()
         self.data2 = self.robot.model.createData()
-        self.kp_sw = np.asarray(params.kp_swing)
-        self.kd_sw = np.asarray(params.kd_swing)
+        self.kp_sw = tuple(float(k) for k in params.kp_swing)
+        self.kd_sw = tuple(float(k) for k in params.kd_swing)
         self.kp_rot, self.kd_rot = params.kp_rot, params.kd_rot
         self.kp_h, self.kd_h = params.kp_hand, params.kd_hand
         self.h_sw = params.swing_height
@@ -125,7 +125,8 @@ class MapperCore:
         R_WB = _R_from_quat_wxyz(quat)
         v = np.concatenate((R_WB.T @ state.v_WB_W, state.omega_WB_B, state.qd))
         r.update(q_pin=q, v_pin=v)
-        tau = r.gravity_torques()[6:]  # (a fresh copy)
+        # g(q) in our own pin.Data (a fresh array: its joint rows become the torques)
+        tau = pin.computeGeneralizedGravity(model, self.data2, q)[6:]
         if wrench is None:
             return torque_command(int(state.tick), tau)
         wt = self._terms(wrench)
@@ -152,10 +153,10 @@ class MapperCore:
         LWA = self.LWA
         if 0 in stance:
             # data already holds the kinematics of (q, v) (r.update): no second forward pass
-            pin.centerOfMass(model, data, pin.KinematicLevel.VELOCITY, True)
-            com, vcom = data.com[0], data.vcom[0]
-            c_x, c_y = com[0], com[1]
-            vc_x, vc_y = vcom[0], vcom[1]
+            c_x, c_y, _ = pin.centerOfMass(model, data, pin.KinematicLevel.VELOCITY, True).tolist()
+            vc_x, vc_y, _ = data.vcom[0].tolist()
+        kp_sw, kd_sw = self.kp_sw, self.kd_sw
+        kp_rot, kd_rot = self.kp_rot, self.kd_rot
         for m in (0, 1):
             fid = self._foot_fid[m]
             J = pin.getFrameJacobian(model, data, fid, LWA)[:, 6 + 5 * m:11 + 5 * m]
@@ -169,9 +170,9 @@ class MapperCore:
                 tau[5 * m:5 * m + 5] -= J.T @ w
                 self.p_lift[m] = None
             else:
-                p = X.translation
+                p = X.translation.tolist()
                 if self.p_lift[m] is None or self.prev_stance[m] == 1:
-                    self.p_lift[m] = p.tolist()
+                    self.p_lift[m] = p
                 t_rem = (1.0 - s_sw) * SWING_TIME
                 p1 = foothold_xy(c_x, c_y, vc_x, vc_y, wt.v_des_xy, wt.offs_xy[m], t_rem)
                 if wt.foot_lim is not None:
@@ -179,26 +180,31 @@ class MapperCore:
                 pd, vd = swing_point_lists(self.p_lift[m], (p1[0], p1[1], -self.params.touchdown_depth),
                                            s_sw, height=self.h_sw, duration=SWING_TIME,
                                            s_touchdown=self.params.swing_touchdown)
-                pd, vd = np.array(pd), np.array(vd)
                 vel = pin.getFrameVelocity(model, data, fid, LWA)
-                e_p, e_v = pd - p, vd - vel.linear
-                F = self.kp_sw * e_p + self.kd_sw * e_v
-                e = Rf @ pin.log3(Rf.T @ wt.R_des)
-                omega = vel.angular
-                M = self.kp_rot * e - self.kd_rot * omega
-                tau[5 * m:5 * m + 5] += J.T @ np.concatenate((F, M))
+                v_f = vel.linear.tolist()
+                e_p = [pd[i] - p[i] for i in range(3)]
+                e_v = [vd[i] - v_f[i] for i in range(3)]
+                e = (Rf @ pin.log3(Rf.T @ wt.R_des)).tolist()
+                omega = vel.angular.tolist()
+                # the Cartesian PD force and orientation moment: (F, M)
+                FM = [kp_sw[i] * e_p[i] + kd_sw[i] * e_v[i] for i in range(3)]
+                FM += [kp_rot * e[i] - kd_rot * omega[i] for i in range(3)]
+                tau[5 * m:5 * m + 5] += J.T @ np.array(FM)
                 if jpd is not None:
                     jpd.add_swing(5 * m, J, e_p, e_v, e, omega)
         self.prev_stance = stance
+        kp_h, kd_h, f_max = self.kp_h, self.kd_h, self.f_pd_max
         for n in (0, 1):
             fid = self._hand_fid[n]
             J = pin.getFrameJacobian(model, data, fid, LWA)[:3, 16 + 3 * n:19 + 3 * n]
-            e_p = wt.p_hand_des[n] - oMf[fid].translation
-            vh = pin.getFrameVelocity(model, data, fid, LWA).linear
-            Fpd = self.kp_h * e_p - self.kd_h * vh
+            p_h = oMf[fid].translation.tolist()
+            vh = pin.getFrameVelocity(model, data, fid, LWA).linear.tolist()
+            p_des = wt.p_hand_des[n]
+            e_p = [p_des[i] - p_h[i] for i in range(3)]
+            Fpd = np.array([kp_h * e_p[i] - kd_h * vh[i] for i in range(3)])
             npd = math.sqrt(Fpd.dot(Fpd))  # == np.linalg.norm(Fpd) (its code for a vector)
-            if npd > self.f_pd_max:  # unreachable targets must not yank the trunk
-                Fpd *= self.f_pd_max / npd
+            if npd > f_max:  # unreachable targets must not yank the trunk
+                Fpd *= f_max / npd
             nrm = wt.hand_normal[n]
             if nrm is not None:
                 # in contact (the MPC commands a contact force): force control along the face,
@@ -206,8 +212,8 @@ class MapperCore:
                 Fpd = float(Fpd @ nrm) * nrm
             tau[10 + 3 * n:13 + 3 * n] += J.T @ (wt.F_hand[n] + Fpd)
             if jpd is not None:
-                jpd.add_hand(10 + 3 * n, J, e_p, vh,
-                             scale=min(1.0, self.f_pd_max / npd) if npd else 1.0,
+                jpd.add_hand(10 + 3 * n, J, np.array(e_p), np.array(vh),
+                             scale=min(1.0, f_max / npd) if npd else 1.0,
                              normal=nrm, tangential=0.0)
         damp = self.params.arm_damping
         qd = state.qd
@@ -251,4 +257,5 @@ class _WrenchTerms:
         for Ff in self.F_hand:
             fn = float(np.hypot(Ff[0], Ff[1]))
             self.hand_normal.append(np.array([Ff[0] / fn, Ff[1] / fn, 0.0]) if fn > 1.0 else None)
-        self.p_hand_des = np.asarray(wrench.p_hand_des_W, dtype=float).reshape(2, 3).copy()
+        ph = np.asarray(wrench.p_hand_des_W, dtype=float).tolist()
+        self.p_hand_des = [ph[0:3], ph[3:6]]

@@ -63,14 +63,14 @@ class JointPD:
 
     def add_swing(self, j0: int, J, e_p, e_v, e_R, omega) -> None:
         """Swing leg on joints j0..j0+4; J (6, 5) its foot Jacobian (linear rows, then angular);
-        e_p, e_v: foot position and velocity errors (W), e_R: orientation error, omega: the
-        foot's angular velocity (its target is 0)."""
+        e_p, e_v: foot position and velocity errors (m, m/s, W), e_R: orientation error (rad),
+        omega: the foot's angular velocity (rad/s, W; its target is 0); 3 floats each."""
         acc, j = self.acc, slice(j0, j0 + 5)
         JJ = J * J
         acc[0, j] += self._Kp_sw @ JJ
         acc[1, j] += self._Kd_sw @ JJ
-        acc[2, j] += J.T @ (self._Kp_sw * np.concatenate((e_p, e_R)))
-        acc[3, j] += J.T @ (self._Kd_sw * np.concatenate((e_v, -omega)))
+        acc[2, j] += J.T @ (self._Kp_sw * np.array([*e_p, *e_R]))
+        acc[3, j] += J.T @ (self._Kd_sw * np.array([*e_v, -omega[0], -omega[1], -omega[2]]))
 
     def add_hand(self, j0: int, J, e_p, v, *, scale: float, normal, tangential: float) -> None:
         """Arm on joints j0..j0+2; J (3, 3) its hand Jacobian; e_p the hand position error, v its
