@@ -15,6 +15,8 @@ SWING_TIME = GAIT_PERIOD / 2
 #: Raibert velocity-feedback gain k (s).
 K_RAIBERT = 0.08
 MAX_STEP = 0.22   # m, max foothold offset from the predicted CoM (horizontal)
+#: m^2: a squared step below this is below MAX_STEP however it is rounded
+_MAX_STEP2_SURE = MAX_STEP * MAX_STEP * (1.0 - 1e-9)
 
 
 def gait_start_time(t_start: float, ctrl_dt: float) -> float:
@@ -60,11 +62,15 @@ def foothold_xy(c_x: float, c_y: float, v_x: float, v_y: float, v_des_xy, offset
     o_x, o_y = offset_xy
     s_x = o_x + v_x * stance_time / 2 + k * (v_x - vd_x)
     s_y = o_y + v_y * stance_time / 2 + k * (v_y - vd_y)
-    d = np.array([s_x - o_x, s_y - o_y])
-    n = math.sqrt(d.dot(d))  # == np.linalg.norm(d) (its code for a vector)
-    if n > MAX_STEP:
-        s_x = o_x + d[0] * MAX_STEP / n
-        s_y = o_y + d[1] * MAX_STEP / n
+    d_x, d_y = s_x - o_x, s_y - o_y
+    # |d| clearly below MAX_STEP: not clipped, whatever the rounding of np.linalg.norm (only
+    # near the bound does its value matter, and only its own code gives the same bits)
+    if d_x * d_x + d_y * d_y >= _MAX_STEP2_SURE:
+        d = np.array([d_x, d_y])
+        n = math.sqrt(d.dot(d))  # == np.linalg.norm(d) (its code for a vector)
+        if n > MAX_STEP:
+            s_x = o_x + d[0] * MAX_STEP / n
+            s_y = o_y + d[1] * MAX_STEP / n
     return (c_x + v_x * t_remaining) + s_x, (c_y + v_y * t_remaining) + s_y
 
 
@@ -105,7 +111,8 @@ def swing_point_lists(p0, p1, s: float, *, height: float, duration: float, s_tou
     db = (6 * s - 6 * s * s) / dur
     bump = 16 * s * s * (1 - s) ** 2
     dbump = 16 * (2 * s * (1 - s) ** 2 - 2 * s * s * (1 - s)) / dur
-    d = [p1[i] - p0[i] for i in range(3)]
-    p = [p0[0] + d[0] * b, p0[1] + d[1] * b, p0[2] + d[2] * b + height * bump]
-    v = [d[0] * db, d[1] * db, d[2] * db + height * dbump]
+    x0, y0, z0 = p0
+    dx, dy, dz = p1[0] - x0, p1[1] - y0, p1[2] - z0
+    p = [x0 + dx * b, y0 + dy * b, z0 + dz * b + height * bump]
+    v = [dx * db, dy * db, dz * db + height * dbump]
     return p, v
