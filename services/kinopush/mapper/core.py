@@ -33,15 +33,14 @@ from dataclasses import dataclass
 SIDES = ("left", "right")
 
 
-def _R_from_quat_wxyz(quat):
-    """Rotation matrix of a w-x-y-z quaternion: :func:`kinopush.robot.R_from_quat_wxyz` with
-    the same arithmetic (identical bits), without its per-element conversions."""
-    w, x, y, z = quat.tolist()
+def _R_from_quat_wxyz(w: float, x: float, y: float, z: float) -> np.ndarray:
+    """Rotation matrix (3, 3) of the unit quaternion w + x i + y j + z k:
+    :func:`kinopush.robot.R_from_quat_wxyz` with the same arithmetic (identical bits), on floats."""
     return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ]).reshape(3, 3)
 
 
 @dataclass(frozen=True)
@@ -87,6 +86,9 @@ class MapperCore:
         self.params = params
         self.dt = params.dt
         self.robot = PinRobot.load()
+        #: the kinematics of the last state (step drives Pinocchio itself: PinRobot.update's
+        #: checks and copies cost more than its three calls), and the dynamics (g(q))
+        self.data = self.robot.model.createData()
         self.data2 = self.robot.model.createData()
         self.kp_sw = tuple(float(k) for k in params.kp_swing)
         self.kd_sw = tuple(float(k) for k in params.kd_swing)
@@ -105,31 +107,29 @@ class MapperCore:
         self.prev_stance = [1, 1]
         self.p_lift = [None, None]
         self.LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
-        self._wt = None  # the terms of the last wrench (_terms)
-
-    def _terms(self, wrench) -> "_WrenchTerms":
-        """The wrench's numbers in the form the 1 kHz loop uses (cached: a wrench holds for its
-        controller period, 40 ticks at 25 Hz)."""
-        t = self._wt
-        if t is None or t.wrench is not wrench:
-            t = self._wt = _WrenchTerms(wrench)
-        return t
+        #: the terms of the last wrench (a wrench holds for its controller period, 40 ticks at
+        #: 25 Hz)
+        self._wt = None
 
     def step(self, *, state, wrench, plan=None):
-        r = self.robot
-        model, data = r.model, r.data
+        model, data = self.robot.model, self.data
         # Pinocchio q, v from the MuJoCo state (as kinopush.robot.mj_to_pin_q / mj_to_pin_v):
         # quaternion w-x-y-z -> x-y-z-w, base linear velocity from world into body axes
         quat = state.quat_WB_wxyz
         q = np.concatenate((state.p_WB, quat[1:4], quat[0:1], state.q))
-        R_WB = _R_from_quat_wxyz(quat)
+        R_WB = _R_from_quat_wxyz(*quat.tolist())
         v = np.concatenate((R_WB.T @ state.v_WB_W, state.omega_WB_B, state.qd))
-        r.update(q_pin=q, v_pin=v)
+        # as PinRobot.update: kinematics and joint Jacobians (the frame placements: only the
+        # four that are used, below)
+        pin.forwardKinematics(model, data, q, v)
+        pin.computeJointJacobians(model, data)
         # g(q) in our own pin.Data (a fresh array: its joint rows become the torques)
         tau = pin.computeGeneralizedGravity(model, self.data2, q)[6:]
         if wrench is None:
             return torque_command(int(state.tick), tau)
-        wt = self._terms(wrench)
+        wt = self._wt
+        if wt is None or wt.wrench is not wrench:
+            wt = self._wt = _WrenchTerms(wrench)
         jpd = self.joint_pd
         if jpd is not None:
             jpd.reset()
@@ -149,10 +149,9 @@ class MapperCore:
                 s_sw = (phase % 0.5) / 0.5
         else:
             phase, s_sw = 0.0, 0.0
-        oMf = data.oMf
         LWA = self.LWA
         if 0 in stance:
-            # data already holds the kinematics of (q, v) (r.update): no second forward pass
+            # data already holds the kinematics of (q, v): no second forward pass
             c_x, c_y, _ = pin.centerOfMass(model, data, pin.KinematicLevel.VELOCITY, True).tolist()
             vc_x, vc_y, _ = data.vcom[0].tolist()
         kp_sw, kd_sw = self.kp_sw, self.kd_sw
@@ -160,7 +159,7 @@ class MapperCore:
         for m in (0, 1):
             fid = self._foot_fid[m]
             J = pin.getFrameJacobian(model, data, fid, LWA)[:, 6 + 5 * m:11 + 5 * m]
-            X = oMf[fid]
+            X = pin.updateFramePlacement(model, data, fid)
             Rf = X.rotation
             if stance[m]:
                 yaw_f = math.atan2(Rf[1, 0], Rf[0, 0])
@@ -170,7 +169,7 @@ class MapperCore:
                 tau[5 * m:5 * m + 5] -= J.T @ w
                 self.p_lift[m] = None
             else:
-                p = X.translation.tolist()
+                px, py, pz = p = X.translation.tolist()
                 if self.p_lift[m] is None or self.prev_stance[m] == 1:
                     self.p_lift[m] = p
                 t_rem = (1.0 - s_sw) * SWING_TIME
@@ -181,15 +180,19 @@ class MapperCore:
                                            s_sw, height=self.h_sw, duration=SWING_TIME,
                                            s_touchdown=self.params.swing_touchdown)
                 vel = pin.getFrameVelocity(model, data, fid, LWA)
-                v_f = vel.linear.tolist()
-                e_p = [pd[i] - p[i] for i in range(3)]
-                e_v = [vd[i] - v_f[i] for i in range(3)]
+                vx, vy, vz = vel.linear.tolist()
+                e_p = [pd[0] - px, pd[1] - py, pd[2] - pz]
+                e_v = [vd[0] - vx, vd[1] - vy, vd[2] - vz]
                 e = (Rf @ pin.log3(Rf.T @ wt.R_des)).tolist()
                 omega = vel.angular.tolist()
-                # the Cartesian PD force and orientation moment: (F, M)
-                FM = [kp_sw[i] * e_p[i] + kd_sw[i] * e_v[i] for i in range(3)]
-                FM += [kp_rot * e[i] - kd_rot * omega[i] for i in range(3)]
-                tau[5 * m:5 * m + 5] += J.T @ np.array(FM)
+                # the Cartesian PD force and the orientation PD moment
+                FM = np.array([kp_sw[0] * e_p[0] + kd_sw[0] * e_v[0],
+                               kp_sw[1] * e_p[1] + kd_sw[1] * e_v[1],
+                               kp_sw[2] * e_p[2] + kd_sw[2] * e_v[2],
+                               kp_rot * e[0] - kd_rot * omega[0],
+                               kp_rot * e[1] - kd_rot * omega[1],
+                               kp_rot * e[2] - kd_rot * omega[2]])
+                tau[5 * m:5 * m + 5] += J.T @ FM
                 if jpd is not None:
                     jpd.add_swing(5 * m, J, e_p, e_v, e, omega)
         self.prev_stance = stance
@@ -197,11 +200,12 @@ class MapperCore:
         for n in (0, 1):
             fid = self._hand_fid[n]
             J = pin.getFrameJacobian(model, data, fid, LWA)[:3, 16 + 3 * n:19 + 3 * n]
-            p_h = oMf[fid].translation.tolist()
-            vh = pin.getFrameVelocity(model, data, fid, LWA).linear.tolist()
-            p_des = wt.p_hand_des[n]
-            e_p = [p_des[i] - p_h[i] for i in range(3)]
-            Fpd = np.array([kp_h * e_p[i] - kd_h * vh[i] for i in range(3)])
+            hx, hy, hz = pin.updateFramePlacement(model, data, fid).translation.tolist()
+            vx, vy, vz = vh = pin.getFrameVelocity(model, data, fid, LWA).linear.tolist()
+            dx, dy, dz = wt.p_hand_des[n]
+            e_p = [dx - hx, dy - hy, dz - hz]
+            Fpd = np.array([kp_h * e_p[0] - kd_h * vx, kp_h * e_p[1] - kd_h * vy,
+                            kp_h * e_p[2] - kd_h * vz])
             npd = math.sqrt(Fpd.dot(Fpd))  # == np.linalg.norm(Fpd) (its code for a vector)
             if npd > f_max:  # unreachable targets must not yank the trunk
                 Fpd *= f_max / npd
