@@ -216,7 +216,7 @@ class MapperCore:
                 Fpd = float(Fpd @ nrm) * nrm
             tau[10 + 3 * n:13 + 3 * n] += J.T @ (wt.F_hand[n] + Fpd)
             if jpd is not None:
-                jpd.add_hand(10 + 3 * n, J, np.array(e_p), np.array(vh),
+                jpd.add_hand(10 + 3 * n, J, e_p, vh,
                              scale=min(1.0, f_max / npd) if npd else 1.0,
                              normal=nrm, tangential=0.0)
         damp = self.params.arm_damping

@@ -54,6 +54,7 @@ class JointPD:
                  kd_hand: float):
         self._Kp_sw = np.concatenate([np.asarray(kp_swing, float), np.full(3, float(kp_rot))])
         self._Kd_sw = np.concatenate([np.asarray(kd_swing, float), np.full(3, float(kd_rot))])
+        self._kp_sw, self._kd_sw = self._Kp_sw.tolist(), self._Kd_sw.tolist()  # (the same, floats)
         self.kp_h, self.kd_h = float(kp_hand), float(kd_hand)
         self.reset()
 
@@ -69,32 +70,41 @@ class JointPD:
         JJ = J * J
         acc[0, j] += self._Kp_sw @ JJ
         acc[1, j] += self._Kd_sw @ JJ
-        acc[2, j] += J.T @ (self._Kp_sw * np.array([*e_p, *e_R]))
-        acc[3, j] += J.T @ (self._Kd_sw * np.array([*e_v, -omega[0], -omega[1], -omega[2]]))
+        kp, kd = self._kp_sw, self._kd_sw
+        acc[2, j] += J.T @ np.array([kp[0] * e_p[0], kp[1] * e_p[1], kp[2] * e_p[2],
+                                     kp[3] * e_R[0], kp[4] * e_R[1], kp[5] * e_R[2]])
+        acc[3, j] += J.T @ np.array([kd[0] * e_v[0], kd[1] * e_v[1], kd[2] * e_v[2],
+                                     kd[3] * -omega[0], kd[4] * -omega[1], kd[5] * -omega[2]])
 
     def add_hand(self, j0: int, J, e_p, v, *, scale: float, normal, tangential: float) -> None:
-        """Arm on joints j0..j0+2; J (3, 3) its hand Jacobian; e_p the hand position error, v its
-        velocity (target 0), ``scale`` the PD force clip factor; in contact (``normal`` given)
-        the PD acts along the face normal and ``tangential`` times along the face."""
+        """Arm on joints j0..j0+2; J (3, 3) its hand Jacobian; e_p the hand position error (m, W),
+        v its velocity (m/s, W; target 0), 3 floats each; ``scale`` the PD force clip factor; in
+        contact (``normal`` given, (3,) unit, W) the PD acts along the face normal and
+        ``tangential`` times along the face."""
         acc, j = self.acc, slice(j0, j0 + 3)
+        sp, sd = scale * self.kp_h, scale * self.kd_h
         if normal is None:
             g = (J * J).sum(0)  # diag(J^T J)
-            Fp, Fd = e_p, v
+            Fp = [sp * e_p[0], sp * e_p[1], sp * e_p[2]]
+            Fd = [sd * v[0], sd * v[1], sd * v[2]]
         else:  # P = n n^T + t (I - n n^T): diag(J^T P J) and P e, P v
             n = normal
             nJ = n @ J
             if tangential:
+                e_p, v = np.asarray(e_p, float), np.asarray(v, float)
                 g = (1.0 - tangential) * (nJ * nJ) + tangential * (J * J).sum(0)
-                Fp = (1.0 - tangential) * float(n @ e_p) * n + tangential * e_p
-                Fd = (1.0 - tangential) * float(n @ v) * n + tangential * v
+                Fp = sp * ((1.0 - tangential) * float(n @ e_p) * n + tangential * e_p)
+                Fd = sd * ((1.0 - tangential) * float(n @ v) * n + tangential * v)
             else:
                 g = nJ * nJ
-                Fp, Fd = float(n @ e_p) * n, float(n @ v) * n
-        sp, sd = scale * self.kp_h, scale * self.kd_h
+                n0, n1, n2 = n.tolist()
+                en, vn = float(n @ e_p), float(n @ v)
+                Fp = [sp * (en * n0), sp * (en * n1), sp * (en * n2)]
+                Fd = [sd * (vn * n0), sd * (vn * n1), sd * (vn * n2)]
         acc[0, j] += sp * g
         acc[1, j] += sd * g
-        acc[2, j] += J.T @ (sp * Fp)
-        acc[3, j] -= J.T @ (sd * Fd)
+        acc[2, j] += J.T @ np.asarray(Fp)
+        acc[3, j] -= J.T @ np.asarray(Fd)
 
     def add_joint_damping(self, cols: slice, kd: float, qd) -> None:
         """A joint damping torque ``-kd qd`` on ``cols``, as motor damping."""
@@ -104,12 +114,14 @@ class JointPD:
     def command(self, tick: int, tau, q, qd) -> object:
         """JointCommand whose PD at (q, qd) reproduces ``tau`` (clipped to the motor limits)."""
         acc = self.acc
-        on = acc[:2] > self.MIN_GAIN
-        gains = np.where(on, acc[:2], 0.0)       # kp, kd
-        pull = np.where(on, acc[2:], 0.0)        # the torques the PD gives at (q, qd)
-        offset = pull / np.where(on, acc[:2], 1.0)
-        kp, kd = gains
-        q_t, qd_t = q + offset[0], qd + offset[1]
+        G = acc[:2]
+        on = G > self.MIN_GAIN
+        gains = np.where(on, G, 0.0)             # kp, kd
+        x = np.array((q, qd))
+        # the targets q*, qd*: offsets (J^T F) / gain (none on a joint without gain)
+        x_t = x + np.divide(acc[2:], G, out=np.zeros((2, NJ)), where=on)
         # the feed-forward is what the PD does not give at (q, qd)
-        tau_ff = _clip_tau(tau) - kp * (q_t - q) - kd * (qd_t - qd)
-        return _JointCommand.make_owned(tick=tick, q=q_t, qd=qd_t, kp=kp, kd=kd, tau=tau_ff)
+        pd = gains * (x_t - x)
+        tau_ff = _clip_tau(tau) - pd[0] - pd[1]
+        return _JointCommand.make_owned(tick=tick, q=x_t[0], qd=x_t[1], kp=gains[0], kd=gains[1],
+                                        tau=tau_ff)
