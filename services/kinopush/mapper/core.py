@@ -223,7 +223,7 @@ class MapperCore:
         qd = state.qd
         tau[10:] -= damp * qd[10:]
         if jpd is not None:
-            jpd.add_joint_damping(slice(10, NJ), damp, qd)
+            jpd.add_joint_damping(10, NJ - 10, damp, qd)
             return jpd.command(int(state.tick), tau, state.q, qd)
         return torque_command(int(state.tick), tau)
 

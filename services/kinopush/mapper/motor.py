@@ -56,32 +56,40 @@ class JointPD:
         self._Kd_sw = np.concatenate([np.asarray(kd_swing, float), np.full(3, float(kd_rot))])
         self._kp_sw, self._kd_sw = self._Kp_sw.tolist(), self._Kd_sw.tolist()  # (the same, floats)
         self.kp_h, self.kd_h = float(kp_hand), float(kd_hand)
-        self.reset()
+        #: rows: kp, kd, J^T F_P, J^T F_D per joint (zeroed by reset, for each command)
+        self.acc = np.zeros((4, NJ))
+        self._views = {}
 
     def reset(self) -> None:
-        #: rows: kp, kd, J^T F_P, J^T F_D per joint
-        self.acc = np.zeros((4, NJ))
+        self.acc.fill(0.0)
+
+    def _rows(self, j0: int, n: int):
+        """The four rows of ``acc`` on joints j0..j0+n-1 (views, made once: a view costs as much
+        as the addition into it)."""
+        rows = self._views.get((j0, n))
+        if rows is None:
+            rows = self._views[j0, n] = tuple(self.acc[i, j0:j0 + n] for i in range(4))
+        return rows
 
     def add_swing(self, j0: int, J, e_p, e_v, e_R, omega) -> None:
         """Swing leg on joints j0..j0+4; J (6, 5) its foot Jacobian (linear rows, then angular);
         e_p, e_v: foot position and velocity errors (m, m/s, W), e_R: orientation error (rad),
         omega: the foot's angular velocity (rad/s, W; its target is 0); 3 floats each."""
-        acc, j = self.acc, slice(j0, j0 + 5)
+        a_kp, a_kd, a_p, a_d = self._rows(j0, 5)
         JJ = J * J
-        acc[0, j] += self._Kp_sw @ JJ
-        acc[1, j] += self._Kd_sw @ JJ
+        a_kp += self._Kp_sw @ JJ
+        a_kd += self._Kd_sw @ JJ
         kp, kd = self._kp_sw, self._kd_sw
-        acc[2, j] += J.T @ np.array([kp[0] * e_p[0], kp[1] * e_p[1], kp[2] * e_p[2],
-                                     kp[3] * e_R[0], kp[4] * e_R[1], kp[5] * e_R[2]])
-        acc[3, j] += J.T @ np.array([kd[0] * e_v[0], kd[1] * e_v[1], kd[2] * e_v[2],
-                                     kd[3] * -omega[0], kd[4] * -omega[1], kd[5] * -omega[2]])
+        a_p += J.T @ np.array([kp[0] * e_p[0], kp[1] * e_p[1], kp[2] * e_p[2],
+                               kp[3] * e_R[0], kp[4] * e_R[1], kp[5] * e_R[2]])
+        a_d += J.T @ np.array([kd[0] * e_v[0], kd[1] * e_v[1], kd[2] * e_v[2],
+                               kd[3] * -omega[0], kd[4] * -omega[1], kd[5] * -omega[2]])
 
     def add_hand(self, j0: int, J, e_p, v, *, scale: float, normal, tangential: float) -> None:
         """Arm on joints j0..j0+2; J (3, 3) its hand Jacobian; e_p the hand position error (m, W),
         v its velocity (m/s, W; target 0), 3 floats each; ``scale`` the PD force clip factor; in
         contact (``normal`` given, (3,) unit, W) the PD acts along the face normal and
         ``tangential`` times along the face."""
-        acc, j = self.acc, slice(j0, j0 + 3)
         sp, sd = scale * self.kp_h, scale * self.kd_h
         if normal is None:
             g = (J * J).sum(0)  # diag(J^T J)
@@ -101,15 +109,18 @@ class JointPD:
                 en, vn = float(n @ e_p), float(n @ v)
                 Fp = [sp * (en * n0), sp * (en * n1), sp * (en * n2)]
                 Fd = [sd * (vn * n0), sd * (vn * n1), sd * (vn * n2)]
-        acc[0, j] += sp * g
-        acc[1, j] += sd * g
-        acc[2, j] += J.T @ np.asarray(Fp)
-        acc[3, j] -= J.T @ np.asarray(Fd)
+        a_kp, a_kd, a_p, a_d = self._rows(j0, 3)
+        a_kp += sp * g
+        a_kd += sd * g
+        a_p += J.T @ np.asarray(Fp)
+        a_d -= J.T @ np.asarray(Fd)
 
-    def add_joint_damping(self, cols: slice, kd: float, qd) -> None:
-        """A joint damping torque ``-kd qd`` on ``cols``, as motor damping."""
-        self.acc[1, cols] += kd
-        self.acc[3, cols] -= kd * qd[cols]
+    def add_joint_damping(self, j0: int, n: int, kd: float, qd) -> None:
+        """A joint damping torque ``-kd qd`` (N m s/rad; qd (NJ,), rad/s) on joints
+        j0..j0+n-1, as motor damping."""
+        _, a_kd, _, a_d = self._rows(j0, n)
+        a_kd += kd
+        a_d -= kd * qd[j0:j0 + n]
 
     def command(self, tick: int, tau, q, qd) -> object:
         """JointCommand whose PD at (q, qd) reproduces ``tau`` (clipped to the motor limits)."""
