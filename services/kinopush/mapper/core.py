@@ -107,6 +107,12 @@ class MapperCore:
         self.prev_stance = [1, 1]
         self.p_lift = [None, None]
         self.LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        #: the joint torques being summed (N m; commands get clipped copies) and views of its
+        #: legs' and arms' entries (made once: a view costs as much as the addition into it)
+        self._tau = np.zeros(NJ)
+        self._tau_leg = (self._tau[0:5], self._tau[5:10])
+        self._tau_arm = (self._tau[10:13], self._tau[13:16])
+        self._tau_arms = self._tau[10:]
         #: the terms of the last wrench (a wrench holds for its controller period, 40 ticks at
         #: 25 Hz)
         self._wt = None
@@ -123,8 +129,9 @@ class MapperCore:
         # four that are used, below)
         pin.forwardKinematics(model, data, q, v)
         pin.computeJointJacobians(model, data)
-        # g(q) in our own pin.Data (a fresh array: its joint rows become the torques)
-        tau = pin.computeGeneralizedGravity(model, self.data2, q)[6:]
+        # g(q) (joint rows; in our own pin.Data)
+        tau = self._tau
+        tau[:] = pin.computeGeneralizedGravity(model, self.data2, q)[6:]
         if wrench is None:
             return torque_command(int(state.tick), tau)
         wt = self._wt
@@ -166,7 +173,8 @@ class MapperCore:
                 c, sn = math.cos(yaw_f), math.sin(yaw_f)
                 fx, fy, fz, My, Mz = wt.foot[m]
                 w = np.array([fx, fy, fz, -sn * My, c * My, Mz])
-                tau[5 * m:5 * m + 5] -= J.T @ w
+                tau_m = self._tau_leg[m]
+                tau_m -= J.T @ w
                 self.p_lift[m] = None
             else:
                 px, py, pz = p = X.translation.tolist()
@@ -192,7 +200,8 @@ class MapperCore:
                                kp_rot * e[0] - kd_rot * omega[0],
                                kp_rot * e[1] - kd_rot * omega[1],
                                kp_rot * e[2] - kd_rot * omega[2]])
-                tau[5 * m:5 * m + 5] += J.T @ FM
+                tau_m = self._tau_leg[m]
+                tau_m += J.T @ FM
                 if jpd is not None:
                     jpd.add_swing(5 * m, J, e_p, e_v, e, omega)
         self.prev_stance = stance
@@ -214,14 +223,16 @@ class MapperCore:
                 # in contact (the MPC commands a contact force): force control along the face,
                 # the PD acts only along the face normal (hybrid force/position control)
                 Fpd = float(Fpd @ nrm) * nrm
-            tau[10 + 3 * n:13 + 3 * n] += J.T @ (wt.F_hand[n] + Fpd)
+            tau_n = self._tau_arm[n]
+            tau_n += J.T @ (wt.F_hand[n] + Fpd)
             if jpd is not None:
                 jpd.add_hand(10 + 3 * n, J, e_p, vh,
                              scale=min(1.0, f_max / npd) if npd else 1.0,
                              normal=nrm, tangential=0.0)
         damp = self.params.arm_damping
         qd = state.qd
-        tau[10:] -= damp * qd[10:]
+        tau_arms = self._tau_arms
+        tau_arms -= damp * qd[10:]
         if jpd is not None:
             jpd.add_joint_damping(10, NJ - 10, damp, qd)
             return jpd.command(int(state.tick), tau, state.q, qd)
