@@ -63,8 +63,8 @@ def foothold_xy(c_x: float, c_y: float, v_x: float, v_y: float, v_des_xy, offset
     s_x = o_x + v_x * stance_time / 2 + k * (v_x - vd_x)
     s_y = o_y + v_y * stance_time / 2 + k * (v_y - vd_y)
     d_x, d_y = s_x - o_x, s_y - o_y
-    # |d| clearly below MAX_STEP: not clipped, whatever the rounding of np.linalg.norm (only
-    # near the bound does its value matter, and only its own code gives the same bits)
+    # the norm matters only near MAX_STEP (then computed as np.linalg.norm does, for the same
+    # bits); clearly below it the step is not clipped however either sum is rounded
     if d_x * d_x + d_y * d_y >= _MAX_STEP2_SURE:
         d = np.array([d_x, d_y])
         n = math.sqrt(d.dot(d))  # == np.linalg.norm(d) (its code for a vector)

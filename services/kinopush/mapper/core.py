@@ -85,9 +85,10 @@ class MapperCore:
     def __init__(self, *, params: MapperParams):
         self.params = params
         self.dt = params.dt
+        #: the model and its frame ids (step does not update the robot's own kinematics)
         self.robot = PinRobot.load()
-        #: the kinematics of the last state (step drives Pinocchio itself: PinRobot.update's
-        #: checks and copies cost more than its three calls), and the dynamics (g(q))
+        #: the kinematics of the last state (step calls Pinocchio on it directly: fewer calls,
+        #: checks and copies than PinRobot.update), and the dynamics (g(q))
         self.data = self.robot.model.createData()
         self.data2 = self.robot.model.createData()
         self.kp_sw = tuple(float(k) for k in params.kp_swing)
