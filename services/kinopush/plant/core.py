@@ -357,7 +357,11 @@ class PlantCore:
                     f_t = f_box.copy()
                     f_t[:, 2] = 0.0
                     f_fric = f_t.sum(0)
-                    m_fric = np.cross(d.contact.pos[idx] - d.xipos[self.box_body], f_t).sum(0)
+                    r = d.contact.pos[idx] - d.xipos[self.box_body]
+                    # r x f_t per contact, as np.cross computes it (its setup costs ~20x this)
+                    m_fric = np.stack((r[:, 1] * f_t[:, 2] - r[:, 2] * f_t[:, 1],
+                                       r[:, 2] * f_t[:, 0] - r[:, 0] * f_t[:, 2],
+                                       r[:, 0] * f_t[:, 1] - r[:, 1] * f_t[:, 0]), axis=1).sum(0)
         if self.friction_model is not None:
             f_fric, m_fric = self._f_fric_W.copy(), self._m_fric_W.copy()
         return _T["PlantDiag"].make(tick=self.tick, f_dist_box_W=f_dist, f_friction_box_W=f_fric,
