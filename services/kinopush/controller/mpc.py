@@ -9,7 +9,7 @@ those the cost weights or that feed one through an integrator block (K: S^-1 or 
 those the inputs can move. P = diag(R, Q) is constant, so an update changes only q, l, u and Ax,
 and the KKT matrix is banded (refactorisation ~0.07 ms against ~1 ms for the dense block of the
 condensed form). All entries come from the model's A, B and stage constraints, gathered into a
-fixed CSC pattern with one precomputed index (the build loops only over the 10-step free
+fixed CSC pattern with precomputed flat indices (the build loops only over the 10-step free
 response). The condensed and sparse forms of the same QP are test oracles (tests/mpc_oracles.py).
 
 Scaling: OSQP's own is off (scaling=0); the class equilibrates the QP once, on the first QP, with
@@ -31,7 +31,7 @@ import numpy as np
 import osqp
 from scipy import sparse
 
-from .model import INTEGRATORS, NU, NX, VEL_ROWS, BoxModel, MpcModel, MpcParams, StageData, free_response, rollout
+from .model import INTEGRATORS, NR, NU, NX, VEL_ROWS, BoxModel, MpcModel, MpcParams, StageData, free_response, rollout
 
 #: OSQP settings: ADMM to eps_rel 1e-4, then polishing (an exact solve on the active set ADMM
 #: found), so u_0 is the QP's optimum; when polishing fails ADMM goes on from its iterate to
@@ -69,7 +69,6 @@ class LocoManipMPC:
         f = self.dyn_scale
         ic, rows = mdl.inputs, mdl.rows
         self._ic, self._rows = ic, rows
-        self._C_take = (rows[:, None] * NU + ic[None, :]).ravel()  # C[:, rows][:, :, ic], flat
         nus, ncs = len(ic), len(rows)
         Bp = mdl.B_vel_pattern()[:, ic]                        # (12, nus)
         live = np.zeros(24, bool)
@@ -110,8 +109,8 @@ class LocoManipMPC:
                             ic_.append(nv + kpos[c])
                             i_s.append(int(s))
                             i_c.append(c)
-        self._dyn_vel = (np.array(dyn_vel_r, int), np.array(dyn_vel_s, int))
-        self._int = (np.array(ir_, int), np.array(ic_, int), np.array(i_s, int), np.array(i_c, int))
+        r_v, s_v = np.array(dyn_vel_r, int), np.array(dyn_vel_s, int)
+        ir_, ic_, i_s, i_c = np.array(ir_, int), np.array(ic_, int), np.array(i_s, int), np.array(i_c, int)
         lr, lc = np.nonzero(M)
         st = np.repeat(np.arange(N), len(lr))
         lr, lc = np.tile(lr, N), np.tile(lc, N)
@@ -120,10 +119,24 @@ class LocoManipMPC:
         grow = st * nrl + lr
         gcol = np.where(lc < nv, st * nv + lc, (st - 1) * nv + nus + (lc - nv))
         o = np.lexsort((grow, gcol))
-        self._A_flat = np.ravel_multi_index((st[o], lr[o], lc[o]), V.shape)
+        A_flat = np.ravel_multi_index((st[o], lr[o], lc[o]), V.shape)
         self._A_rows, self._A_cols = grow[o], gcol[o]
         self._A_indptr = np.concatenate([[0], np.cumsum(np.bincount(gcol[o], minlength=self.nz))])
-        self._V = V
+        # the source of each Ax entry in V's layout: a constant (+-f), C[:, rows][:, :, ic], a Bv
+        # row or an integrator entry of A; the build gathers straight from C, Bv and A
+        src = np.full(V.shape, -1)
+        kind = np.zeros(V.shape, np.int8)                      # 0 constant, 1 C, 2 Bv, 3 A
+        n_ = np.arange(N)[:, None, None]
+        src[:, :ncs, :nus] = n_ * (NR * NU) + (rows[:, None] * NU + ic[None, :])[None]
+        kind[:, :ncs, :nus] = 1
+        src[:, r_v, :nus] = n_ * (12 * NU) + (s_v[:, None] * NU + ic[None, :])[None]
+        kind[:, r_v, :nus] = 2
+        src[:, ir_, ic_] = np.arange(N)[:, None] * (NX * NX) + (i_s * NX + i_c)[None]
+        kind[:, ir_, ic_] = 3
+        src, kind = src.ravel()[A_flat], kind.ravel()[A_flat]
+        self._Ax0 = V.ravel()[A_flat]                           # the constants, 0 elsewhere
+        self._Ax0[kind != 0] = 0.0
+        self._Ax_take = tuple((np.flatnonzero(kind == k), src[kind == k]) for k in (1, 2, 3))
         self._lo = np.zeros((N, nrl))
         self._hi = np.zeros((N, nrl))
         self._q = np.zeros((N, nv))
@@ -136,17 +149,16 @@ class LocoManipMPC:
     def build(self, x0, sd: StageData, *, I_c_world, tau_offset=None):
         """QP data, unscaled: (Ax in the fixed CSC pattern, q, l, u); P is the constant diagonal."""
         mdl, dt, f = self.model, self.p.dt, self.dyn_scale
-        V, ic, rows = self._V, self._ic, self._rows
+        rows = self._rows
         I_inv = np.linalg.inv(I_c_world)
         A = mdl.A(sd)
         Bv = mdl.B_vel(sd, I_inv)
         C, lo, hi = mdl.constraints(sd, tau_offset)
-        V[:, :self.ncs, :self.nus] = C.reshape(len(C), -1)[:, self._C_take].reshape(-1, self.ncs, self.nus)
-        r_v, s_v = self._dyn_vel
-        V[:, r_v, :self.nus] = -f * dt * Bv[:, s_v][:, :, ic]
-        ir_, ic_, i_s, i_c = self._int
-        V[:, ir_, ic_] = -f * dt * A[:, i_s, i_c]
-        Ax = V.ravel()[self._A_flat]
+        (pC, sC), (pB, sB), (pA, sA) = self._Ax_take
+        Ax = self._Ax0.copy()
+        Ax[pC] = C.ravel()[sC]
+        Ax[pB] = -f * dt * Bv.ravel()[sB]
+        Ax[pA] = -f * dt * A.ravel()[sA]
         self._lo[:, :self.ncs] = lo[:, rows]
         self._hi[:, :self.ncs] = hi[:, rows]
         xf = free_response(x0, A, dt, sd.c_acc)
