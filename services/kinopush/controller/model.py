@@ -157,11 +157,13 @@ def S_inv(theta):
                      [cp * t, sp * t, 1.0]])
 
 
-def _S_inv_batch(theta):
+def _S_inv_batch(theta, out=None):
+    """:func:`S_inv` per row of theta (n, 3), into ``out`` (n, 3, 3; zero where S^-1 is) if given."""
     th, psi = theta[:, 1], theta[:, 2]
     c_th = np.maximum(np.cos(th), 0.2)
     cp, sp, t = np.cos(psi), np.sin(psi), np.tan(th)
-    out = np.zeros((len(th), 3, 3))
+    if out is None:
+        out = np.zeros((len(th), 3, 3))
     out[:, 0, 0], out[:, 0, 1] = cp / c_th, sp / c_th
     out[:, 1, 0], out[:, 1, 1] = -sp, cp
     out[:, 2, 0], out[:, 2, 1], out[:, 2, 2] = cp * t, sp * t, 1.0
@@ -227,51 +229,82 @@ class MpcModel:
                 C0[r + 4, [c + 1, c + 2]] = [1, self.mu_f]
                 C0[R_SUM + m, c + 2] = 1.0
         self._C0 = C0
+        self._templates = {}
+        self._btab = None
+        # the torque rows' entries, in the order of [-J_pt.ravel(), J_arm.ravel()]: J_pt[m, j, b, a]
+        # at (R_TAU + 5 m + a, u_point(m, j) + b), J_arm[n, b, a] at (R_TAU + 10 + 3 n + a, 3 n + b)
+        m_, j_, b_, a_ = np.indices((2, 2, 3, 5)).reshape(4, -1)
+        n2, b2, a2 = np.indices((2, 3, 3)).reshape(3, -1)
+        self._tau_r = np.concatenate([R_TAU + 5 * m_ + a_, R_TAU + 10 + 3 * n2 + a2])
+        self._tau_c = np.concatenate([6 + 6 * m_ + 3 * j_ + b_, 3 * n2 + b2])
 
     # ------------------------------------------------------------------ dynamics
+    def _template(self, name: str, N: int) -> np.ndarray:
+        """A fresh copy of the constant part of A ('A', (N, 27, 27)), B_vel ('B', (N, 12, NU)) or
+        the constraint block ('C', (N, NR, NU))."""
+        key = (name, N, self.p.mass)
+        T = self._templates.get(key)
+        if T is None:
+            eye, m = np.eye(3), self.p.mass
+            if name == "C":
+                T = np.repeat(self._C0[None], N, axis=0)
+            elif name == "A":
+                T = np.zeros((N, NX, NX))
+                T[:, P_C, V_C] = eye
+                T[:, V_C, G] = eye
+                if self.use_box:
+                    T[:, P_O, V_O] = eye
+            else:
+                T = np.zeros((N, 12, NU))
+                for n in range(2):
+                    T[:, 3:6, 3 * n:3 * n + 3] = -eye / m
+                for f in range(2):
+                    for j in range(2):
+                        c = u_point(f, j)
+                        T[:, 3:6, c:c + 3] = eye / m
+                if self.use_box:
+                    for n in range(2):
+                        T[:, 9:11, 3 * n:3 * n + 2] = eye[:2, :2] / self.m_o
+                else:
+                    T[:, :, :6] = 0.0
+            self._templates[key] = T
+        return T.copy()
+
     def A(self, sd: StageData) -> np.ndarray:
         """(N, 27, 27) continuous A of each stage (only A_MASK blocks are nonzero)."""
         N = len(sd.box_yaw)
-        A = np.zeros((N, NX, NX))
-        A[:, TH_C, W_C] = _S_inv_batch(np.asarray(sd.theta_c, float))
-        A[:, P_C, V_C] = np.eye(3)
-        A[:, V_C, G] = np.eye(3)
+        A = self._template("A", N)
+        _S_inv_batch(np.asarray(sd.theta_c, float), out=A[:, TH_C, W_C])
         if self.use_box:
-            A[:, TH_O, W_O] = _S_inv_batch(np.asarray(sd.theta_o, float))
-            A[:, P_O, V_O] = np.eye(3)
+            _S_inv_batch(np.asarray(sd.theta_o, float), out=A[:, TH_O, W_O])
             e = np.asarray(sd.fric_dir, float)
             mo, mu, h = self.m_o, self.mu_g, self.h_o
             # friction -mu m_o g e at the ground point h/2 below the CoM (g_z = -g)
             A[:, 21, 26], A[:, 22, 26] = mu * e[:, 0], mu * e[:, 1]
-            mom = 0.5 * h * mu * mo * np.stack([e[:, 1], -e[:, 0], np.zeros(N)], axis=1)
+            k = 0.5 * h * mu * mo
+            mom = np.empty((N, 3))
+            mom[:, 0], mom[:, 1], mom[:, 2] = k * e[:, 1], k * -e[:, 0], k * 0.0
             A[:, W_O, 26] = mom @ self.I_o_inv.T
         return A
 
     def B_vel(self, sd: StageData, I_inv) -> np.ndarray:
         """(N, 12, NU) continuous B on the rows [omega_c, v_c, omega_o, v_o] (I_inv: the robot's
         inverse rotational inertia in W)."""
-        N, m = len(sd.box_yaw), self.p.mass
-        B = np.zeros((N, 12, NU))
-        IKh = I_inv @ skew_batch(sd.r_h)                      # (N, 2, 3, 3)
-        IKp = I_inv @ skew_batch(sd.r_p)                      # (N, 2, 2, 3, 3)
-        eye = np.eye(3)
-        for n in range(2):
-            B[:, 0:3, 3 * n:3 * n + 3] = -IKh[:, n]
-            B[:, 3:6, 3 * n:3 * n + 3] = -eye / m
-        for f in range(2):
-            for j in range(2):
-                c = u_point(f, j)
-                B[:, 0:3, c:c + 3] = IKp[:, f, j]
-                B[:, 3:6, c:c + 3] = eye / m
+        N = len(sd.box_yaw)
+        B = self._template("B", N)
+        # angular rows: I^-1 [r]x per contact point; the robot receives -F_h at the hands
+        # (points in input order: hand 1, hand 2, then foot m point j at block 2 + 2 m + j)
+        r = np.concatenate([np.asarray(sd.r_h, float), np.asarray(sd.r_p, float).reshape(N, 4, 3)], axis=1)
+        IK = I_inv @ skew_batch(r)                              # (N, 6, 3, 3)
+        B3 = B.reshape(N, 12, 6, 3)                             # column blocks (a view: B is fresh)
         if self.use_box:
-            IKo = self.I_o_inv @ skew_batch(sd.r_ho)
-            for n in range(2):
-                B[:, 6:9, 3 * n:3 * n + 3] = IKo[:, n]
-                B[:, 9:11, 3 * n:3 * n + 2] = eye[:2, :2] / self.m_o
-                if self.p.box_normal_friction:
-                    B[:, 9:11, 3 * n + 2] = self.mu_g / self.m_o * np.asarray(sd.fric_dir, float)
-        if not self.use_box:
-            B[:, :, :6] = 0.0
+            np.negative(IK[:, :2], out=IK[:, :2])
+            B3[:, 0:3] = IK.transpose(0, 2, 1, 3)
+            B3[:, 6:9, 0:2] = (self.I_o_inv @ skew_batch(sd.r_ho)).transpose(0, 2, 1, 3)
+            if self.p.box_normal_friction:
+                B3[:, 9:11, 0:2, 2] = (self.mu_g / self.m_o * np.asarray(sd.fric_dir, float))[:, :, None]
+        else:
+            B3[:, 0:3, 2:] = IK[:, 2:].transpose(0, 2, 1, 3)
         return B
 
     def B_vel_pattern(self) -> np.ndarray:
@@ -291,32 +324,21 @@ class MpcModel:
         return B
 
     # ------------------------------------------------------------------ constraints
-    def constraints(self, sd: StageData, tau_offset=None):
-        """(C (N, NR, NU), lo (N, NR), hi (N, NR)) of the stage constraints (module docstring)."""
+    def _contact_bounds(self, on, st):
+        """(lo, hi) (n, NR) of the hand, foot point and foot load rows for n contact sets (hands on
+        the box ``on`` (n, 2), feet in stance ``st`` (n, 2), bool); the other rows unbounded."""
         p = self.p
-        N = len(sd.box_yaw)
+        n_ = len(on)
         inf = np.inf
-        C = np.repeat(self._C0[None], N, axis=0)
-        lo = np.full((N, NR), -inf)
-        hi = np.full((N, NR), inf)
-        # hands, box frame R = Rz(psi_o): rows R^T e_x, R^T e_y, R^T (e_z -/+ mu' e_x)
-        cy, sy = np.cos(sd.box_yaw), np.sin(sd.box_yaw)
-        H4 = np.zeros((N, 4, 3))
-        H4[:, 0, 0], H4[:, 0, 1] = cy, sy
-        H4[:, 1, 0], H4[:, 1, 1] = -sy, cy
-        H4[:, 2, 0], H4[:, 2, 1], H4[:, 2, 2] = -self.mu_h * cy, -self.mu_h * sy, 1.0
-        H4[:, 3, 0], H4[:, 3, 1], H4[:, 3, 2] = self.mu_h * cy, self.mu_h * sy, 1.0
-        on = np.asarray(sd.hand_on, bool) & self.use_box
+        lo = np.full((n_, NR), -inf)
+        hi = np.full((n_, NR), inf)
         h_on = (np.array([p.f_hand_min, 0, -inf, 0]), np.array([p.f_hand_max, 0, 0, inf]))
         h_off = (np.array([0.0, 0, 0, -inf]), np.array([0.0, 0, 0, inf]))
         for n in range(2):
             r = R_HAND + 4 * n
-            C[:, r:r + 4, 3 * n:3 * n + 3] = H4
             o_ = on[:, n, None]
             lo[:, r:r + 4] = np.where(o_, h_on[0], h_off[0])
             hi[:, r:r + 4] = np.where(o_, h_on[1], h_off[1])
-        # foot points and the per-foot load
-        st = np.asarray(sd.stance, bool)
         pt_st = (np.array([0.0, -inf, 0, -inf, 0]), np.array([p.f_foot_max, 0, inf, 0, inf]))
         pt_sw = (np.array([0.0, 0, -inf, 0, -inf]), np.array([0.0, 0, inf, 0, inf]))
         for m in range(2):
@@ -327,22 +349,49 @@ class MpcModel:
                 hi[:, r:r + 5] = np.where(s_, pt_st[1], pt_sw[1])
             lo[:, R_SUM + m] = np.where(st[:, m], p.f_foot_min, -inf)
             hi[:, R_SUM + m] = np.where(st[:, m], p.f_foot_max, inf)
-        # joint torques: legs -(J_toe^T f_toe + J_heel^T f_heel), arms J_hand^T F_h
-        J_pt, J_arm = np.asarray(sd.J_pt, float), np.asarray(sd.J_arm, float)
-        for m in range(2):
-            for j in range(2):
-                c = u_point(m, j)
-                C[:, R_TAU + 5 * m:R_TAU + 5 * m + 5, c:c + 3] = -J_pt[m, j].T
+        return lo, hi
+
+    def _bounds_table(self):
+        """:meth:`_contact_bounds` of the 16 contact sets, indexed by on_1 + 2 on_2 + 4 st_1 + 8 st_2;
+        rebuilt when the force limits in ``p`` change."""
+        p = self.p
+        key = (p.f_hand_min, p.f_hand_max, p.f_foot_min, p.f_foot_max)
+        if self._btab is None or self._btab[0] != key:
+            bits = (np.arange(16)[:, None] >> np.arange(4)) & 1 == 1
+            self._btab = (key,) + self._contact_bounds(bits[:, :2], bits[:, 2:])
+        return self._btab[1:]
+
+    def constraints(self, sd: StageData, tau_offset=None):
+        """(C (N, NR, NU), lo (N, NR), hi (N, NR)) of the stage constraints (module docstring)."""
+        p = self.p
+        N = len(sd.box_yaw)
+        C = self._template("C", N)
+        # hands, box frame R = Rz(psi_o): rows R^T e_x, R^T e_y, R^T (e_z -/+ mu' e_x)
+        cy, sy = np.cos(sd.box_yaw), np.sin(sd.box_yaw)
+        H4 = np.zeros((N, 4, 3))
+        H4[:, 0, 0], H4[:, 0, 1] = cy, sy
+        H4[:, 1, 0], H4[:, 1, 1] = -sy, cy
+        H4[:, 2, 0], H4[:, 2, 1], H4[:, 2, 2] = -self.mu_h * cy, -self.mu_h * sy, 1.0
+        H4[:, 3, 0], H4[:, 3, 1], H4[:, 3, 2] = self.mu_h * cy, self.mu_h * sy, 1.0
         for n in range(2):
-            C[:, R_TAU + 10 + 3 * n:R_TAU + 13 + 3 * n, 3 * n:3 * n + 3] = J_arm[n].T
+            r = R_HAND + 4 * n
+            C[:, r:r + 4, 3 * n:3 * n + 3] = H4
+        # bounds of the contact set of each stage
+        on = np.asarray(sd.hand_on, bool) & self.use_box
+        st = np.asarray(sd.stance, bool)
+        code = on[:, 0] + 2 * on[:, 1] + 4 * st[:, 0] + 8 * st[:, 1]
+        lo_t, hi_t = self._bounds_table()
+        lo, hi = lo_t[code], hi_t[code]
+        # joint torques: legs -(J_toe^T f_toe + J_heel^T f_heel), arms J_hand^T F_h
+        J = np.concatenate([-np.asarray(sd.J_pt, float).ravel(), np.asarray(sd.J_arm, float).ravel()])
+        C[:, self._tau_r, self._tau_c] = J
         tmax = self.tau_max * p.tau_margin
         tau_off = np.zeros(16) if tau_offset is None else np.asarray(tau_offset, float)
         lo[:, R_TAU:R_TAU + 16] = -tmax - tau_off
         hi[:, R_TAU:R_TAU + 16] = tmax - tau_off
         coef, tip_hi = tip_row(sd, self)
-        for n in range(2):
-            C[:, R_TIP, 3 * n:3 * n + 3] = coef[:, n]
-        hi[:, R_TIP] = np.where(on.any(axis=1), tip_hi, inf)
+        C[:, R_TIP, 0:6] = coef.reshape(N, 6)
+        hi[:, R_TIP] = np.where(on.any(axis=1), tip_hi, np.inf)
         return C, lo, hi
 
 
