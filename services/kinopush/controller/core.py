@@ -472,13 +472,8 @@ class ControllerCore:
         Ry = Rz(yaw_des)
         offsets = (Ry @ self.foot_off_cur.T).T
         hand_on_mpc = est.hand_on & r["use_hands"]
-        stance = np.ones((N, 2), bool)
-        r_p = np.zeros((N, 2, 2, 3))
-        r_h = np.zeros((N, 2, 3))
-        r_ho = np.zeros((N, 2, 3))
         theta_c = np.zeros((N, 3))
         theta_o = np.zeros((N, 3))
-        box_yaw = np.zeros(N)
         fric = np.zeros((N, 2))
         x_ref = np.zeros((N, NX))
         F_ref = np.zeros((N, 6))
@@ -496,7 +491,7 @@ class ControllerCore:
         s1 = np.arange(1, N + 1, dtype=float)[:, None]
         if not path_preview:
             PC = refs.p_c_des + (v_c * dt) * s1
-            VC = np.broadcast_to(v_c, (N, 3))
+            VC = np.repeat(v_c[None], N, axis=0)
         else:
             path = [self._path_at(t + (i + 1) * dt) for i in range(N)]
             d_path = np.array([p_i for p_i, _ in path]) - p_path
@@ -516,48 +511,43 @@ class ControllerCore:
             VC[:, :2] = [w[1][:2] for w in ws_prev]
         ydt = yaw_rate * dt
         yaw = yaw_des + ydt * s1[:, 0]
-        fh_cache = {}
-        for i in range(N):
-            st = st_of[i]
-            pc_i = PC[i]
-            for m in range(2):
-                stance[i, m] = bool(st[m])
-                if not st[m]:
-                    r_p[i, m] = est.points[m] - pc_i
+        # the foot points per stage (W): where they are now while the foot swings or has been in
+        # stance since now, else the touchdown foothold of the stance interval (from its start k)
+        stance = np.array(st_of[:N], bool)
+        P = np.repeat(est.points[None], N, axis=0)             # (N, 2, 2, 3)
+        for m in range(2):
+            planted, k = True, None
+            for i in range(N):
+                if not st_of[i][m]:
+                    planted, k = False, None
                     continue
-                if all(st_of[j][m] for j in range(i + 1)):
-                    # in stance since now: the foot's points where they are
-                    r_p[i, m] = est.points[m] - pc_i
+                if planted:
                     continue
-                # touchdown at the start of this stance interval
-                k = i
-                while k > 0 and st_of[k - 1][m]:
-                    k -= 1
-                pts = fh_cache.get((m, k))
-                if pts is None:
+                if k is None:
+                    k = i
                     t_rem = k * dt
                     pf = foothold(p_c=com, v_c=vcom, v_des=v_fh, offset=offsets[m], t_remaining=t_rem)
                     pf[:2] = clamp_foothold(pf[:2], r["foot_limit"])   # zeros: unchanged
                     fy = yaw_des + yaw_rate * t_rem
                     e = np.array([math.cos(fy), math.sin(fy), 0.0])
-                    pts = fh_cache[(m, k)] = [pf + x_pt[j] * e for j in range(2)]
-                for j in range(2):
-                    r_p[i, m, j] = pts[j] - pc_i
+                    pts = np.array([pf + x_pt[j] * e for j in range(2)])
+                P[i, m] = pts
+        r_p = P - PC[:, None, None, :]
         if path_preview and self.has_box:
             PO, VO = along_path(refs.p_o_des), VC
         else:
             PO = refs.p_o_des + (v_o_ref * dt) * s1
-            VO = np.broadcast_to(v_o_ref, (N, 3))
+            VO = np.repeat(v_o_ref[None], N, axis=0)
         PO[:, 2] = est.p_o[2]
         HC = hand_c[None, :, :] + (PO - est.p_o)[:, None, :]
-        r_h[:] = HC - PC[:, None, :]
-        r_ho[:] = HC - PO[:, None, :]
-        box_yaw[:] = box_yaw_des + ydt * s1[:, 0]
+        r_h = HC - PC[:, None, :]
+        r_ho = HC - PO[:, None, :]
+        box_yaw = box_yaw_des + ydt * s1[:, 0]
         if hand_on_mpc.any():
-            for i in range(N):
-                sp = math.hypot(VO[i, 0], VO[i, 1])
+            for i, (vx, vy) in enumerate(VO[:, :2].tolist()):
+                sp = math.hypot(vx, vy)
                 if sp > 1e-6:
-                    fric[i] = VO[i, :2] / sp
+                    fric[i] = vx / sp, vy / sp
         theta_c[:, 0], theta_c[:, 1], theta_c[:, 2] = est.rpy[0], est.rpy[1], yaw
         theta_o[:, 0], theta_o[:, 1], theta_o[:, 2] = est.rpy_o[0], est.rpy_o[1], box_yaw
         x_ref[:, 1], x_ref[:, 2] = self.pose.pitch, yaw
@@ -583,7 +573,7 @@ class ControllerCore:
             J_arm[m] = J[:3, 16 + 3 * m:19 + 3 * m]
         theta_c[0, 2] = yaw_des + wrap(est.rpy[2] - yaw_des)
         return StageData(theta_c=theta_c, theta_o=theta_o, r_h=r_h, r_ho=r_ho, r_p=r_p, box_yaw=box_yaw,
-                         fric_dir=fric, stance=stance, hand_on=np.tile(hand_on_mpc, (N, 1)), x_ref=x_ref,
+                         fric_dir=fric, stance=stance, hand_on=np.repeat(hand_on_mpc[None], N, axis=0), x_ref=x_ref,
                          F_h_ref=F_ref, J_pt=J_pt, J_arm=J_arm)
 
     def _x0(self, est: Estimate, yaw_des, box_yaw_des):
