@@ -14,11 +14,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from .model import NX, VEL_ROWS, rollout
+from .model import NX, rollout
 
 #: state rows estimated: robot omega (6:9), v (9:12); box omega_z (20), v_x, v_y (21, 22)
 ROBOT_ROWS = np.r_[6:12]
 BOX_ROWS = np.r_[20, 21, 22]
+_ALL_ROWS = np.r_[ROBOT_ROWS, BOX_ROWS]
 _LIN = np.r_[9:12, 21, 22]
 _ANG = np.r_[6:9, 20]
 
@@ -36,11 +37,9 @@ class DisturbanceObserver:
         """Update the estimate from the state measured now; returns it (27,)."""
         if self.gain > 0 and self._pred is not None:
             x_pred, was_live = self._pred
-            r = (np.asarray(x_meas)[VEL_ROWS] - x_pred[VEL_ROWS]) / self.dt
-            e = np.zeros(NX)
-            e[VEL_ROWS] = r
-            rows = ROBOT_ROWS if not (box_live and was_live) else np.r_[ROBOT_ROWS, BOX_ROWS]
-            self.c[rows] += self.gain * e[rows]
+            rows = _ALL_ROWS if box_live and was_live else ROBOT_ROWS
+            e = (np.asarray(x_meas)[rows] - x_pred[rows]) / self.dt
+            self.c[rows] += self.gain * e
         if not box_live:
             self.c[BOX_ROWS] = 0.0
         np.clip(self.c, -self.lim, self.lim, out=self.c)
