@@ -221,6 +221,9 @@ class ControllerCore:
                               for p in ("toe", "heel")])
         self._fid = {f"{s}_{p}": self.robot.frame_id(f"{s}_{p}") for s in SIDES
                      for p in ("foot", "hand", "toe", "heel")}
+        #: the frames the estimate reads: (left, right) hand and foot; toe, heel of left, right
+        self._fid_est = {k: tuple(self._fid[f"{s}_{k}"] for s in SIDES) for k in ("hand", "foot")}
+        self._fid_est["points"] = tuple(self._fid[f"{s}_{p}"] for s in SIDES for p in ("toe", "heel"))
         self.mpc = None
         self.task = None
         self.plan = None
@@ -304,11 +307,12 @@ class ControllerCore:
         robot = self.robot
         _, _, R_WB, com, vcom = state_kinematics(robot, self.data2, state)
         oMf = robot.data.oMf
-        hand = np.array([oMf[self._fid[f"{s}_hand"]].translation for s in SIDES])
-        foot = np.array([oMf[self._fid[f"{s}_foot"]].translation for s in SIDES])
-        fyaw = np.array([math.atan2(oMf[self._fid[f"{s}_foot"]].rotation[1, 0],
-                                    oMf[self._fid[f"{s}_foot"]].rotation[0, 0]) for s in SIDES])
-        pts = np.array([[oMf[self._fid[f"{s}_{p}"]].translation for p in ("toe", "heel")] for s in SIDES])
+        fid = self._fid_est
+        hand = np.array([oMf[i].translation for i in fid["hand"]])
+        foot = np.array([oMf[i].translation for i in fid["foot"]])
+        R_foot = [oMf[i].rotation for i in fid["foot"]]
+        fyaw = np.array([math.atan2(R[1, 0], R[0, 0]) for R in R_foot])
+        pts = np.array([oMf[i].translation for i in fid["points"]]).reshape(2, 2, 3)
         if self.has_box:
             p_o = np.array(state.p_WO)
             rpy_o = rpy_from_R(R_from_quat_wxyz(state.quat_WO_wxyz))
