@@ -190,7 +190,8 @@ class LocoManipMPC:
             ct = 1.0 / float(lim(np.array([P.mean()]))[0])
             P *= ct
             c *= ct
-        self._scale = (D, E, c, E[self._A_rows] * D[self._A_cols])
+        # with the products the updates apply: Ax, q, the dual (scaled -> unscaled)
+        self._scale = (D, E, c, E[self._A_rows] * D[self._A_cols], c * D, c / E, E / c)
 
     def _expand(self, z):
         U = np.zeros((self.N, NU))
@@ -222,8 +223,8 @@ class LocoManipMPC:
         Ax, q, lo, hi = self.build(x0, sd, I_c_world=I_c_world, tau_offset=tau_offset)
         if self._scale is None:
             self._equilibrate(Ax)
-        D, E, c, fA = self._scale
-        Ax, q, lo, hi = Ax * fA, (c * D) * q, E * lo, E * hi
+        D, E, c, fA, cD, c_E, E_c = self._scale
+        Ax, q, lo, hi = Ax * fA, cD * q, E * lo, E * hi
         t1 = time.perf_counter()
         try:
             if self.solver is None:
@@ -239,7 +240,7 @@ class LocoManipMPC:
                     x = self.prev_x.reshape(self.N, self.nv)
                     y = self.prev_y.reshape(self.N, self.nrl)
                     self.solver.warm_start(x=np.concatenate([x[1:].ravel(), x[-1]]) / D,
-                                           y=np.concatenate([y[1:].ravel(), y[-1]]) * (c / E))
+                                           y=np.concatenate([y[1:].ravel(), y[-1]]) * c_E)
             res = self.solver.solve(raise_error=False)
             n_iter = res.info.iter
             prev_polished, self.last_polished = self.last_polished, res.info.status_polish == 1
@@ -261,7 +262,7 @@ class LocoManipMPC:
             self.last_status, self.last_iter = f"data error {exc}", 0
         U = None
         if ok:
-            self.prev_x, self.prev_y = res.x * D, res.y * (E / c)
+            self.prev_x, self.prev_y = res.x * D, res.y * E_c
             U = self._expand(self.prev_x.reshape(self.N, self.nv)[:, :self.nus].ravel())
         self.prev_ok = U is not None
         if self.prev_ok:
