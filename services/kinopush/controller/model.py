@@ -460,9 +460,10 @@ def rollout(x0, A, Bv, U, dt: float, c_acc=None) -> np.ndarray:
     X = np.empty((len(A), NX))
     x = np.asarray(x0, float)
     c = stage_acc(c_acc, len(A))
+    BU = (Bv @ U[:, :, None])[:, :, 0]          # Bv[i] @ U[i] of every stage in one call
     for i in range(len(A)):
         dx = A[i] @ x + c[i]
-        dx[VEL_ROWS] += Bv[i] @ U[i]
+        dx[VEL_ROWS] += BU[i]
         x = x + dt * dx
         X[i] = x
     return X
