@@ -171,7 +171,10 @@ def _bench_run(a, lat) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(a.repeat):
             ip = run_inprocess(base, run_dir=Path(tmp) / f"ip{i}")
+            # start-up: the wall time outside the steady loop (cores, imports on first use, the
+            # pose plan, tick 0); the run's RTF counts it, the steady RTF does not
             ip_runs.append({"rtf": ip.rtf, "tick_ms": ip.loop_s / max(1, ip.ticks - 1) * 1e3,
+                            "startup_s": ip.wall_s - ip.loop_s, "wall_s": ip.wall_s,
                             "timings": ip.timings})
             for c in couplings:
                 sc = base.with_overrides(run={"coupling": c})
@@ -202,6 +205,8 @@ def _bench_run(a, lat) -> int:
         "round_trip_ms": {"before": rtt[0], "after": rtt[1], "median": rt_ms, "with_tick_gaps": rt_gap},
         "inprocess": {"rtf": float(np.median([r["rtf"] for r in ip_runs])), "tick_ms": ip_tick,
                       "rtf_steady": base.plant.dt * 1e3 / ip_tick,
+                      "startup_s": float(np.median([r["startup_s"] for r in ip_runs])),
+                      "wall_s": float(np.median([r["wall_s"] for r in ip_runs])),
                       "per_tick_ms": {"plant": t["plant"]["median_ms"], "mapper": t["mapper"]["median_ms"],
                                       "controller": t["controller"]["median_ms"] / dec},
                       "core_ms": t},
@@ -233,6 +238,8 @@ def _bench_run(a, lat) -> int:
     ipo = out["inprocess"]
     print(f"  in-process runner        RTF {ipo['rtf']:6.2f}x   steady {ipo['rtf_steady']:6.2f}x   "
           f"tick {ip_tick:.4f} ms   (target >= 6x)")
+    print(f"      start-up {ipo['startup_s']:.3f} s of the run's {ipo['wall_s']:.3f} s wall time (cores, "
+          f"imports on first use, the pose plan; counted in the RTF, not in the steady RTF)")
     pt = ipo["per_tick_ms"]
     print(f"      per tick: plant {pt['plant']:.4f} ms, mapper {pt['mapper']:.4f} ms, controller "
           f"{pt['controller']:.4f} ms ({t['controller']['median_ms']:.3f} ms at 1/{dec})")
