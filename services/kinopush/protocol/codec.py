@@ -32,6 +32,7 @@ from .manifest import load_manifest
 
 MAGIC = b"KPSH"
 NAMESPACE = "kinopush"
+_F8 = np.dtype("<f8")
 _SCALAR = {"u8": "B", "u16": "H", "u32": "I", "u64": "Q", "i32": "i", "f64": "d"}
 
 
@@ -121,6 +122,29 @@ class MessageType:
         self._plans = [self._plan(kind, st, flist) for kind, st, flist in self._segments]
         self._dplans = [(k, st.size if st is not None else 0, dec if k == "fixed" else (enc, dec))
                         for (k, enc, dec), (_k, st, _f) in zip(self._plans, self._segments)]
+        self._eplan = self._encode_plan()
+        # without strings and variable arrays the body length is a constant (encode checks
+        # every array's length), so the header and length field are one prebuilt prefix
+        self._prefix = None if any(k != "fixed" for k, _s, _f in self._segments) else (
+            self.header + struct.pack("<I", sum(st.size for _k, st, _f in self._segments)))
+
+    def _encode_plan(self):
+        """Encoding ops in field order: ("a", name, count) an f64[N] array, ("s", Struct,
+        ((name, is_float), ...)) a run of consecutive scalars packed at once, and the
+        segments' own ("str", ...) and ("varray", ...)."""
+        ops = []
+        for kind, enc, _dec in self._plans:
+            if kind != "fixed":
+                ops.append((kind, enc, _dec))
+                continue
+            for name, count, sc, is_float in enc:
+                if count:
+                    ops.append(("a", name, count))
+                elif ops and ops[-1][0] == "s":
+                    ops[-1] = ("s", ops[-1][1] + sc.format[1:], ops[-1][2] + ((name, is_float),))
+                else:
+                    ops.append(("s", sc.format, ((name, is_float),)))
+        return [(k, struct.Struct(a), b) if k == "s" else (k, a, b) for k, a, b in ops]
 
     @staticmethod
     def _plan(kind, st, flist):
@@ -198,29 +222,30 @@ class MessageType:
 
     # -- codec --------------------------------------------------------------------------
     def encode(self, msg: Message) -> bytes:
-        parts = [self.header, b""]
+        prefix = self._prefix
+        parts = [self.header, b""] if prefix is None else [prefix]
         d = msg.__dict__
-        for kind, enc, dec in self._plans:
-            if kind == "str":
-                b = d[enc] if dec else d[enc].encode("utf-8")  # (dec: a bytes field)
-                parts.append(struct.pack("<I", len(b)))
-                parts.append(b)
-                continue
-            if kind == "varray":
-                a = np.asarray(d[enc], dtype="<f8").reshape(-1)
-                parts.append(struct.pack("<I", a.size))
-                parts.append(a.tobytes())
-                continue
-            for name, count, sc, is_float in enc:
-                v = d[name]
-                if count:
-                    a = np.asarray(v, dtype="<f8")
-                    if a.size != count:
-                        raise ValueError(f"{self.name}.{name}: expected {count} values")
-                    parts.append(a.tobytes())  # C order == reshape(-1)
-                else:
-                    parts.append(sc.pack(float(v) if is_float else int(v)))
-        parts[1] = struct.pack("<I", sum(map(len, parts)) - self._header_len)
+        for kind, a, b in self._eplan:
+            if kind == "a":  # a, b: name, count
+                v = d[a]
+                # a float64 ndarray is written as it is (what asarray would return)
+                if v.__class__ is not np.ndarray or v.dtype is not _F8:
+                    v = np.asarray(v, dtype="<f8")
+                if v.size != b:
+                    raise ValueError(f"{self.name}.{a}: expected {b} values")
+                parts.append(v.tobytes())  # C order == reshape(-1)
+            elif kind == "s":  # a, b: Struct, ((name, is_float), ...)
+                parts.append(a.pack(*[float(d[n]) if f else int(d[n]) for n, f in b]))
+            elif kind == "str":  # a, b: name, is a bytes field
+                v = d[a] if b else d[a].encode("utf-8")
+                parts.append(struct.pack("<I", len(v)))
+                parts.append(v)
+            else:  # "varray"; a: name
+                v = np.asarray(d[a], dtype="<f8").reshape(-1)
+                parts.append(struct.pack("<I", v.size))
+                parts.append(v.tobytes())
+        if prefix is None:
+            parts[1] = struct.pack("<I", sum(map(len, parts)) - self._header_len)
         return b"".join(parts)
 
     def decode(self, data: bytes | bytearray | memoryview) -> Message:
