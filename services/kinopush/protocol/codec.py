@@ -120,13 +120,33 @@ class MessageType:
         self._make_plan = [(f.name, f.kind, f.count, f.is_float, f.fmt) for f in self.fields]
         self._header_len = len(self.header)
         self._plans = [self._plan(kind, st, flist) for kind, st, flist in self._segments]
-        self._dplans = [(k, st.size if st is not None else 0, dec if k == "fixed" else (enc, dec))
+        self._dplans = [(k, st.size if st is not None else 0,
+                         self._decode_ops(dec) if k == "fixed" else (enc, dec))
                         for (k, enc, dec), (_k, st, _f) in zip(self._plans, self._segments)]
         self._eplan = self._encode_plan()
         # without strings and variable arrays the body length is a constant (encode checks
         # every array's length), so the header and length field are one prebuilt prefix
         self._prefix = None if any(k != "fixed" for k, _s, _f in self._segments) else (
             self.header + struct.pack("<I", sum(st.size for _k, st, _f in self._segments)))
+
+    @staticmethod
+    def _decode_ops(dec):
+        """A fixed segment's decoding ops: ("int", Struct, name); ("f64", n_values, members,
+        [(name, slice of an array or None, index)]) a run holding an array (one copied block
+        its arrays are views of); ("fsc", Struct, names) a run of f64 scalars only (struct
+        gives the Python floats without a numpy block)."""
+        ops = []
+        for op in dec:
+            if op[0] == "int":
+                ops.append(op)
+                continue
+            _, n, members = op
+            if any(count for _name, count, _start in members):
+                ops.append(("f64", n, members, [(name, slice(start, start + count) if count else None, start)
+                                                for name, count, start in members]))
+            else:
+                ops.append(("fsc", struct.Struct(f"<{n}d"), [name for name, _c, _s in members]))
+        return ops
 
     def _encode_plan(self):
         """Encoding ops in field order: ("a", name, count) an f64[N] array, ("s", Struct,
@@ -292,7 +312,16 @@ class MessageType:
                     out[op[2]] = op[1].unpack_from(data, off)[0]
                     off += op[1].size
                     continue
-                _, n, members = op
+                if op[0] == "fsc":
+                    _, st, names = op
+                    for name, v in zip(names, st.unpack_from(data, off)):
+                        if not math.isfinite(v):
+                            raise DecodeError("non_finite", f"{self.name}.{name} holds NaN/inf",
+                                              schema=self.schema)
+                        out[name] = v
+                    off += st.size
+                    continue
+                _, n, members, views = op
                 # a writable native float64 copy; arrays are views of it (as make() builds)
                 arr = np.frombuffer(data, dtype="<f8", count=n, offset=off).astype(np.float64)
                 off += 8 * n
@@ -303,8 +332,8 @@ class MessageType:
                            if not np.isfinite(arr[start:start + max(count, 1)]).all()]
                     raise DecodeError("non_finite", f"{self.name}.{bad[0]} holds NaN/inf",
                                       schema=self.schema)
-                for name, count, start in members:
-                    out[name] = arr[start:start + count] if count else float(arr[start])
+                for name, sl, i in views:
+                    out[name] = arr[sl] if sl is not None else float(arr[i])
         if off != len(data):
             raise DecodeError("trailing_bytes", f"{len(data) - off} bytes left over", schema=self.schema)
         if self.name == "FrameLog":  # its bytes must split into frames (each is checked on its key)
