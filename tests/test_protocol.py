@@ -217,3 +217,25 @@ def test_protobuf_schema_follows_the_manifest():
     for name, mt in TYPES.items():
         assert [fd.name for fd in by_name[name].field] == [x.name for x in mt.fields]
     assert "repeated double tau = 6;" in proto_file() and "bytes frames = 1;" in proto_file()
+
+
+def test_scalar_only_f64_runs_and_non_float64_arrays():
+    """MpcWrench.solve_time_s sits between integer fields (an f64 run without an array):
+    it decodes to a Python float and a NaN there is rejected naming it; an array given as a
+    list, float32 or 2-D array of the declared size encodes as its float64 values."""
+    mt = TYPES["MpcWrench"]
+    msg = mt.make(tick=3, solve_time_s=-0.0, qp_status=-2, plan_seq=2**32 - 1)
+    back = decode(msg.encode())
+    assert type(back.solve_time_s) is float and math.copysign(1, back.solve_time_s) == -1
+    assert (back.qp_status, back.plan_seq) == (-2, 2**32 - 1)
+    msg.solve_time_s = math.nan
+    with pytest.raises(DecodeError) as e:
+        decode(msg.encode())
+    assert e.value.reason == "non_finite" and "solve_time_s" in str(e.value)
+    jc = TYPES["JointCommand"]
+    tau = np.arange(16) * 0.25 - 2.0  # exact in float32
+    ref = jc.make(tick=1, tau=tau).encode()
+    for alt in (tau.tolist(), tau.astype(np.float32), tau.reshape(4, 4)):
+        m = jc.make(tick=1, tau=tau)
+        m.tau = alt
+        assert m.encode() == ref
