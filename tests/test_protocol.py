@@ -220,18 +220,19 @@ def test_protobuf_schema_follows_the_manifest():
 
 
 def test_scalar_only_f64_runs_and_non_float64_arrays():
-    """MpcWrench.solve_time_s sits between integer fields (an f64 run without an array):
-    it decodes to a Python float and a NaN there is rejected naming it; an array given as a
-    list, float32 or 2-D array of the declared size encodes as its float64 values."""
-    mt = TYPES["MpcWrench"]
-    msg = mt.make(tick=3, solve_time_s=-0.0, qp_status=-2, plan_seq=2**32 - 1)
+    """RunSpec's friction parameters (mu_static, v_stribeck, c_viscous) are an f64 run without an
+    array, between integer fields: they decode to Python floats (the sign of -0.0 kept) and a
+    NaN among them is rejected naming it; an array given as a list, float32 or 2-D array of the
+    declared size encodes as its float64 values."""
+    mt = TYPES["RunSpec"]
+    msg = mt.make(mu_static=-0.0, v_stribeck=0.01, c_viscous=2.5)
     back = decode(msg.encode())
-    assert type(back.solve_time_s) is float and math.copysign(1, back.solve_time_s) == -1
-    assert (back.qp_status, back.plan_seq) == (-2, 2**32 - 1)
-    msg.solve_time_s = math.nan
+    assert [type(getattr(back, f)) for f in ("mu_static", "v_stribeck", "c_viscous")] == [float] * 3
+    assert math.copysign(1, back.mu_static) == -1 and (back.v_stribeck, back.c_viscous) == (0.01, 2.5)
+    msg.v_stribeck = math.nan
     with pytest.raises(DecodeError) as e:
         decode(msg.encode())
-    assert e.value.reason == "non_finite" and "solve_time_s" in str(e.value)
+    assert e.value.reason == "non_finite" and "v_stribeck" in str(e.value)
     jc = TYPES["JointCommand"]
     tau = np.arange(16) * 0.25 - 2.0  # exact in float32
     ref = jc.make(tick=1, tau=tau).encode()
