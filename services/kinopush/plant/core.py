@@ -358,7 +358,7 @@ class PlantCore:
                     f_t[:, 2] = 0.0
                     f_fric = f_t.sum(0)
                     r = d.contact.pos[idx] - d.xipos[self.box_body]
-                    # r x f_t per contact, as np.cross computes it (its setup costs ~20x this)
+                    # r x f_t per contact, with the arithmetic np.cross uses (without its per-call setup)
                     m_fric = np.stack((r[:, 1] * f_t[:, 2] - r[:, 2] * f_t[:, 1],
                                        r[:, 2] * f_t[:, 0] - r[:, 0] * f_t[:, 2],
                                        r[:, 0] * f_t[:, 1] - r[:, 1] * f_t[:, 0]), axis=1).sum(0)
