@@ -19,6 +19,12 @@ MAX_STEP = 0.22   # m, max foothold offset from the predicted CoM (horizontal)
 _MAX_STEP2_SURE = MAX_STEP * MAX_STEP * (1.0 - 1e-9)
 
 
+def norm(v) -> float:
+    """Euclidean norm of a 1-D float array: np.linalg.norm's arithmetic for a vector (the square
+    root of v . v, so the same bits), without its dispatch."""
+    return math.sqrt(v.dot(v))
+
+
 def gait_start_time(t_start: float, ctrl_dt: float) -> float:
     return math.ceil(t_start / ctrl_dt - 1e-9) * ctrl_dt
 
@@ -67,7 +73,7 @@ def foothold_xy(c_x: float, c_y: float, v_x: float, v_y: float, v_des_xy, offset
     # bits); clearly below it the step is not clipped however either sum is rounded
     if d_x * d_x + d_y * d_y >= _MAX_STEP2_SURE:
         d = np.array([d_x, d_y])
-        n = math.sqrt(d.dot(d))  # == np.linalg.norm(d) (its code for a vector)
+        n = norm(d)
         if n > MAX_STEP:
             s_x = o_x + d[0] * MAX_STEP / n
             s_y = o_y + d[1] * MAX_STEP / n

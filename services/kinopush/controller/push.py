@@ -42,6 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from kinopush.controller.gait import norm
 from kinopush.robot import Rz
 
 
@@ -60,12 +61,6 @@ TOE_REACH = 0.10
 BOX_BEHIND = 0.01
 
 
-def _norm(v) -> float:
-    """Euclidean norm of a 1-D array: np.linalg.norm's arithmetic (sqrt of v . v), without its
-    dispatch."""
-    return math.sqrt(v.dot(v))
-
-
 def bound_box_reference(p_ref, p_box, n, *, lead: float) -> np.ndarray:
     """The box position reference (2,) (W, m) kept near the measured box ``p_box``: along the push
     direction ``n`` (unit, horizontal) at most ``lead`` ahead and ``BOX_BEHIND`` behind it; across
@@ -75,7 +70,7 @@ def bound_box_reference(p_ref, p_box, n, *, lead: float) -> np.ndarray:
     e = np.asarray(p_ref, float) - p_box
     e_n = float(e @ n)
     e_t = e - e_n * n
-    nt = _norm(e_t)
+    nt = norm(e_t)
     if nt > lead:
         e_t *= lead / nt
     return p_box + min(max(e_n, -BOX_BEHIND), lead) * n + e_t
@@ -143,7 +138,7 @@ class PushMachine:
             out[2] = max(float(p_hand[2]), float(p_face[2]))
             return out
         d = p_hand - p_face
-        if _norm(d - float(d @ n_o) * n_o) > 0.02:
+        if norm(d - float(d @ n_o) * n_o) > 0.02:
             return behind
         return p_face + self.P.preload * n_o
 
@@ -179,7 +174,7 @@ class PushMachine:
             e_fwd = float(e @ n_o[:2])
             # a box faster than commanded that both hands still push is being pushed too hard,
             # not lost: the MPC's box model brings it back
-            got_away = (e_fwd > P.v_slip or _norm(e - e_fwd * n_o[:2]) > P.v_slip_lat) \
+            got_away = (e_fwd > P.v_slip or norm(e - e_fwd * n_o[:2]) > P.v_slip_lat) \
                 and not hand_on.all()
             if got_away or (self.t_lost is not None and t - self.t_lost >= P.t_lost - 1e-9):
                 self._go(PushState.RECOVER, t)
@@ -195,7 +190,7 @@ class PushMachine:
                     # mu_g g); APPROACH once the plan is in
                     v = v_o[:2]
                     p_rest = p_o.copy()
-                    p_rest[:2] += v * _norm(v) / (2 * max(mu_ground, 0.05) * 9.81)
+                    p_rest[:2] += v * norm(v) / (2 * max(mu_ground, 0.05) * 9.81)
                     self.replan_request = (p_rest, float(yaw_o))
                     self.replan_pending = True
                 else:
@@ -210,7 +205,7 @@ class PushMachine:
         # (no limit, zeros: excess 0); the lean then moves it onto the pose
         stop = target.copy()
         n2 = foot_limit[:2]
-        if _norm(n2) > 0:
+        if norm(n2) > 0:
             capture = P.v_contact * math.sqrt(max(float(com[2]), 0.1) / 9.81)   # CoM height over the (flat) floor
             excess = float(n2 @ target[:2]) + self._front_foot(n2, yaw_o) + capture - float(foot_limit[2])
             if excess > 0:
@@ -218,7 +213,7 @@ class PushMachine:
         if self.state == PushState.APPROACH:
             target = stop
             d = target[:2] - refs.p_c_des[:2]
-            nd = _norm(d)
+            nd = norm(d)
             if nd > 1e-9:
                 # the reference speed along d: v_approach, bounded across the heading
                 e = d / nd
@@ -232,15 +227,15 @@ class PushMachine:
             hands = hand_face - P.pre_gap * n_o
             if self.reapproach:
                 # far from the face: hands at their pose location relative to the CoM
-                far = _norm(com[:2] - target[:2])
+                far = norm(com[:2] - target[:2])
                 b = float(np.clip((far - 0.05) / 0.1, 0.0, 1.0))
-                if _norm(v_o[:2]) > 0.05:
+                if norm(v_o[:2]) > 0.05:
                     b = 1.0   # the box is still sliding: keep the hands off it
                 hands = (1 - b) * hands + b * (hands_rel_com - P.pre_gap * n_o)
             refs.p_o_des = p_o.copy()
-            box_still = not self.reapproach or _norm(v_o[:2]) < 0.05
-            slow = _norm(vcom[:2]) < P.v_contact
-            if nd < 0.005 and _norm(com[:2] - target[:2]) < 0.06 and box_still and slow:
+            box_still = not self.reapproach or norm(v_o[:2]) < 0.05
+            slow = norm(vcom[:2]) < P.v_contact
+            if nd < 0.005 and norm(com[:2] - target[:2]) < 0.06 and box_still and slow:
                 self._go(PushState.CONTACT, t)
         elif self.state in (PushState.CONTACT, PushState.LEAN):
             s = min(1.0, (t - self.t_enter if self.state == PushState.CONTACT else P.t_contact) / P.t_contact)
@@ -261,7 +256,7 @@ class PushMachine:
             foot_off = pose.foot_off
             # the commanded speed reached at a_push from the push's start: a step asks the hands
             # for an impulse while the box still sticks, and the robot pitches into it
-            sp = _norm(v_des[:2])
+            sp = norm(v_des[:2])
             ramp = 1.0 if sp < 1e-9 else min(1.0, (t - self.t_enter) * P.a_push / sp)
             v_c_ref = ramp * v_des
             v_o_ref = ramp * v_des

@@ -24,7 +24,7 @@ import math
 import numpy as np
 import pinocchio as pin
 
-from kinopush.controller.gait import SWING_TIME, clamp_foothold_xy, foothold_xy, swing_point_lists
+from kinopush.controller.gait import SWING_TIME, clamp_foothold_xy, foothold_xy, norm, swing_point_lists
 from kinopush.mapper.motor import JointPD, torque_command
 from kinopush.models import NJ
 from kinopush.robot import PinRobot, Rz
@@ -216,7 +216,7 @@ class MapperCore:
             e_p = [dx - hx, dy - hy, dz - hz]
             Fpd = np.array([kp_h * e_p[0] - kd_h * vx, kp_h * e_p[1] - kd_h * vy,
                             kp_h * e_p[2] - kd_h * vz])
-            npd = math.sqrt(Fpd.dot(Fpd))  # == np.linalg.norm(Fpd) (its code for a vector)
+            npd = norm(Fpd)
             if npd > f_max:  # unreachable targets must not yank the trunk
                 Fpd *= f_max / npd
             nrm = wt.hand_normal[n]
