@@ -545,6 +545,8 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="benchmarks: run | plan | mpc | fmu | record | trace | soak", add_help=False)
     b.add_argument("what", choices=("run", "plan", "mpc", "fmu", "record", "trace", "soak"))
     sub.add_parser("report", help="run the scenarios and print the outcome table", add_help=False)
+    sub.add_parser("fingerprint", help="SHA-256 of every frame of an in-process run: equal in two checkouts "
+                   "when a change kept the arithmetic (see kinopush fingerprint --help)", add_help=False)
     sub.add_parser("sweep", help="seeded sweep of pushing setups over the paper's object ranges, "
                    "success table (see kinopush sweep --help)", add_help=False)
     sub.add_parser("robustness", help="controller robustness grids: disturbance | turn | neighbours | walk "
@@ -567,6 +569,9 @@ def _dispatch(argv: list[str]) -> int:
     if argv and argv[0] == "report":
         from kinopush.controller.report import main_report
         return main_report(argv[1:])
+    if argv and argv[0] == "fingerprint":
+        from kinopush.fingerprint import main_fingerprint
+        return main_fingerprint(argv[1:])
     if argv and argv[0] == "sweep":
         from kinopush.sweep import main_sweep
         return main_sweep(argv[1:])
