@@ -431,6 +431,23 @@ def cmd_validate(args) -> int:
     return EXIT_OK
 
 
+def cmd_fingerprint(args) -> int:
+    from kinopush.fingerprint import fingerprint, print_fingerprint
+    from kinopush.runner import run_inprocess
+
+    o = _overrides(args, with_name=False)
+    if args.mapper_command:
+        o["mapper"] = {"command": args.mapper_command}
+    sc = _load(args.scenario, o)
+    fp = fingerprint(run_inprocess(sc))
+    if args.json:
+        print(json.dumps({"scenario": sc.run.name, "duration_s": sc.run.duration, "coupling": sc.run.coupling,
+                          "mapper_command": sc.mapper.command, **fp}, indent=2))
+    else:
+        print_fingerprint(fp, sc)
+    return EXIT_OK
+
+
 def cmd_bench(args, rest) -> int:
     if args.what == "plan":
         from kinopush.planner.cli import main_bench
@@ -545,8 +562,13 @@ def build_parser() -> argparse.ArgumentParser:
     b = sub.add_parser("bench", help="benchmarks: run | plan | mpc | fmu | record | trace | soak", add_help=False)
     b.add_argument("what", choices=("run", "plan", "mpc", "fmu", "record", "trace", "soak"))
     sub.add_parser("report", help="run the scenarios and print the outcome table", add_help=False)
-    sub.add_parser("fingerprint", help="SHA-256 of every frame of an in-process run: equal in two checkouts "
-                   "when a change kept the arithmetic (see kinopush fingerprint --help)", add_help=False)
+    fp = sub.add_parser("fingerprint", help="SHA-256 of every frame of an in-process run (wall-clock fields "
+                        "zeroed): equal in two checkouts when a change kept the arithmetic")
+    fp.add_argument("scenario", help="scenario file or shipped name")
+    fp.add_argument("--duration", type=float, help="override run.duration, s")
+    fp.add_argument("--coupling", choices=COUPLINGS, help="override run.coupling")
+    fp.add_argument("--mapper-command", choices=["torque", "motor_pd"], help="override mapper.command")
+    fp.add_argument("--json", action="store_true", help="print the fingerprint as JSON")
     sub.add_parser("sweep", help="seeded sweep of pushing setups over the paper's object ranges, "
                    "success table (see kinopush sweep --help)", add_help=False)
     sub.add_parser("robustness", help="controller robustness grids: disturbance | turn | neighbours | walk "
@@ -569,9 +591,6 @@ def _dispatch(argv: list[str]) -> int:
     if argv and argv[0] == "report":
         from kinopush.controller.report import main_report
         return main_report(argv[1:])
-    if argv and argv[0] == "fingerprint":
-        from kinopush.fingerprint import main_fingerprint
-        return main_fingerprint(argv[1:])
     if argv and argv[0] == "sweep":
         from kinopush.sweep import main_sweep
         return main_sweep(argv[1:])
@@ -593,6 +612,7 @@ def _dispatch(argv: list[str]) -> int:
     args = p.parse_args(argv)
     return {"run": cmd_run, "service": cmd_service, "echo": cmd_echo, "keys": cmd_keys, "router": cmd_router,
             "validate": cmd_validate, "supervise": cmd_supervise, "recover": cmd_recover,
+            "fingerprint": cmd_fingerprint,
             "secure": cmd_secure}[args.cmd](args)
 
 

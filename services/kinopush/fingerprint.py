@@ -12,10 +12,8 @@ simulation (:data:`WALL_CLOCK_FIELDS`), are zeroed first.
 """
 from __future__ import annotations
 
-import argparse
 import copy
 import hashlib
-import json
 
 #: message type -> its fields holding wall-clock durations (s): not part of the trajectory
 WALL_CLOCK_FIELDS = {"PlantDiag": ("step_wall_s",), "MpcWrench": ("solve_time_s",)}
@@ -42,41 +40,10 @@ def fingerprint(result) -> dict:
     return {"frames": counts, "sha256": digests}
 
 
-def main_fingerprint(argv=None) -> int:
-    """``kinopush fingerprint SCENARIO [--duration S] [--coupling C] [--mapper-command M] [--json]``."""
-    from kinopush.runner import run_inprocess
-    from kinopush.scenario import COUPLINGS, load_scenario
-
-    ap = argparse.ArgumentParser(
-        prog="kinopush fingerprint",
-        description="SHA-256 of every frame of an in-process run (wall-clock fields zeroed): equal "
-                    "in two checkouts when a change kept the arithmetic")
-    ap.add_argument("scenario", help="scenario file or shipped name")
-    ap.add_argument("--duration", type=float, default=None, help="override run.duration, s")
-    ap.add_argument("--coupling", choices=list(COUPLINGS), default=None, help="override run.coupling")
-    ap.add_argument("--mapper-command", choices=["torque", "motor_pd"], default=None,
-                    help="override mapper.command")
-    ap.add_argument("--json", action="store_true", help="print the fingerprint as JSON")
-    a = ap.parse_args(argv)
-    over: dict = {}
-    if a.duration is not None:
-        over.setdefault("run", {})["duration"] = a.duration
-    if a.coupling is not None:
-        over.setdefault("run", {})["coupling"] = a.coupling
-    if a.mapper_command is not None:
-        over["mapper"] = {"command": a.mapper_command}
-    sc = load_scenario(a.scenario)
-    if over:
-        sc = sc.with_overrides(**over)   # out of range: ScenarioError naming the field (exit 2)
-    fp = fingerprint(run_inprocess(sc))
-    fp.update(scenario=sc.run.name, duration_s=sc.run.duration, coupling=sc.run.coupling,
-              mapper_command=sc.mapper.command)
-    if a.json:
-        print(json.dumps(fp, indent=2))
-        return 0
+def print_fingerprint(fp: dict, sc) -> None:
+    """The fingerprint of a run of ``sc`` as lines: each stream's frame count and digest."""
     print(f"fingerprint: {sc.run.name}, {sc.run.duration:g} s, coupling {sc.run.coupling}, "
           f"mapper.command {sc.mapper.command} (in-process; wall-clock fields zeroed)")
     for n in STREAMS:
         print(f"  {n:<9s} {fp['frames'][n]:7d} frames  {fp['sha256'][n]}")
     print(f"  {'all':<9s} {'':14s} {fp['sha256']['all']}")
-    return 0
