@@ -3,7 +3,9 @@ Recorder writes (every message, the same channels, times and sequence numbers), 
 are never silent: a killed or failing child raises naming the run directory, an unfinished file
 stays incomplete; Ctrl-C does not reach it; a parent that vanishes leaves a finished file."""
 import json
+import mmap
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -13,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from kinopush import recorder_process
-from kinopush.recorder_process import RecorderProcess, RecorderProcessError
+from kinopush.recorder_process import Ring, RingError, RecorderProcess, RecorderProcessError
 from kinopush.recording import _scan, read_recording
 from kinopush.runner import make_cores, run_inprocess
 from kinopush.scenario import load_scenario
@@ -151,11 +153,9 @@ import os, signal, sys
 from kinopush.recorder_process import RecorderProcess
 from kinopush.runner import _T
 from kinopush.scenario import load_scenario
-rec = RecorderProcess(sys.argv[1], scenario=load_scenario(sys.argv[2]), metadata={}, batch=1)
-for k in range(10):
+rec = RecorderProcess(sys.argv[1], scenario=load_scenario(sys.argv[2]), metadata={})
+for k in range(10):   # each in the shared ring when write_message returns
     rec.write_message("kinopush/stand/mapper/plan_request", _T["PlanRequest"].make(seq=k, tick=k), sim_time_s=k * 1e-3)
-rec._queue.put(None)
-rec._feeder.join()   # every batch is in the socket
 os.kill(os.getpid(), signal.SIGKILL)
 '''
 
@@ -177,7 +177,7 @@ def test_a_parent_that_vanishes_leaves_a_finished_recording(tmp_path):
 
 def test_a_stuck_recorder_process_is_killed_at_close_and_named(tmp_path):
     sc = load_scenario(STAND).with_overrides(run={"duration": 0.05})
-    rec = RecorderProcess(tmp_path / "r", scenario=sc, metadata={}, batch=1, close_timeout_s=0.5)
+    rec = RecorderProcess(tmp_path / "r", scenario=sc, metadata={}, close_timeout_s=0.5)
     _p, _c, _m, plant = make_cores(sc)
     rec.write_message(f"kinopush/{sc.run.name}/plant/state", plant.reset().state, sim_time_s=0.0)
     os.kill(rec.pid, signal.SIGSTOP)   # alive, but it takes nothing more
@@ -191,3 +191,101 @@ def test_a_stuck_recorder_process_is_killed_at_close_and_named(tmp_path):
             os.kill(rec.pid, signal.SIGKILL)
         except ProcessLookupError:
             pass
+
+
+def _ring(capacity=4096, **kw):
+    mem = mmap.mmap(-1, Ring.size(capacity))
+    return Ring(mem, capacity, **kw), Ring(mem, capacity, **kw)
+
+
+def test_the_ring_gives_back_every_record_in_order_across_its_end():
+    writer, reader = _ring()
+    rng = random.Random(7)
+    sent, got = [], []
+    for _ in range(3000):
+        body = rng.randbytes(rng.randrange(0, 1500))
+        while not writer.put(body):   # full: the reader makes room
+            got.append(reader.get())
+        sent.append(body)
+        if rng.random() < 0.3 and (b := reader.get()) is not None:
+            got.append(b)
+    while (b := reader.get()) is not None:
+        got.append(b)
+    assert got == sent
+    assert writer.head == reader.tail > 100 * writer.capacity   # wrapped many times
+
+
+def test_a_full_ring_refuses_a_record_and_writes_nothing():
+    writer, reader = _ring()
+    while writer.put(b"x" * 1000):
+        pass
+    head = writer.head
+    assert not writer.put(b"y" * 1000) and writer.head == head
+    assert reader.get() == b"x" * 1000 and writer.put(b"y" * 1000)
+    with pytest.raises(ValueError, match="record: 4081 bytes; a ring of 4096 bytes takes at most 4080"):
+        writer.put(bytes(4081))
+    with pytest.raises(ValueError, match="capacity: 4100 bytes; it must be a multiple of 16, >= 4096"):
+        Ring(mmap.mmap(-1, Ring.size(4100)), 4100)
+
+
+def test_a_torn_record_is_waited_for_then_an_error_never_taken():
+    """A record whose bytes do not check out (as a weakly ordered CPU may show the writer's
+    stores) is not taken: the reader waits, then raises naming its position."""
+    writer, reader = _ring(retry_s=0.0)
+    writer.put(b"first")
+    writer.put(b"second record")
+    assert reader.get() == b"first"
+    at = Ring.DATA + reader.tail + 16
+    writer.buf[at] ^= 0x01   # one bit of the second record's body
+    assert reader.get() is None   # not yet: it may still be arriving
+    with pytest.raises(RingError, match=rf"stream byte {reader.tail} .* stayed unreadable") as e:
+        reader.get()
+    assert e.value.position == reader.tail == 32
+    writer.buf[at] ^= 0x01   # its bytes arrive: taken
+    assert reader.get() == b"second record"
+
+
+def test_an_old_record_at_the_same_place_is_not_taken_for_a_new_one():
+    writer, reader = _ring(retry_s=0.0)
+    n = 0
+    while writer.head < writer.capacity:   # one lap, read as it goes
+        writer.put(b"lap one %d" % n)
+        assert reader.get() == b"lap one %d" % n
+        n += 1
+    # the writer's next head, stored before its record (out of order): the bytes there are a
+    # record of the first lap, complete and with a good CRC, at the wrong position
+    Ring._U64.pack_into(writer.buf, Ring.HEAD, writer.head + 32)
+    assert reader.get() is None
+    with pytest.raises(RingError, match="position field"):
+        reader.get()
+
+
+def test_a_ring_smaller_than_the_run_is_written_in_full(tmp_path):
+    """The parent waits for room while the child is still starting or behind: nothing is lost."""
+    from kinopush.protocol import load_manifest
+    from kinopush.runner import _T
+
+    key = load_manifest().expr("controller", "plan_request", run="stand")
+    rec = RecorderProcess(tmp_path, scenario=load_scenario(STAND), metadata={}, ring_bytes=4096)
+    for k in range(2000):   # ~100 kB through 4 kB
+        rec.write_message(key, _T["PlanRequest"].make(seq=k, tick=k), sim_time_s=k * 1e-3)
+    rec.close(summary={"ok": True})
+    r = read_recording(tmp_path)
+    assert r.complete and rec.count == 2000 and [m.seq for m in r[key]] == list(range(2000))
+
+
+def test_a_recorder_process_that_takes_nothing_from_a_full_ring_is_killed_and_named(tmp_path):
+    from kinopush.protocol import load_manifest
+    from kinopush.runner import _T
+
+    key = load_manifest().expr("controller", "plan_request", run="stand")
+    rec = RecorderProcess(tmp_path, scenario=load_scenario(STAND), metadata={}, ring_bytes=4096,
+                          stall_timeout_s=0.5)
+    os.kill(rec.pid, signal.SIGSTOP)
+    with pytest.raises(RecorderProcessError, match="took nothing from a full ring for 0.5 s") as err:
+        for k in range(1000):
+            rec.write_message(key, _T["PlanRequest"].make(seq=k, tick=k), sim_time_s=0.0)
+    assert err.value.exitcode == -signal.SIGKILL and k > 10
+    with pytest.raises(RecorderProcessError):   # and stays failed
+        rec.close(summary={"ok": True})
+    assert not (tmp_path / "summary.json").exists()

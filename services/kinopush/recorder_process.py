@@ -1,37 +1,48 @@
 """A run's :class:`~kinopush.recording.Recorder` in a child process: recording off the tick loop.
 
 The in-process runner (:func:`kinopush.runner.run_inprocess`) hands every message to
-:meth:`RecorderProcess.write_message`, which keeps only its wire frame (``msg.encode()``: the
-codec is exact), its key, its simulation time and the wall clock: a few microseconds. Batches
-of them go through a socket pair to a child process (``sys.executable``: a clean interpreter,
-nothing of the parent's threads or MuJoCo state, and unlike multiprocessing's spawn it does not
-re-run the parent's main script) that decodes each frame and writes it with
-:meth:`Recorder.write_message` exactly as the runner would have in its own process: the same
-channels, publish and log times, sequence numbers and Foxglove channels, in the order given.
-The costly part (protobuf encoding, the MCAP writer with zstd, the Foxglove scene) runs on
-another core.
+:meth:`RecorderProcess.write_message`, which copies its wire frame (``msg.encode()``: the codec
+is exact), its key, its simulation time and the wall clock into a ring buffer in memory shared
+with a child process: a few microseconds, and no system call. The child (``sys.executable``: a
+clean interpreter, nothing of the parent's threads or MuJoCo state, and unlike multiprocessing's
+spawn it does not re-run the parent's main script) takes the records from the ring, decodes each
+frame and writes it with :meth:`Recorder.write_message` exactly as the runner would have in its
+own process: the same channels, publish and log times, sequence numbers and Foxglove channels, in
+the order given. The costly part (protobuf encoding, the MCAP writer with zstd, the Foxglove
+scene) runs on another core.
 
-A feeder thread of the parent does the sending (pickling a batch, writing the pipe: blocking when
-the child is behind, or still starting), so the tick loop only appends to a list. Failures are
-never silent: a child that died (killed, an exception) is found at the next batch or at
-:meth:`RecorderProcess.close`, which raise :class:`RecorderProcessError` naming the run
-directory, the child's exit code and its exception; its file then has no footer (read_recording:
-``complete`` False) and no summary.json. The child runs in its own session and ignores SIGINT,
-so a Ctrl-C in the terminal reaches only the parent, which stops the run and closes the
-recording; a parent that vanishes closes the pipe, and the child finishes the file with what it
-was sent (no summary: the run did not end).
+The ring (:class:`Ring`) has one writer (the parent's tick loop) and one reader (the child), and
+no lock. Each record carries its position in the stream and a CRC-32 of its bytes, so a reader
+that sees the writer's stores out of order (a weakly ordered CPU; not x86) waits for the record
+instead of taking a torn one, and a record that stays torn is an error, never silent. When the
+ring is full (the child still starting, or behind), the writer waits for room.
+
+A socket pair carries the rest: the recorder's arguments to the child, ``("close", summary,
+end)`` to it, and its answer ``("ok", count)`` or ``("error", text)``. Failures are never silent:
+a child that died (killed, an exception) is found within :data:`CHECK_EVERY` messages, while
+waiting for room, or at :meth:`RecorderProcess.close`, which raise
+:class:`RecorderProcessError` naming the run directory, the child's exit code and its exception;
+its file then has no footer (read_recording: ``complete`` False) and no summary.json. The child
+runs in its own session and ignores SIGINT, so a Ctrl-C in the terminal reaches only the parent,
+which stops the run and closes the recording; a parent that vanishes closes the socket, and the
+child finishes the file with every record the parent completed (no summary: the run did not
+end).
 """
 from __future__ import annotations
 
 import datetime
 import logging
-import queue
+import mmap
+import os
 import signal
 import socket
+import struct
 import subprocess
 import sys
+import tempfile
 import threading
 import time
+import zlib
 from multiprocessing.connection import Connection
 from pathlib import Path
 
@@ -39,16 +50,21 @@ from kinopush.scenario import Scenario
 
 log = logging.getLogger("kinopush.recording")
 
-#: messages per batch sent to the child (~30 ticks of a push run): what a parent killed by
-#: SIGKILL loses while the child keeps up
-BATCH = 64
-#: batches the parent holds while the child is behind (e.g. still starting); then
-#: write_message blocks (bounded memory)
-MAX_BATCHES = 256
+#: bytes of the ring's data area (~1.4 kB a tick in a push run: ~6,000 ticks, more than the
+#: child's start-up at the loop's speed, so a child that is still starting does not hold it up)
+RING_BYTES = 8 << 20
+#: the parent looks for a dead child once every this many messages (a waitpid: about a
+#: microsecond)
+CHECK_EVERY = 64
+#: s, how often the child looks at the ring and at the socket when the ring is empty
+POLL_S = 0.005
+#: s, how long the parent waits for the child to make room in a full ring before it kills it
+#: and reports it (the child writes a full ring in a few seconds)
+STALL_TIMEOUT_S = 120.0
 #: s, how long a failed child may take to exit before its exit code is read
 EXIT_TIMEOUT_S = 10.0
-#: s, how long :meth:`RecorderProcess.close` waits for the child to take the last batches and
-#: finish the file (it writes a full queue in a few seconds); then it is killed and reported
+#: s, how long :meth:`RecorderProcess.close` waits for the child to take the last records and
+#: finish the file; then it is killed and reported
 CLOSE_TIMEOUT_S = 120.0
 
 
@@ -61,42 +77,221 @@ class RecorderProcessError(RuntimeError):
         self.exitcode = exitcode
 
 
+class RingError(RuntimeError):
+    """A record in the ring stayed unreadable (torn, or not at its position): ``position`` is its
+    byte offset in the stream."""
+
+    def __init__(self, message: str, *, position: int):
+        super().__init__(message)
+        self.position = position
+
+
+def _seed(pos: int) -> int:
+    """The CRC's start value for a record at stream byte ``pos``: an old record left at the same
+    place in the ring does not check out at the new position."""
+    return (pos ^ (pos >> 32)) & 0xFFFFFFFF
+
+
+class Ring:
+    """A single-writer, single-reader byte ring over ``buf`` (a shared mmap of
+    ``Ring.size(capacity)`` bytes), without locks.
+
+    Layout (little-endian): the writer's stream position ``head`` (u64) at byte 64, the reader's
+    ``tail`` (u64) at byte 128, each alone in its cache line; the data area of ``capacity`` bytes
+    from byte 4096. Positions count bytes of the stream since the start and never wrap; a record
+    sits at ``position % capacity``, 16-byte aligned (so a wrap marker always fits): ``n`` (u32, its body's length), ``crc`` (u32,
+    CRC-32 of the body, seeded with the position), ``position`` (u64), then the body. A record
+    that would cross the end of the data area is preceded by a wrap marker (``n`` = 0xFFFFFFFF)
+    and starts at the beginning. The writer stores a record, then ``head``; the reader checks a
+    record's position and CRC before it takes it, then stores ``tail``.
+    """
+
+    HEAD = 64
+    TAIL = 128
+    DATA = 4096
+    _U64 = struct.Struct("<Q")
+    _REC = struct.Struct("<IIQ")
+    _WRAP = 0xFFFFFFFF
+
+    def __init__(self, buf, capacity: int, *, retry_s: float = 1.0):
+        if capacity < 4096 or capacity % 16:
+            raise ValueError(f"capacity: {capacity} bytes; it must be a multiple of 16, >= 4096")
+        if len(buf) < self.size(capacity):
+            raise ValueError(f"buffer: {len(buf)} bytes; a ring of {capacity} needs {self.size(capacity)}")
+        self.buf = buf
+        self.capacity = capacity
+        #: s, how long the reader waits for a record that does not check out before
+        #: :class:`RingError`
+        self.retry_s = retry_s
+        self._head = self._U64.unpack_from(buf, self.HEAD)[0]   # the writer's (or last seen)
+        self._tail = self._U64.unpack_from(buf, self.TAIL)[0]   # the reader's (or last seen)
+        self._torn_since: float | None = None
+
+    @staticmethod
+    def size(capacity: int) -> int:
+        """Bytes of shared memory a ring of ``capacity`` needs."""
+        return Ring.DATA + capacity
+
+    # -- writer --------------------------------------------------------------------------------
+    def put(self, *parts: bytes) -> bool:
+        """Append one record whose body is ``parts`` joined; False (nothing written) if the ring
+        has no room for it yet. (Parts spare the caller a copy.)"""
+        n = 0
+        for p in parts:
+            n += len(p)
+        need = (self._REC.size + n + 15) & ~15
+        cap = self.capacity
+        if need > cap:
+            raise ValueError(f"record: {n} bytes; a ring of {cap} bytes takes at most "
+                             f"{cap - self._REC.size}")
+        buf = self.buf
+        while True:
+            head = self._head
+            off = head % cap
+            to_end = cap - off
+            step = need if need <= to_end else to_end   # the record, or first the wrap marker
+            if cap - (head - self._tail) < step:
+                self._tail = self._U64.unpack_from(buf, self.TAIL)[0]
+                if cap - (head - self._tail) < step:
+                    return False
+            at = self.DATA + off
+            if step == need:
+                crc = _seed(head)
+                at += self._REC.size
+                for p in parts:
+                    crc = zlib.crc32(p, crc)
+                    buf[at:at + len(p)] = p
+                    at += len(p)
+                self._REC.pack_into(buf, self.DATA + off, n, crc, head)
+                self._head = head + need
+                self._U64.pack_into(buf, self.HEAD, self._head)
+                return True
+            self._REC.pack_into(buf, at, self._WRAP, zlib.crc32(b"wrap", _seed(head)), head)
+            self._head = head + to_end
+            self._U64.pack_into(buf, self.HEAD, self._head)
+
+    @property
+    def head(self) -> int:
+        """The writer's stream position: bytes written."""
+        return self._head
+
+    # -- reader --------------------------------------------------------------------------------
+    def get(self) -> bytes | None:
+        """The next record's body, or None if there is none yet. Raises :class:`RingError` if a
+        record written (below ``head``) does not check out for ``retry_s``."""
+        buf, cap = self.buf, self.capacity
+        while True:
+            tail = self._tail
+            if tail == self._U64.unpack_from(buf, self.HEAD)[0]:
+                return None
+            off = tail % cap
+            at = self.DATA + off
+            n, crc, pos = self._REC.unpack_from(buf, at)
+            body = None
+            if pos == tail:
+                if n == self._WRAP:
+                    if crc == zlib.crc32(b"wrap", _seed(pos)):
+                        self._advance(tail + cap - off)
+                        continue
+                elif n <= cap - off - self._REC.size:
+                    body = bytes(buf[at + self._REC.size:at + self._REC.size + n])
+                    if zlib.crc32(body, _seed(pos)) != crc:
+                        body = None
+            if body is not None:
+                self._advance(tail + ((self._REC.size + n + 15) & ~15))
+                return body
+            # not (yet) what the writer stored: its stores reach this CPU out of order
+            now = time.monotonic()
+            if self._torn_since is None:
+                self._torn_since = now
+            elif now - self._torn_since >= self.retry_s:
+                raise RingError(f"the record at stream byte {tail} of the recorder's ring stayed "
+                                f"unreadable for {self.retry_s:g} s (length {n}, position field "
+                                f"{pos})", position=tail)
+            return None
+
+    def _advance(self, tail: int) -> None:
+        self._torn_since = None
+        self._tail = tail
+        self._U64.pack_into(self.buf, self.TAIL, tail)
+
+    @property
+    def tail(self) -> int:
+        """The reader's stream position: bytes taken."""
+        return self._tail
+
+    def head_now(self) -> int:
+        """The writer's stream position as stored in the shared memory now."""
+        return self._U64.unpack_from(self.buf, self.HEAD)[0]
+
+
+def _shared_memory(nbytes: int) -> int:
+    """A file descriptor of ``nbytes`` of zeroed memory a child can map (memfd where there is one,
+    else an unlinked temporary file)."""
+    if hasattr(os, "memfd_create"):
+        fd = os.memfd_create("kinopush-recorder", os.MFD_CLOEXEC)
+    else:
+        f = tempfile.TemporaryFile()
+        fd = os.dup(f.fileno())
+        f.close()
+    try:
+        os.ftruncate(fd, nbytes)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
+
+
+#: a record's body: simulation time (s), log time (ns), key length, then the key (UTF-8) and
+#: the message's wire frame
+_BODY = struct.Struct("<dqH")
+
+
 class RecorderProcess:
     """What :meth:`Recorder.create` makes, in a child process; :meth:`write_message` and
     :meth:`close` as the Recorder's. One thread (the runner's) writes."""
 
     def __init__(self, run_dir: Path, *, scenario: Scenario, metadata: dict | None = None,
-                 batch: int = BATCH, close_timeout_s: float = CLOSE_TIMEOUT_S):
+                 ring_bytes: int = RING_BYTES, close_timeout_s: float = CLOSE_TIMEOUT_S,
+                 stall_timeout_s: float = STALL_TIMEOUT_S):
         self.run_dir = Path(run_dir)
         # an unusable directory fails here, before the run, as with the Recorder
         self.run_dir.mkdir(parents=True, exist_ok=True)
         # the start is stamped here: the parent logs messages before the child is up
         md = {"started_utc": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
               **(metadata or {})}
-        ours, theirs = socket.socketpair()
+        size = Ring.size(ring_bytes)
+        fd = _shared_memory(size)
         try:
-            with _sigint_ignored():   # inherited through exec: no window before _serve ignores it
-                self._proc = subprocess.Popen(
-                    [sys.executable, "-c", _BOOT, str(Path(__file__).resolve().parents[1]),
-                     str(theirs.fileno())],
-                    pass_fds=[theirs.fileno()], stdin=subprocess.DEVNULL, start_new_session=True)
-        except BaseException:
-            ours.close()
-            raise
+            self._mem = mmap.mmap(fd, size)
+            self._ring = Ring(self._mem, ring_bytes)
+            ours, theirs = socket.socketpair()
+            try:
+                with _sigint_ignored():   # inherited through exec: no window before _serve ignores it
+                    self._proc = subprocess.Popen(
+                        [sys.executable, "-c", _BOOT, str(Path(__file__).resolve().parents[1]),
+                         str(theirs.fileno()), str(fd), str(ring_bytes)],
+                        pass_fds=[theirs.fileno(), fd], stdin=subprocess.DEVNULL, start_new_session=True)
+            except BaseException:
+                ours.close()
+                raise
+            finally:
+                theirs.close()   # the child's end lives in the child only: its exit closes the socket
         finally:
-            theirs.close()   # the child's end lives in the child only: its exit closes the pipe
+            os.close(fd)   # the mapping keeps the memory
         self._conn = Connection(ours.detach())
-        self._batch = batch
         self._close_timeout_s = float(close_timeout_s)
-        self._buf: list = []
-        self._queue: queue.Queue = queue.Queue(maxsize=MAX_BATCHES)
-        self._queue.put((str(self.run_dir), scenario, md))   # the child's first item: its Recorder
+        self._stall_timeout_s = float(stall_timeout_s)
+        self._keys: dict[str, bytes] = {}
+        self._until_check = CHECK_EVERY
         self._failure: RecorderProcessError | None = None
         self._closed = False
         #: messages written, known after :meth:`close`
         self.count = 0
-        self._feeder = threading.Thread(target=self._feed, name="recorder-feed", daemon=True)
-        self._feeder.start()
+        try:
+            self._conn.send((str(self.run_dir), scenario, md))   # the child's Recorder
+        except OSError:
+            self._failure = self._failed()
 
     @classmethod
     def create(cls, run_dir: Path, *, scenario: Scenario, metadata: dict | None = None) -> "RecorderProcess":
@@ -114,24 +309,37 @@ class RecorderProcess:
         clock). Raises :class:`RecorderProcessError` once the child is found dead."""
         if self._closed:
             return
-        buf = self._buf
-        buf.append((key, msg.encode(), sim_time_s, time.time_ns()))
-        if len(buf) >= self._batch:
-            if self._failure is not None:
+        if self._failure is not None:
+            raise self._failure
+        kb = self._keys.get(key)
+        if kb is None:
+            kb = self._keys[key] = key.encode()
+        parts = (_BODY.pack(sim_time_s, time.time_ns(), len(kb)), kb, msg.encode())
+        if not self._ring.put(*parts):
+            self._wait_for_room(parts)
+        self._until_check -= 1
+        if self._until_check <= 0:
+            self._until_check = CHECK_EVERY
+            if self._proc.poll() is not None:
+                self._failure = self._failed()
                 raise self._failure
-            self._queue.put(buf)
-            self._buf = []
 
-    def _feed(self) -> None:
-        while (batch := self._queue.get()) is not None:
-            if self._failure is None:
-                try:
-                    self._conn.send(batch)
-                except OSError:   # the child closed its end: it died
-                    self._failure = self._failed()
-                except Exception as exc:   # not sendable: stop the child, its file unfinished
-                    self._proc.kill()
-                    self._failure = self._failed(("error", f"cannot send to it: {type(exc).__name__}: {exc}"))
+    def _wait_for_room(self, parts: tuple) -> None:
+        """Write the record of ``parts`` once the child has taken enough of a full ring; raise if
+        it died, or took nothing for ``stall_timeout_s`` (then it is killed)."""
+        tail, since = self._ring.tail, time.monotonic()
+        while not self._ring.put(*parts):
+            if self._proc.poll() is not None:
+                self._failure = self._failed()
+                raise self._failure
+            if self._ring.tail != tail:
+                tail, since = self._ring.tail, time.monotonic()
+            elif time.monotonic() - since > self._stall_timeout_s:
+                self._proc.kill()
+                self._failure = self._failed(("error", "it took nothing from a full ring for "
+                                                       f"{self._stall_timeout_s:g} s (killed)"))
+                raise self._failure
+            time.sleep(POLL_S / 5)
 
     def _failed(self, reply=None) -> RecorderProcessError:
         """The error of a child that failed; reads its report (("error", text)) if it sent one."""
@@ -151,43 +359,28 @@ class RecorderProcess:
                                     f"the recording is incomplete", run_dir=self.run_dir, exitcode=code)
 
     def close(self, *, summary: dict | None = None) -> None:
-        """Send what is left and ``summary``; wait until the child has written everything,
-        finished the file and written summary.json (as :meth:`Recorder.close`), and exited.
-        Raises :class:`RecorderProcessError` if it failed, or did not finish within
-        ``close_timeout_s`` (then it is killed). Idempotent."""
+        """Send ``summary``; wait until the child has taken every record, finished the file and
+        written summary.json (as :meth:`Recorder.close`), and exited. Raises
+        :class:`RecorderProcessError` if it failed, or did not finish within ``close_timeout_s``
+        (then it is killed). Idempotent."""
         if self._closed:
             if self._failure is not None:
                 raise self._failure
             return
         self._closed = True
         try:
-            if self._buf:
-                self._queue.put(self._buf)
-                self._buf = []
-            self._queue.put(None)
-            deadline = time.monotonic() + self._close_timeout_s
-            self._feeder.join(self._close_timeout_s)
-            stuck = self._feeder.is_alive()   # a child alive but not reading: the send blocks
-            if stuck:
-                self._proc.kill()   # (the blocked send then fails: the feeder ends)
-                self._feeder.join()
-                self._failure = self._failed(("error", "it did not take the last batches within "
-                                                       f"{self._close_timeout_s:g} s (killed)"))
             if self._failure is None:
                 reply = None
                 try:
-                    if not stuck:
-                        self._conn.send(("close", summary))
-                        if self._conn.poll(max(0.0, deadline - time.monotonic())):
-                            reply = self._conn.recv()   # EOFError: it died
-                        else:
-                            stuck = True
+                    self._conn.send(("close", summary, self._ring.head))
+                    if self._conn.poll(self._close_timeout_s):
+                        reply = self._conn.recv()   # EOFError: it died
+                    else:
+                        self._proc.kill()
+                        reply = ("error", f"it did not finish the file within {self._close_timeout_s:g} s "
+                                          "(killed)")
                 except (OSError, EOFError):
                     pass
-                if stuck:
-                    self._proc.kill()
-                    reply = ("error", f"it did not finish the file within {self._close_timeout_s:g} s "
-                                      "(killed)")
                 ok = isinstance(reply, tuple) and reply[0] == "ok"
                 if ok:
                     self.count = reply[1]
@@ -199,19 +392,20 @@ class RecorderProcess:
                     self._failure = self._failed(reply)
         finally:
             self._conn.close()   # a child still waiting sees the end and exits
+            self._mem.close()
         if self._failure is not None:
             raise self._failure
 
 
 #: the child's main: this kinopush importable (its directory on the path, if the parent put it
-#: there itself), then :func:`_serve` on the inherited socket
+#: there itself), then :func:`_serve` on the inherited socket and shared memory
 _BOOT = ("import sys\n"
-         "root, fd = sys.argv[1], int(sys.argv[2])\n"
+         "root, fd, mem, cap = sys.argv[1], *map(int, sys.argv[2:5])\n"
          "if root not in sys.path:\n"
          "    sys.path.insert(0, root)\n"
          "from multiprocessing.connection import Connection\n"
          "from kinopush.recorder_process import _serve\n"
-         "_serve(Connection(fd))\n")
+         "_serve(Connection(fd), mem, cap)\n")
 
 
 class _sigint_ignored:
@@ -228,38 +422,48 @@ class _sigint_ignored:
         return False
 
 
-def _serve(conn: Connection) -> None:
-    """The child: receives (run_dir, scenario, metadata), then writes the batches it receives
-    until ("close", summary), or until the parent is gone (then the file is finished with what it
-    was sent, without a summary)."""
+def _serve(conn: Connection, mem_fd: int, capacity: int) -> None:
+    """The child: receives (run_dir, scenario, metadata), then writes the ring's records until
+    ("close", summary, end) and the records up to ``end``, or until the parent is gone (then the
+    file is finished with every record it completed, without a summary)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)   # the parent decides when the recording ends
     from kinopush.protocol import decode, load_manifest
     from kinopush.recording import Recorder
 
     run_dir = "?"
     try:
+        size = Ring.size(capacity)
+        mem = mmap.mmap(mem_fd, size)
+        os.close(mem_fd)
+        ring = Ring(mem, capacity)
         run_dir, scenario, metadata = conn.recv()
         rec = Recorder.create(Path(run_dir), scenario=scenario, metadata=metadata)
         man = load_manifest()
         types: dict[str, str] = {}
-        summary = None
+        hdr = _BODY.size
+        summary, end = None, None   # end: the stream position the parent closed at
         while True:
-            try:
-                item = conn.recv()
-            except EOFError:
-                break
-            if isinstance(item, tuple):   # ("close", summary)
-                summary = item[1]
-                break
-            for key, data, sim_time_s, log_time_ns in item:
-                tname = types.get(key)
+            body = ring.get()
+            if body is None:
+                if end is not None and ring.tail >= end:
+                    break
+                try:
+                    if end is None and conn.poll(POLL_S):
+                        item = conn.recv()   # ("close", summary, end)
+                        summary, end = item[1], item[2]
+                except EOFError:   # the parent is gone: its last complete record is below head
+                    end = ring.head_now()
+                continue
+            sim_time_s, log_time_ns, klen = _BODY.unpack_from(body)
+            key = body[hdr:hdr + klen].decode()
+            tname = types.get(key)
+            if tname is None:
+                tname = man.type_for_expr(key)
                 if tname is None:
-                    tname = man.type_for_expr(key)
-                    if tname is None:
-                        raise KeyError(f"{key} is not a key of the manifest")
-                    types[key] = tname
-                rec.write_message(key, decode(data, expected=tname), sim_time_s=sim_time_s,
-                                  log_time_ns=log_time_ns)
+                    raise KeyError(f"{key} is not a key of the manifest")
+                types[key] = tname
+            rec.write_message(key, decode(body[hdr + klen:], expected=tname), sim_time_s=sim_time_s,
+                              log_time_ns=log_time_ns)
         rec.close(summary=summary)
     except BaseException as exc:   # reported to the parent; the file keeps no footer
         log.exception("recorder process of %s failed", run_dir)
