@@ -4,6 +4,7 @@ the keys seen live (echo, keys). Real OS processes talking Zenoh on loopback.
 No timing assertions: every wait is on an event (a line printed, a message received, a process
 ending), with a timeout only so a broken build fails instead of hanging.
 """
+import json
 import os
 import re
 import signal
@@ -107,6 +108,26 @@ def _supervise(sc, router, tmp_path, **kw):
     th = threading.Thread(target=go, daemon=True)
     th.start()
     return th, res
+
+
+def test_bench_run_goes_through_services_started_elsewhere(router, long_lived, tmp_path):
+    """kinopush bench run --connect: both couplings' lockstep runs are served by the long-lived
+    services (as in docker compose), the bare round trip is between two clients of that router,
+    and the figures name it."""
+    plant = _start([*CLI, *_compose_command("plant", router)])   # the supervisor waits for it
+    try:
+        r = subprocess.run([*CLI, "bench", "run", "--connect", router, "--scenario",
+                            str(ROOT / "scenarios" / "stand.toml"), "--duration", "0.2", "--round-trips", "200",
+                            "--json"], capture_output=True, text=True, timeout=300, env=ENV)
+        assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+        out = json.loads(r.stdout[r.stdout.index("{"):])
+        assert out["connect"] == router and set(out["multiprocess"]) == {"gauss-seidel", "jacobi"}
+        # each run was served to its end by these processes: the plant logged both couplings' runs
+        assert plant.poll() is None and all(p.poll() is None for p in long_lived.values())
+    finally:
+        _stop([plant])
+    log = plant.stdout.read()
+    assert len(re.findall(r"plant: run \S+ over", log)) == 2, log[-3000:]   # one per coupling
 
 
 def test_long_lived_services_serve_run_after_run(router, long_lived, tmp_path):

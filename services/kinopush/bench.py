@@ -45,9 +45,10 @@ def _spin(s: float) -> None:
         pass
 
 
-def _pingpong_child(role: str, endpoint: str, n: int, spin_s: float = 0.0) -> None:
-    """One side of the bare round trip, a peer of the router at ``endpoint`` (as a service is):
-    Zenoh publisher (express, reliable, block) + pulled channel, nothing else. The ping's
+def _pingpong_child(role: str, endpoint: str, n: int, spin_s: float = 0.0, mode: str = "peer") -> None:
+    """One side of the bare round trip, a peer (``mode``; or a client) of the router at
+    ``endpoint``, as a service is: Zenoh publisher (express, reliable, block) + pulled channel,
+    nothing else. The ping's
     sequence number leads each frame; the pong echoes it (-1 ends). ``spin_s``: each side
     computes that long before it sends (the plant's and the mapper's steps: the other process
     then idles, as in a tick); the printed times are without it."""
@@ -56,7 +57,8 @@ def _pingpong_child(role: str, endpoint: str, n: int, spin_s: float = 0.0) -> No
 
     from kinopush.transport import ZenohTransport
 
-    t = ZenohTransport(connect=[endpoint], mode="peer", listen=["tcp/127.0.0.1:0"])
+    t = (ZenohTransport(connect=[endpoint], mode="peer", listen=["tcp/127.0.0.1:0"]) if mode == "peer"
+         else ZenohTransport(connect=[endpoint], mode="client"))
     me, other = ("ping", "pong") if role == "ping" else ("pong", "ping")
     ch = t.channel(f"kinopush/_bench/{other}", capacity=256)
     key = f"kinopush/_bench/{me}"
@@ -98,9 +100,12 @@ def _pingpong_child(role: str, endpoint: str, n: int, spin_s: float = 0.0) -> No
     t.close()
 
 
-def bare_round_trip(*, n: int = 5000, spin_s: float = 0.0, timeout: float = 120.0) -> dict:
+def bare_round_trip(*, n: int = 5000, spin_s: float = 0.0, timeout: float = 120.0,
+                    connect: str | None = None) -> dict:
     """Median/p95/p99 (ms) of a bare zenoh-python round trip between two processes, both peers
     of a router in this process (the topology of ``kinopush run``), same transport settings.
+    ``connect``: instead, both are clients of the router at that endpoint (the topology of
+    services started elsewhere, e.g. docker compose: every message goes through the router).
     ``spin_s``: each side computes that long before it sends (not counted)."""
     import subprocess
     import sys
@@ -108,19 +113,24 @@ def bare_round_trip(*, n: int = 5000, spin_s: float = 0.0, timeout: float = 120.
     from kinopush.launcher import free_port
     from kinopush.transport import ZenohTransport
 
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    router = ZenohTransport(mode="router", listen=[ep])
+    router = None
+    if connect is None:
+        ep, mode = f"tcp/127.0.0.1:{free_port()}", "peer"
+        router = ZenohTransport(mode="router", listen=[ep])
+    else:
+        ep, mode = connect, "client"
     try:
         cmd = [sys.executable, "-m", "kinopush.bench", "pingpong"]
-        pong = subprocess.Popen(cmd + ["pong", ep, str(n), str(spin_s)], stdout=subprocess.DEVNULL)
-        ping = subprocess.run(cmd + ["ping", ep, str(n), str(spin_s)], capture_output=True, text=True,
+        pong = subprocess.Popen(cmd + ["pong", ep, str(n), str(spin_s), mode], stdout=subprocess.DEVNULL)
+        ping = subprocess.run(cmd + ["ping", ep, str(n), str(spin_s), mode], capture_output=True, text=True,
                               timeout=timeout)
         pong.wait(timeout=10)
         if ping.returncode != 0:
             raise RuntimeError(f"round-trip benchmark failed: {ping.stderr[-2000:]}")
         return json.loads(ping.stdout.strip().splitlines()[-1])
     finally:
-        router.close()
+        if router is not None:
+            router.close()
 
 
 # --------------------------------------------------------------------------- bench run
@@ -148,6 +158,10 @@ def main_bench_run(argv=None) -> int:
     ap.add_argument("--cpu-latency-us", type=latency_us_arg, default=None, metavar="US",
                     help="hold a PM QoS CPU wake-up latency request of US microseconds for the whole "
                          "benchmark, round trips included (kinopush.sched.cpu_latency_request)")
+    ap.add_argument("--connect", default=None, metavar="ENDPOINT",
+                    help="the multi-process runs go through services started elsewhere (e.g. docker "
+                         "compose), via the Zenoh router at ENDPOINT; the bare round trip is then "
+                         "between two clients of that router")
     a = ap.parse_args(argv)
     with cpu_latency_held(a.cpu_latency_us) as lat:
         return _bench_run(a, lat)
@@ -166,7 +180,10 @@ def _bench_run(a, lat) -> int:
     over = {"mapper": {"command": a.mapper_command}} if a.mapper_command else {}
     base = _scenario(a.scenario, a.duration, **over)
     base = comm_step_option(base, a.comm_step, prog="kinopush bench run")
-    rtt = [bare_round_trip(n=a.round_trips)]
+    conn = a.connect
+    # through a router: the services' own topology there (every message via the router)
+    mp_kw = {"spawn": False, "connect": conn} if conn else {}
+    rtt = [bare_round_trip(n=a.round_trips, connect=conn)]
     ip_runs, mp_runs = [], {c: [] for c in couplings}
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(a.repeat):
@@ -178,7 +195,7 @@ def _bench_run(a, lat) -> int:
                             "timings": ip.timings})
             for c in couplings:
                 sc = base.with_overrides(run={"coupling": c})
-                s = run_multiprocess(sc, run_dir=Path(tmp) / f"mp{i}{c}")
+                s = run_multiprocess(sc, run_dir=Path(tmp) / f"mp{i}{c}", **mp_kw)
                 mp_runs[c].append({"rtf": s["real_time_factor"],
                                    "tick_ms": s["plant_loop_s"] / max(1, s["ticks"] - 1) * 1e3,
                                    "cmd_wait_ms": s.get("plant_cmd_wait_ms"),
@@ -186,22 +203,23 @@ def _bench_run(a, lat) -> int:
                                    "controller_ms": s.get("controller_compute_ms")})
         rt = None
         if a.realtime:  # the figures a real-time test must not assert (kinopush.verdict judges the misses)
-            s = run_multiprocess(base.with_overrides(run={"timing": "realtime"}), run_dir=Path(tmp) / "rt")
+            s = run_multiprocess(base.with_overrides(run={"timing": "realtime"}), run_dir=Path(tmp) / "rt",
+                                 **mp_kw)
             rt = {"rtf": s["real_time_factor"], "deadline_misses": s.get("deadline_misses"),
                   "ticks": s.get("ticks"), "ok": s["ok"]}
-    rtt.append(bare_round_trip(n=a.round_trips))
+    rtt.append(bare_round_trip(n=a.round_trips, connect=conn))
     rt_ms = float(np.median([r["median"] for r in rtt]))
     ip_tick = float(np.median([r["tick_ms"] for r in ip_runs]))
     # the same round trip with each side computing half the in-process tick before it sends: the
     # other process idles meanwhile, as in a lockstep tick (a virtual CPU then halts; waking it
     # costs more than a busy hand-over)
-    rt_gap = bare_round_trip(n=min(a.round_trips, 2000), spin_s=ip_tick * 1e-3 / 2)
+    rt_gap = bare_round_trip(n=min(a.round_trips, 2000), spin_s=ip_tick * 1e-3 / 2, connect=conn)
     dec = base.decimation
     t = ip_runs[-1]["timings"]
     out = {
         "scenario": base.run.name, "sim_time_s": base.run.duration, "repeat": a.repeat,
         "mapper_command": base.mapper.command, "comm_step_s": base.plant.dt, "substeps": base.plant.substeps,
-        "cpu_latency": lat,
+        "cpu_latency": lat, "connect": conn,
         "round_trip_ms": {"before": rtt[0], "after": rtt[1], "median": rt_ms, "with_tick_gaps": rt_gap},
         "inprocess": {"rtf": float(np.median([r["rtf"] for r in ip_runs])), "tick_ms": ip_tick,
                       "rtf_steady": base.plant.dt * 1e3 / ip_tick,
@@ -229,9 +247,10 @@ def _bench_run(a, lat) -> int:
     print(f"benchmark: {base.run.name}, {base.run.duration:.1f} s simulated, {a.repeat} run(s) per "
           f"runner, mapper.command = {base.mapper.command}, communication step {base.plant.dt * 1e3:g} ms "
           f"({base.plant.substeps} physics step(s) of {base.plant.dt / base.plant.substeps * 1e3:g} ms)"
-          + (f", {lat} (held for the whole benchmark)" if lat else ""))
+          + (f", {lat} (held for the whole benchmark)" if lat else "")
+          + (f"; the multi-process runs through the services at {conn}" if conn else ""))
     r0, r1 = rtt
-    print(f"  bare Zenoh round trip (2 processes)   median {rt_ms:.3f} ms   (before {r0['median']:.3f} / "
+    print(f"  bare Zenoh round trip ({'2 clients of the router' if conn else '2 processes'})   median {rt_ms:.3f} ms   (before {r0['median']:.3f} / "
           f"after {r1['median']:.3f}; p99 {r0['p99']:.3f} / {r1['p99']:.3f} ms)")
     print(f"  the same with the tick's compute gaps median {rt_gap['median']:.3f} ms   (each side computes "
           f"{ip_tick / 2:.3f} ms first, not counted; p99 {rt_gap['p99']:.3f} ms)")
@@ -417,7 +436,8 @@ def main_bench_soak(argv=None) -> int:
 
 def _pingpong_main(argv) -> int:
     role, endpoint, n = argv[0], argv[1], int(argv[2])
-    _pingpong_child(role, endpoint, n, float(argv[3]) if len(argv) > 3 else 0.0)
+    _pingpong_child(role, endpoint, n, float(argv[3]) if len(argv) > 3 else 0.0,
+                    argv[4] if len(argv) > 4 else "peer")
     return 0
 
 

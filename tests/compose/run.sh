@@ -10,7 +10,10 @@
 #   5. two runs through the same long-lived services, `docker compose run --rm supervisor`: the
 #      10 kg push, then standing;
 #   6. checks the push's recording (box pushed, no fall, every tick) and prints the wall time of
-#      this script and the real-time factor through compose.
+#      this script and the real-time factor through compose;
+#   7. `kinopush bench run --connect tcp/router:7447`: the benchmark's figures through compose
+#      (both couplings through the services, the bare round trip via the router, in-process in
+#      the image), kept in runs/compose-bench.txt.
 # Needs root (apt-get, dockerd). Environment:
 #   KINOPUSH_BASE_IMAGE  use this base image instead of the bootstrap (e.g. python:3.11-slim)
 #   KINOPUSH_KEEP=1      leave the compose services running at the end
@@ -125,4 +128,12 @@ ok = (summary.get("error") is None and summary.get("ok") is True and rec.complet
 sys.exit(0 if ok else 1)
 EOF
 grep -q "real-time factor" runs/compose-stand.txt
+
+# -- 7. the benchmark's figures through compose ----------------------------------------------
+# kinopush bench run through the same services (both couplings, via the router), the bare round
+# trip between two clients of the router, and the in-process runner in the same image
+log "kinopush bench run through compose"
+dc run -T --rm supervisor bench run --connect tcp/router:7447 --scenario scenarios/push_10kg.toml \
+    --duration 6 --round-trips 2000 | tee runs/compose-bench.txt
+grep -q "multi-process lockstep jacobi" runs/compose-bench.txt
 log "PASSED: wall time $((SECONDS - t0)) s (the push run: $t_push s)"
