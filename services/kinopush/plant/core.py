@@ -25,6 +25,11 @@ from kinopush.scenario import Scenario
 
 _T = message_types()
 _TAU_LO = -TAU_MAX
+_count_nonzero = np.count_nonzero
+_max = np.maximum.reduce  # what ndarray.max() calls, without its Python-level wrapper
+_abs, _div, _maximum, _minimum = np.abs, np.divide, np.maximum, np.minimum
+_perf_counter = time.perf_counter
+_mj_step = mujoco.mj_step
 _ZERO3 = np.zeros(3)
 _ZERO3.setflags(write=False)
 #: box part of the PlantState of a scene without a box: p, quat (identity), v, omega
@@ -121,6 +126,10 @@ class PlantCore:
         self.dist = [(np.array(d.force), d.start, d.start + d.duration) for d in scenario.disturbance]
         #: external forces on the box each substep (scheduled disturbances, FMU friction)
         self._box_forces = self.has_box and (bool(self.dist) or friction_model is not None)
+        #: a pure torque command then only steps the physics (no per-substep force or PD)
+        self._plain = not self.dist and not self._box_forces
+        self._substeps = range(scenario.plant.substeps)
+        self._dt = scenario.plant.dt
         self.tick = 0
         self.tau_applied = np.zeros(len(JOINT_NAMES))
         self._f_fric_W = np.zeros(3)
@@ -128,7 +137,27 @@ class PlantCore:
         self._cf = np.zeros(6)
         self._R_WO = np.empty(9)
         self._state_msg = _T["PlantState"]
+        self._state_views()
         self.reset()
+
+    def _state_views(self) -> None:
+        """Views of MuJoCo's buffers that the per-tick code reads and writes (they live as long
+        as ``self.data``; slicing them once saves the per-tick indexing)."""
+        d = self.data
+        qpos, qvel = d.qpos, d.qvel
+        if not all(isinstance(i, slice) for i in (self._jq, self._jv, self._act)):
+            # (a fancy index would give a copy, not a view; build_scene puts the robot first)
+            raise ValueError("the robot's joints and actuators must be contiguous in the model")
+        self._ctrl = d.ctrl[self._act]
+        self._R33 = self._R_WO.reshape(3, 3)
+        if self.has_box:
+            qa, va = self.box_qadr, self.box_vadr
+            self._box_quat, self._box_w = qpos[qa + 3:qa + 7], qvel[va + 3:va + 6]
+            # the PlantState's pieces around tau_applied (index 4) and the box's world-frame omega (last)
+            self._pieces = [qpos[0:7], qvel[0:6], qpos[self._jq], qvel[self._jv], None,
+                            qpos[qa:qa + 7], qvel[va:va + 3], None]
+        else:
+            self._pieces = [qpos[0:7], qvel[0:6], qpos[self._jq], qvel[self._jv], None, _NO_BOX]
 
     # -- life cycle -------------------------------------------------------------------------
     def reset(self) -> StepResult:
@@ -148,7 +177,9 @@ class PlantCore:
     def step_command(self, cmd) -> StepResult:
         """Apply a JointCommand message (the motor command) for one tick and advance."""
         kp, kd = cmd.kp, cmd.kd
-        if not (kp.any() or kd.any()):  # a pure torque command (the common case: fast path)
+        # a pure torque command (the common case: fast path). count_nonzero is any() (NaN and
+        # -0.0 alike) without ndarray.any's Python-level wrapper.
+        if not (_count_nonzero(kp) or _count_nonzero(kd)):
             return self.step(tau=cmd.tau)
         return self.step(tau=cmd.tau, q=cmd.q, qd=cmd.qd, kp=kp, kd=kd)
 
@@ -167,13 +198,21 @@ class PlantCore:
             raise ValueError(f"tau must be {NJ} finite values")
         gains = None if kp is None and kd is None else self._gains(q, qd, kp, kd)
         if gains is None:
-            # max |tau| / tau_max is NaN/inf exactly when some tau is (tau_max > 0 and finite)
-            ratio = float((np.abs(tau) / TAU_MAX).max())
+            # max |tau| / tau_max is NaN/inf exactly when some tau is (tau_max > 0 and finite);
+            # in place in one temporary (elementwise, so the same values)
+            r = _abs(tau)
+            ratio = float(_max(_div(r, TAU_MAX, out=r)))
             if not math.isfinite(ratio):
                 raise ValueError(f"tau must be {NJ} finite values")
             # motor limits: never disabled (== np.clip(tau, -TAU_MAX, TAU_MAX), without its overhead)
-            self.tau_applied = np.minimum(np.maximum(tau, _TAU_LO), TAU_MAX)
-            d.ctrl[self._act] = self.tau_applied
+            applied = _maximum(tau, _TAU_LO)
+            self.tau_applied = _minimum(applied, TAU_MAX, out=applied)
+            self._ctrl[:] = applied
+            if self._plain:  # nothing else to apply in the substeps
+                t0 = _perf_counter()
+                for _ in self._substeps:
+                    _mj_step(m, d)
+                return self._finish(ratio, _ZERO3, _perf_counter() - t0)
         elif not np.isfinite(tau).all():
             raise ValueError(f"tau must be {NJ} finite values")
         else:
@@ -207,7 +246,11 @@ class PlantCore:
         if gains is not None:
             # torques applied during the tick: their mean over the substeps (the one with one)
             self.tau_applied = applied_sum if n_sub == 1 else applied_sum / n_sub
-        if self.has_box and d.ncon:
+        return self._finish(ratio, f_dist, wall)
+
+    def _finish(self, ratio, f_dist, wall) -> StepResult:
+        """The end of a tick: contact bookkeeping, the tick count, the outputs."""
+        if self.has_box and self.data.ncon:
             self._body_box_max = max(self._body_box_max, self._body_box_force())
         self.tick += 1
         self._ratio_max = max(self._ratio_max, ratio)
@@ -290,22 +333,17 @@ class PlantCore:
 
     # -- outputs --------------------------------------------------------------------------------
     def _state(self):
-        d = self.data
-        qpos, qvel = d.qpos, d.qvel
         # One fresh array holds every f64 field after ``t`` (a copy: MuJoCo's buffers change in
         # place); the message's arrays are views of it, in manifest order.
+        pieces = self._pieces
+        pieces[4] = self.tau_applied
         if self.has_box:
-            qa, va = self.box_qadr, self.box_vadr
-            R = self._R_WO
-            mujoco.mju_quat2Mat(R, qpos[qa + 3:qa + 7])
-            w = R.reshape(3, 3) @ qvel[va + 3:va + 6]
-            buf = np.concatenate((qpos[0:7], qvel[0:6], qpos[self._jq], qvel[self._jv],
-                                  self.tau_applied, qpos[qa:qa + 7], qvel[va:va + 3], w))
-        else:
-            buf = np.concatenate((qpos[0:7], qvel[0:6], qpos[self._jq], qvel[self._jv],
-                                  self.tau_applied, _NO_BOX))
+            mujoco.mju_quat2Mat(self._R_WO, self._box_quat)
+            pieces[7] = self._R33 @ self._box_w
+        buf = np.concatenate(pieces)
+        tick = self.tick
         return self._state_msg.make_owned(
-            tick=self.tick, t=self.tick * self.sc.plant.dt,
+            tick=tick, t=tick * self._dt,
             p_WB=buf[0:3], quat_WB_wxyz=buf[3:7], v_WB_W=buf[7:10], omega_WB_B=buf[10:13],
             q=buf[13:29], qd=buf[29:45], tau_applied=buf[45:61],
             p_WO=buf[61:64], quat_WO_wxyz=buf[64:68], v_WO_W=buf[68:71], omega_WO_W=buf[71:74])
