@@ -137,6 +137,20 @@ class PlantCore:
         self._cf = np.zeros(6)
         self._R_WO = np.empty(9)
         self._state_msg = _T["PlantState"]
+        self._diag_msg = _T["PlantDiag"]
+        # PlantDiag's contact sums: (geom1, geom2) -> (slot, sign of the force on the slot's geom)
+        fl, bx = self.floor_geom, (self.box_geom if self.has_box else None)
+        slots = {}
+        for side in (0, 1):
+            slots[(fl, self.foot_geoms[side])] = (("foot", side), 1.0)
+            slots[(self.foot_geoms[side], fl)] = (("foot", side), -1.0)
+            if self.has_box:
+                slots[(self.hand_geoms[side], bx)] = (("hand", side), 1.0)
+                slots[(bx, self.hand_geoms[side])] = (("hand", side), -1.0)
+        if self.has_box and friction_model is None:
+            slots[(fl, bx)] = ("box", 1.0)
+            slots[(bx, fl)] = ("box", -1.0)
+        self._diag_slots = slots
         self._state_views()
         self.reset()
 
@@ -356,53 +370,58 @@ class PlantCore:
         m_fric = np.zeros(3)
         n = d.ncon
         if n:
-            geoms = d.contact.geom  # (n, 2)
-            frames = d.contact.frame.reshape(n, 3, 3)
-            cf = self._cf
-            f_on2 = np.empty((n, 3))
+            con = d.contact
+            frames = con.frame.reshape(n, 3, 3)
+            cf = np.empty((n, 6))
             for i in range(n):
-                mujoco.mj_contactForce(m, d, i, cf)
-                f_on2[i] = cf[:3]
+                mujoco.mj_contactForce(m, d, i, cf[i])
             # contact frame rows: normal (geom1 -> geom2), tangent1, tangent2
-            f_on2 = np.einsum("nij,ni->nj", frames, f_on2)  # force of geom1 on geom2, world
-            # Contacts of each geom pair, in contact order, with the sign that makes the force
-            # the one ON the second-named geom (Python lists: n is small; the sums below are
-            # the numpy reductions over exactly the rows a boolean mask would select).
-            pairs = {}
-            for i, (a, b) in enumerate(geoms.tolist()):
-                pairs.setdefault((a, b), []).append((i, 1.0))
-                pairs.setdefault((b, a), []).append((i, -1.0))
+            f_on2 = np.einsum("nij,ni->nj", frames, cf[:, :3].copy())  # force of geom1 on geom2, world
+            # The contacts of each reported pair, in contact order, and the sign that makes the
+            # force the one on the foot (from the floor) or the box (from a hand, the floor)
+            # (a Python pass: n is small; the sums below are the numpy reductions over exactly
+            # the rows a boolean mask would select; a sign flip is exact, so it is applied to
+            # every contact at once).
+            rows: dict = {}
+            signs = []
+            slots = self._diag_slots
+            for i, ab in enumerate(map(tuple, con.geom.tolist())):
+                slot = slots.get(ab)
+                if slot is None:
+                    signs.append(0.0)
+                else:
+                    rows.setdefault(slot[0], []).append(i)
+                    signs.append(slot[1])
+            f_on = np.array(signs)[:, None] * f_on2
 
-            def total(on, other):
-                rows = pairs.get((other, on))
-                if not rows:
-                    return None, None
-                idx = [i for i, _s in rows]
-                return idx, np.array([sg for _i, sg in rows])[:, None] * f_on2[idx]
+            def total(slot):
+                idx = rows.get(slot)
+                return (idx, f_on[idx]) if idx else (None, None)
 
-            fl = self.floor_geom
             for side in (0, 1):
-                idx, f = total(self.foot_geoms[side], fl)  # floor on foot
+                idx, f = total(("foot", side))  # floor on foot
                 if idx:
                     foot[3 * side:3 * side + 3] = f.sum(0)
-                if self.has_box:
-                    idx, f = total(self.box_geom, self.hand_geoms[side])  # hand on box
-                    if idx:
-                        hand[3 * side:3 * side + 3] = f.sum(0)
-            if self.has_box and self.friction_model is None:
-                idx, f_box = total(self.box_geom, fl)  # floor on box
+                idx, f = total(("hand", side))  # hand on box
                 if idx:
-                    f_t = f_box.copy()
-                    f_t[:, 2] = 0.0
-                    f_fric = f_t.sum(0)
-                    r = d.contact.pos[idx] - d.xipos[self.box_body]
-                    # r x f_t per contact, with the arithmetic np.cross uses (without its per-call setup)
-                    m_fric = np.stack((r[:, 1] * f_t[:, 2] - r[:, 2] * f_t[:, 1],
-                                       r[:, 2] * f_t[:, 0] - r[:, 0] * f_t[:, 2],
-                                       r[:, 0] * f_t[:, 1] - r[:, 1] * f_t[:, 0]), axis=1).sum(0)
+                    hand[3 * side:3 * side + 3] = f.sum(0)
+            idx, f_t = total("box")  # floor on box (only with MuJoCo's friction)
+            if idx:
+                f_t[:, 2] = 0.0
+                f_fric = f_t.sum(0)
+                r = con.pos[idx] - d.xipos[self.box_body]
+                # r x f_t per contact, with the arithmetic np.cross uses (without its per-call
+                # setup), in the (k, 3) layout np.stack(axis=1) builds
+                mf = np.empty((len(idx), 3))
+                mf[:, 0] = r[:, 1] * f_t[:, 2] - r[:, 2] * f_t[:, 1]
+                mf[:, 1] = r[:, 2] * f_t[:, 0] - r[:, 0] * f_t[:, 2]
+                mf[:, 2] = r[:, 0] * f_t[:, 1] - r[:, 1] * f_t[:, 0]
+                m_fric = mf.sum(0)
         if self.friction_model is not None:
             f_fric, m_fric = self._f_fric_W.copy(), self._m_fric_W.copy()
-        return _T["PlantDiag"].make(tick=self.tick, f_dist_box_W=f_dist, f_friction_box_W=f_fric,
-                                     m_friction_box_W=m_fric, f_hand_box_W=hand, f_foot_W=foot,
-                                     tau_cmd_max_ratio=ratio, step_wall_s=wall,
-                                     f_body_box_max_N=self._body_box_max)
+        # every array is fresh (f_dist may be shared: copied), the scalars Python numbers: what
+        # make() would build, without its checks
+        return self._diag_msg.make_owned(
+            tick=self.tick, f_dist_box_W=np.array(f_dist, dtype=np.float64), f_friction_box_W=f_fric,
+            m_friction_box_W=m_fric, f_hand_box_W=hand, f_foot_W=foot, tau_cmd_max_ratio=float(ratio),
+            step_wall_s=float(wall), f_body_box_max_N=float(self._body_box_max))
