@@ -26,7 +26,9 @@ from kinopush.scenario import Scenario
 _T = message_types()
 _TAU_LO = -TAU_MAX
 _count_nonzero = np.count_nonzero
-_max = np.maximum.reduce  # what ndarray.max() calls, without its Python-level wrapper
+# what ndarray.max(), .all(), .any() call, without their Python-level wrappers
+_max, _all, _any = np.maximum.reduce, np.logical_and.reduce, np.logical_or.reduce
+_isfinite = np.isfinite
 _abs, _div, _maximum, _minimum = np.abs, np.divide, np.maximum, np.minimum
 _perf_counter = time.perf_counter
 _mj_step = mujoco.mj_step
@@ -163,15 +165,17 @@ class PlantCore:
             # (a fancy index would give a copy, not a view; build_scene puts the robot first)
             raise ValueError("the robot's joints and actuators must be contiguous in the model")
         self._ctrl = d.ctrl[self._act]
+        self._qj, self._vj = qpos[self._jq], qvel[self._jv]
         self._R33 = self._R_WO.reshape(3, 3)
         if self.has_box:
             qa, va = self.box_qadr, self.box_vadr
             self._box_quat, self._box_w = qpos[qa + 3:qa + 7], qvel[va + 3:va + 6]
+            self._box_xfrc = d.xfrc_applied[self.box_body]
             # the PlantState's pieces around tau_applied (index 4) and the box's world-frame omega (last)
-            self._pieces = [qpos[0:7], qvel[0:6], qpos[self._jq], qvel[self._jv], None,
+            self._pieces = [qpos[0:7], qvel[0:6], self._qj, self._vj, None,
                             qpos[qa:qa + 7], qvel[va:va + 3], None]
         else:
-            self._pieces = [qpos[0:7], qvel[0:6], qpos[self._jq], qvel[self._jv], None, _NO_BOX]
+            self._pieces = [qpos[0:7], qvel[0:6], self._qj, self._vj, None, _NO_BOX]
 
     # -- life cycle -------------------------------------------------------------------------
     def reset(self) -> StepResult:
@@ -227,38 +231,42 @@ class PlantCore:
                 for _ in self._substeps:
                     _mj_step(m, d)
                 return self._finish(ratio, _ZERO3, _perf_counter() - t0)
-        elif not np.isfinite(tau).all():
+        elif not _all(_isfinite(tau)):
             raise ValueError(f"tau must be {NJ} finite values")
         else:
             ratio = 0.0
             applied_sum = np.zeros(NJ)
-        n_sub = self.sc.plant.substeps
         f_dist = _ZERO3
+        dist, qj, vj, ctrl = self.dist, self._qj, self._vj, self._ctrl
         t0 = time.perf_counter()
-        for _ in range(n_sub):
+        for _ in self._substeps:
             if gains is not None:
                 q_t, qd_t, kp_, kd_ = gains
-                tau_i = tau + kp_ * (q_t - d.qpos[self._jq]) + kd_ * (qd_t - d.qvel[self._jv])
-                ratio = max(ratio, float((np.abs(tau_i) / TAU_MAX).max()))
-                applied = np.minimum(np.maximum(tau_i, _TAU_LO), TAU_MAX)
-                d.ctrl[self._act] = applied
+                tau_i = tau + kp_ * (q_t - qj) + kd_ * (qd_t - vj)
+                r = _abs(tau_i)
+                ratio = max(ratio, float(_max(_div(r, TAU_MAX, out=r))))
+                applied = _maximum(tau_i, _TAU_LO)
+                _minimum(applied, TAU_MAX, out=applied)
+                ctrl[:] = applied
                 applied_sum += applied
-            if self.dist:
+            if dist:
                 t = d.time
                 f_dist = np.zeros(3)
-                for f, t_on, t_off in self.dist:
+                for f, t_on, t_off in dist:
                     if t_on <= t + 1e-12 < t_off:
                         f_dist = f_dist + f
             if self._box_forces:  # (nothing else writes xfrc_applied: no reset needed without)
-                d.xfrc_applied[self.box_body, :] = 0.0
-                if self.dist:
-                    d.xfrc_applied[self.box_body, :3] += f_dist
+                xf = self._box_xfrc
+                xf[:] = 0.0
+                if dist:
+                    xf[:3] += f_dist
                 if self.friction_model is not None:
                     self._apply_fmu_friction(d.time)
-            mujoco.mj_step(m, d)
+            _mj_step(m, d)
         wall = time.perf_counter() - t0
         if gains is not None:
             # torques applied during the tick: their mean over the substeps (the one with one)
+            n_sub = len(self._substeps)
             self.tau_applied = applied_sum if n_sub == 1 else applied_sum / n_sub
         return self._finish(ratio, f_dist, wall)
 
@@ -287,10 +295,10 @@ class PlantCore:
                 a = np.concatenate((q, qd, kp, kd), dtype=np.float64)
             except (ValueError, TypeError):
                 a = None
-            if a is not None and np.isfinite(a).all():
+            if a is not None and _all(_isfinite(a)):
                 g = a[2 * NJ:]
-                if not (g < 0).any():
-                    if not g.any():
+                if not _any(g < 0):
+                    if not _count_nonzero(g):
                         return None
                     return a[:NJ], a[NJ:2 * NJ], a[2 * NJ:3 * NJ], a[3 * NJ:]
         out = []
@@ -313,7 +321,7 @@ class PlantCore:
         m, d = self.model, self.data
         bx, body, cf = self.box_geom, self._body_geoms, self._cf
         total = 0.0
-        for i, (a, b) in enumerate(d.contact.geom[:d.ncon].tolist()):
+        for i, (a, b) in enumerate(d.contact.geom.tolist()):  # (d.contact holds the ncon contacts)
             if (a == bx and b in body) or (b == bx and a in body):
                 mujoco.mj_contactForce(m, d, i, cf)
                 total += math.sqrt(cf[0] * cf[0] + cf[1] * cf[1] + cf[2] * cf[2])
