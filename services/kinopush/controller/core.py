@@ -44,7 +44,7 @@ import pinocchio as pin
 
 from kinopush.models import TAU_MAX, home_qpos
 from kinopush.protocol import message_types
-from kinopush.robot import PinRobot, R_from_quat_wxyz, mj_to_pin_q, mj_to_pin_v, rpy_from_R
+from kinopush.robot import PinRobot, R_from_quat_wxyz, mj_to_pin_q, rpy_from_R
 from kinopush.tasks import uses_pose_plan
 
 from .gait import GAIT_PERIOD, clamp_foothold, foothold, gait_start_time, phase_at, stance_of_phase
@@ -73,17 +73,6 @@ def wrap(a):
 def Rz(yaw):
     c, s = math.cos(yaw), math.sin(yaw)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def state_kinematics(robot: PinRobot, data2, state):
-    """Update ``robot`` from a PlantState; return (q_pin, v_pin, R_WB, com, vcom)."""
-    qpos = np.concatenate([state.p_WB, state.quat_WB_wxyz, state.q])
-    qvel = np.concatenate([state.v_WB_W, state.omega_WB_B, state.qd])
-    q = mj_to_pin_q(qpos)
-    v = mj_to_pin_v(qpos, qvel)
-    robot.update(q_pin=q, v_pin=v)
-    pin.centerOfMass(robot.model, data2, q, v)
-    return q, v, R_from_quat_wxyz(state.quat_WB_wxyz), data2.com[0].copy(), data2.vcom[0].copy()
 
 
 #: Bodies that rotate rigidly with the trunk while both feet are planted (the legs below the
@@ -205,7 +194,10 @@ class ControllerCore:
     def __init__(self, *, params: ControllerParams, robot_mass_kg: float | None = None):
         self.P = params
         self.robot = PinRobot.load()
-        self.data2 = self.robot.model.createData()
+        #: the kinematics of the last state and the dynamics (g(q)): step calls Pinocchio on them
+        #: directly (PinRobot.update also places all 48 frames; the update reads 8 and 6 Jacobians)
+        self.data = self.robot.model.createData()
+        self.data_g = self.robot.model.createData()
         self.m = robot_mass_kg or self.robot.total_mass
         self.ctrl_dt = params.ctrl_dt
         self.N = params.horizon
@@ -304,15 +296,26 @@ class ControllerCore:
 
     # ------------------------------------------------------------------ 1. estimation
     def _estimate(self, state) -> Estimate:
-        robot = self.robot
-        _, _, R_WB, com, vcom = state_kinematics(robot, self.data2, state)
-        oMf = robot.data.oMf
+        model, data = self.robot.model, self.data
+        # Pinocchio q, v from the MuJoCo state (as kinopush.robot.mj_to_pin_q / mj_to_pin_v):
+        # quaternion w-x-y-z -> x-y-z-w, base linear velocity from world into body axes
+        quat = state.quat_WB_wxyz
+        q = np.concatenate((state.p_WB, quat[1:4], quat[0:1], state.q))
+        R_WB = R_from_quat_wxyz(quat)
+        v = np.concatenate((R_WB.T @ state.v_WB_W, state.omega_WB_B, state.qd))
+        pin.forwardKinematics(model, data, q, v)
+        # the CoM and its velocity from these kinematics (pin.centerOfMass(q, v) would redo them)
+        com = pin.centerOfMass(model, data, pin.KinematicLevel.VELOCITY, True).copy()
+        vcom = data.vcom[0].copy()
+        pin.computeJointJacobians(model, data)      # for the stage data's frame Jacobians
+        self._q = q
         fid = self._fid_est
-        hand = np.array([oMf[i].translation for i in fid["hand"]])
-        foot = np.array([oMf[i].translation for i in fid["foot"]])
-        R_foot = [oMf[i].rotation for i in fid["foot"]]
-        fyaw = np.array([math.atan2(R[1, 0], R[0, 0]) for R in R_foot])
-        pts = np.array([oMf[i].translation for i in fid["points"]]).reshape(2, 2, 3)
+        place = pin.updateFramePlacement
+        hand = np.array([place(model, data, i).translation for i in fid["hand"]])
+        X_foot = [place(model, data, i) for i in fid["foot"]]
+        foot = np.array([X.translation for X in X_foot])
+        fyaw = np.array([math.atan2(R[1, 0], R[0, 0]) for R in (X.rotation for X in X_foot)])
+        pts = np.array([place(model, data, i).translation for i in fid["points"]]).reshape(2, 2, 3)
         if self.has_box:
             p_o = np.array(state.p_WO)
             rpy_o = rpy_from_R(R_from_quat_wxyz(state.quat_WO_wxyz))
@@ -571,9 +574,9 @@ class ControllerCore:
         J_arm = np.zeros((2, 3, 3))
         for m, s in enumerate(SIDES):
             for j, p in enumerate(("toe", "heel")):
-                J = pin.getFrameJacobian(robot.model, robot.data, self._fid[f"{s}_{p}"], LWA)
+                J = pin.getFrameJacobian(robot.model, self.data, self._fid[f"{s}_{p}"], LWA)
                 J_pt[m, j] = J[:3, 6 + 5 * m:11 + 5 * m]
-            J = pin.getFrameJacobian(robot.model, robot.data, self._fid[f"{s}_hand"], LWA)
+            J = pin.getFrameJacobian(robot.model, self.data, self._fid[f"{s}_hand"], LWA)
             J_arm[m] = J[:3, 16 + 3 * m:19 + 3 * m]
         theta_c[0, 2] = yaw_des + wrap(est.rpy[2] - yaw_des)
         return StageData(theta_c=theta_c, theta_o=theta_o, r_h=r_h, r_ho=r_ho, r_p=r_p, box_yaw=box_yaw,
@@ -642,7 +645,7 @@ class ControllerCore:
         x0 = self._x0(est, yaw_des, box_yaw_des)
         box_live = bool(sd.hand_on[0].any())
         sd.c_acc = self.obs.correct(x0, box_live=box_live)
-        g = self.robot.gravity_torques()[6:]
+        g = pin.computeGeneralizedGravity(self.robot.model, self.data_g, self._q)[6:].copy()
         I_W = est.R_WB @ self.I_B @ est.R_WB.T
         U, status = self.mpc.solve(x0, sd, I_c_world=I_W, tau_offset=g)
         stance_now = stance_of_phase(phase) if walking else (1, 1)
