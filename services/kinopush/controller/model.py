@@ -379,7 +379,7 @@ class MpcModel:
         # bounds of the contact set of each stage
         on = np.asarray(sd.hand_on, bool) & self.use_box
         st = np.asarray(sd.stance, bool)
-        code = on[:, 0] + 2 * on[:, 1] + 4 * st[:, 0] + 8 * st[:, 1]
+        code = np.concatenate((on, st), axis=1) @ _CODE_BITS     # on_1 + 2 on_2 + 4 st_1 + 8 st_2
         lo_t, hi_t = self._bounds_table()
         lo, hi = lo_t[code], hi_t[code]
         # joint torques: legs -(J_toe^T f_toe + J_heel^T f_heel), arms J_hand^T F_h
@@ -393,6 +393,10 @@ class MpcModel:
         C[:, R_TIP, 0:6] = coef.reshape(N, 6)
         hi[:, R_TIP] = np.where(on.any(axis=1), tip_hi, np.inf)
         return C, lo, hi
+
+
+#: the weights of the contact-set code (MpcModel._bounds_table)
+_CODE_BITS = np.array([1, 2, 4, 8])
 
 
 def constraint_pattern() -> np.ndarray:
@@ -444,11 +448,21 @@ def stage_acc(c_acc, N: int) -> np.ndarray:
     return np.broadcast_to(c, (N, NX)) if c.ndim == 1 else c
 
 
+def _acc_rows(c_acc, N: int):
+    """:func:`stage_acc`'s rows as a sequence: one c shared by all stages is the array itself N
+    times (the same values as the broadcast rows, without building the broadcast view)."""
+    if c_acc is not None:
+        c = np.asarray(c_acc, float)
+        if c.ndim == 1:
+            return (c,) * N
+    return stage_acc(c_acc, N)
+
+
 def free_response(x0, A, dt: float, c_acc=None) -> np.ndarray:
     """Predicted states x_1..x_N (N, 27) with zero inputs (plus the accelerations c)."""
     xf = np.empty((len(A), NX))
     x = np.asarray(x0, float)
-    c = stage_acc(c_acc, len(A))
+    c = _acc_rows(c_acc, len(A))
     for i in range(len(A)):
         x = x + dt * (A[i] @ x + c[i])
         xf[i] = x
@@ -459,7 +473,7 @@ def rollout(x0, A, Bv, U, dt: float, c_acc=None) -> np.ndarray:
     """Predicted states x_1..x_N (N, 27) for inputs U (N, NU): the model's recursion."""
     X = np.empty((len(A), NX))
     x = np.asarray(x0, float)
-    c = stage_acc(c_acc, len(A))
+    c = _acc_rows(c_acc, len(A))
     BU = (Bv @ U[:, :, None])[:, :, 0]          # Bv[i] @ U[i] of every stage in one call
     for i in range(len(A)):
         dx = A[i] @ x + c[i]

@@ -69,6 +69,8 @@ class LocoManipMPC:
         f = self.dyn_scale
         ic, rows = mdl.inputs, mdl.rows
         self._ic, self._rows = ic, rows
+        #: the input columns as a slice when they are contiguous (all, or the feet only)
+        self._ic_cols = slice(int(ic[0]), int(ic[-1]) + 1) if np.array_equal(ic, np.arange(ic[0], ic[-1] + 1)) else ic
         nus, ncs = len(ic), len(rows)
         Bp = mdl.B_vel_pattern()[:, ic]                        # (12, nus)
         live = np.zeros(24, bool)
@@ -195,7 +197,7 @@ class LocoManipMPC:
 
     def _expand(self, z):
         U = np.zeros((self.N, NU))
-        U[:, self._ic] = z.reshape(self.N, self.nus)
+        U[:, self._ic_cols] = z.reshape(self.N, self.nus)
         return U
 
     def stage0(self):
@@ -255,7 +257,7 @@ class LocoManipMPC:
                 self.last_polished = res.info.status_polish == 1
             st = res.info.status_val
             ok = st in (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE) \
-                and res.x is not None and np.all(np.isfinite(res.x))
+                and res.x is not None and bool(np.isfinite(res.x).all())
             self.last_status, self.last_iter = res.info.status, n_iter
         except osqp.OSQPException as exc:    # invalid data (e.g. l > u): a failed solve
             ok = False

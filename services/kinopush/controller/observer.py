@@ -30,6 +30,7 @@ class DisturbanceObserver:
         self.lim = np.zeros(NX)
         self.lim[_LIN] = acc_max
         self.lim[_ANG] = ang_max
+        self._neg_lim = -self.lim
         self.c = np.zeros(NX)
         self._pred = None        # (x_pred (27,), box rows live)
 
@@ -42,7 +43,7 @@ class DisturbanceObserver:
             self.c[rows] += self.gain * e
         if not box_live:
             self.c[BOX_ROWS] = 0.0
-        np.clip(self.c, -self.lim, self.lim, out=self.c)
+        np.clip(self.c, self._neg_lim, self.lim, out=self.c)
         return self.c.copy()
 
     def predict(self, x0, A0, Bv0, u0, *, box_live: bool) -> None:
