@@ -47,7 +47,7 @@ from kinopush.protocol import message_types
 from kinopush.robot import PinRobot, R_from_quat_wxyz, mj_to_pin_q, rpy_from_R
 from kinopush.tasks import uses_pose_plan
 
-from .gait import GAIT_PERIOD, clamp_foothold, foothold, gait_start_time, phase_at, stance_of_phase
+from .gait import GAIT_PERIOD, clamp_foothold_xy, foothold_xy, gait_start_time, phase_at, stance_of_phase
 from .model import NU, NX, Q_PAPER, BoxModel, MpcParams, StageData, foot_wrench
 from .mpc import LocoManipMPC
 from .observer import DisturbanceObserver
@@ -522,6 +522,13 @@ class ControllerCore:
         # stance since now, else the touchdown foothold of the stance interval (from its start k)
         stance = np.array(st_of[:N], bool)
         P = np.repeat(est.points[None], N, axis=0)             # (N, 2, 2, 3)
+        # the footholds on floats (gait.foothold_xy, clamp_foothold_xy: foothold's arithmetic)
+        c_x, c_y = com[:2].tolist()
+        v_x, v_y = vcom[:2].tolist()
+        vd_xy = tuple(v_fh[:2].tolist())
+        offs_xy = offsets[:, :2].tolist()
+        lim = r["foot_limit"].tolist()
+        xp = x_pt.tolist()
         for m in range(2):
             planted, k = True, None
             for i in range(N):
@@ -533,11 +540,12 @@ class ControllerCore:
                 if k is None:
                     k = i
                     t_rem = k * dt
-                    pf = foothold(p_c=com, v_c=vcom, v_des=v_fh, offset=offsets[m], t_remaining=t_rem)
-                    pf[:2] = clamp_foothold(pf[:2], r["foot_limit"])   # zeros: unchanged
+                    f_x, f_y = clamp_foothold_xy(foothold_xy(c_x, c_y, v_x, v_y, vd_xy, offs_xy[m], t_rem),
+                                                 lim)                   # zeros: unchanged
                     fy = yaw_des + yaw_rate * t_rem
-                    e = np.array([math.cos(fy), math.sin(fy), 0.0])
-                    pts = np.array([pf + x_pt[j] * e for j in range(2)])
+                    e_x, e_y = math.cos(fy), math.sin(fy)
+                    # pf + x_pt[j] e with pf = (f_x, f_y, 0) and e = (e_x, e_y, 0)
+                    pts = [[f_x + xj * e_x, f_y + xj * e_y, 0.0] for xj in xp]
                 P[i, m] = pts
         r_p = P - PC[:, None, None, :]
         if path_preview and self.has_box:
@@ -667,12 +675,13 @@ class ControllerCore:
             F_foot[3 * m:3 * m + 3], M_foot[2 * m:2 * m + 2] = F, M
         offsets = (Ry @ self.foot_off_cur.T).T
         wall = time.perf_counter() - t0
-        return _T["MpcWrench"].make(
-            tick=state.tick, F_hand_W=u0[0:6], F_foot_W=F_foot, M_foot=M_foot,
-            stance=list(map(float, stance_now)), phase=phase,
-            gait_period=GAIT_PERIOD if walking else 0.0, v_des_W=v_fh, yaw_des=yaw_des,
-            p_hand_des_W=r["p_hand_des"].ravel(), p_com_offset_foot=offsets.ravel(),
-            foot_limit_W=r["foot_limit"], qp_status=int(status), solve_time_s=wall,
+        # make_owned: every array below is this update's own (nothing here changes them later)
+        return _T["MpcWrench"].make_owned(
+            tick=int(state.tick), F_hand_W=u0[0:6], F_foot_W=F_foot, M_foot=M_foot,
+            stance=np.array(stance_now, float), phase=float(phase),
+            gait_period=GAIT_PERIOD if walking else 0.0, v_des_W=v_fh, yaw_des=float(yaw_des),
+            p_hand_des_W=np.array(r["p_hand_des"], float).ravel(), p_com_offset_foot=offsets.ravel(),
+            foot_limit_W=np.array(r["foot_limit"], float), qp_status=int(status), solve_time_s=wall,
             push_state=int(self.push.state) if self.push is not None else NOT_PUSHING,
             plan_seq=int(getattr(self.plan, "request_seq", 0)) if self.plan is not None else 0)
 
