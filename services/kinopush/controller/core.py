@@ -47,7 +47,7 @@ from kinopush.protocol import message_types
 from kinopush.robot import PinRobot, R_from_quat_wxyz, mj_to_pin_q, rpy_from_R
 from kinopush.tasks import uses_pose_plan
 
-from .gait import GAIT_PERIOD, clamp_foothold_xy, foothold_xy, gait_start_time, phase_at, stance_of_phase
+from .gait import GAIT_PERIOD, clamp_foothold_xy, clip, foothold_xy, gait_start_time, phase_at, stance_of_phase
 from .model import NU, NX, Q_PAPER, BoxModel, MpcParams, StageData, foot_wrench
 from .mpc import LocoManipMPC
 from .observer import DisturbanceObserver
@@ -456,7 +456,8 @@ class ControllerCore:
             if not walking:
                 # standing: keep the CoM over the centre of the support
                 refs.p_anchor[:2] = est.foot.mean(axis=0)[:2] - (self.feet_home.mean(axis=0) - self.com_home)[:2]
-            refs.p_c_des[:2] = com[:2] + np.clip(refs.p_anchor[:2] - com[:2], -self.P.com_lead, self.P.com_lead)
+            (ax, ay), (cx, cy), L = refs.p_anchor[:2].tolist(), com[:2].tolist(), self.P.com_lead
+            refs.p_c_des[:2] = cx + clip(ax - cx, -L, L), cy + clip(ay - cy, -L, L)
         ws = self._weight_shift(t, yaw=yaw_des)
         ws_prev = None
         if ws is not None:
@@ -647,7 +648,9 @@ class ControllerCore:
         if walking:
             e_B = Ry[:2, :2].T @ (self.refs.p_anchor[:2] - est.com[:2])
             k = np.array([self.P.k_pos_foot, self.P.k_pos_foot_lat])
-            v_fh[:2] += np.clip(Ry[:2, :2] @ (k * e_B), -self.P.v_pos_max, self.P.v_pos_max)
+            dx, dy = (Ry[:2, :2] @ (k * e_B)).tolist()
+            vm = self.P.v_pos_max
+            v_fh[:2] += clip(dx, -vm, vm), clip(dy, -vm, vm)
         sd = self._stage_data(est, r, walking=walking, yaw_des=yaw_des, yaw_rate=yaw_rate,
                               box_yaw_des=box_yaw_des, v_fh=v_fh, p_path=p_path)
         x0 = self._x0(est, yaw_des, box_yaw_des)

@@ -25,6 +25,17 @@ def norm(v) -> float:
     return math.sqrt(v.dot(v))
 
 
+def clip(x: float, lo: float, hi: float) -> float:
+    """np.clip of one float with its comparisons (a NaN x passes through, a NaN bound wins, a tie
+    keeps x: signed zeros come out as np.clip gives them), without its dispatch."""
+    if x == x:
+        if not x >= lo:
+            x = lo
+        if not x <= hi and x == x:
+            x = hi
+    return x
+
+
 def gait_start_time(t_start: float, ctrl_dt: float) -> float:
     return math.ceil(t_start / ctrl_dt - 1e-9) * ctrl_dt
 

@@ -42,7 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from kinopush.controller.gait import norm
+from kinopush.controller.gait import clip, norm
 from kinopush.robot import Rz
 
 
@@ -279,6 +279,7 @@ class PushMachine:
             refs.p_anchor = refs.p_c_des.copy()
         # the MPC sees at most com_lead of CoM position error in every state (the anchor keeps
         # the unclipped reference for the footholds)
-        refs.p_c_des[:2] = com[:2] + np.clip(refs.p_c_des[:2] - com[:2], -P.com_lead, P.com_lead)
+        (px, py), (cx, cy), L = refs.p_c_des[:2].tolist(), com[:2].tolist(), P.com_lead
+        refs.p_c_des[:2] = cx + clip(px - cx, -L, L), cy + clip(py - cy, -L, L)
         use = loco_manip and self.state in (PushState.CONTACT, PushState.LEAN, PushState.PUSH)
         return PushOutput(hands, v_c_ref, v_o_ref, use, foot_off, foot_limit)
