@@ -64,6 +64,9 @@ MODE_STAND, MODE_WIP, MODE_WALK, MODE_PUSH = 0, 1, 2, 3
 SIDES = ("left", "right")
 #: MpcWrench.push_state when not pushing
 NOT_PUSHING = 255
+#: the hand contact point ahead of the hand site along the box's x axis (box frame)
+_HAND_X = np.array([HAND_RADIUS, 0.0, 0.0])
+_LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
 
 
 def wrap(a):
@@ -216,6 +219,10 @@ class ControllerCore:
         #: the frames the estimate reads: (left, right) hand and foot; toe, heel of left, right
         self._fid_est = {k: tuple(self._fid[f"{s}_{k}"] for s in SIDES) for k in ("hand", "foot")}
         self._fid_est["points"] = tuple(self._fid[f"{s}_{p}"] for s in SIDES for p in ("toe", "heel"))
+        #: the stage data's Jacobians: (foot m, point j, frame, leg columns), (hand m, frame, arm columns)
+        self._jac_pt = tuple((m, j, self._fid[f"{s}_{p}"], slice(6 + 5 * m, 11 + 5 * m))
+                             for m, s in enumerate(SIDES) for j, p in enumerate(("toe", "heel")))
+        self._jac_arm = tuple((m, self._fid[f"{s}_hand"], slice(16 + 3 * m, 19 + 3 * m)) for m, s in enumerate(SIDES))
         self.mpc = None
         self.task = None
         self.plan = None
@@ -486,12 +493,13 @@ class ControllerCore:
         x_ref = np.zeros((N, NX))
         F_ref = np.zeros((N, 6))
         Fh = r["R_rel"] @ self.pose.F_hand_ref.T  # (3, 2)
-        hand_c = est.hand_site + (Rz(est.rpy_o[2]) @ np.array([HAND_RADIUS, 0, 0]))
+        hand_c = est.hand_site + (Rz(est.rpy_o[2]) @ _HAND_X)
         path_preview = p_path is not None and (not self.has_box or self.push.state == PushState.PUSH)
         v_o_ref = r["v_o_ref"]
         v_c = r["v_c_ref"]
-        phases = [phase_at(t + j * dt + 1e-6, self.t_gait0) if walking else 0.0 for j in range(N + 1)]
-        st_of = [stance_of_phase(ph) if walking else (1, 1) for ph in phases]
+        t_g0 = self.t_gait0
+        st_of = [stance_of_phase(phase_at(t + j * dt + 1e-6, t_g0)) for j in range(N + 1)] if walking \
+            else [(1, 1)] * (N + 1)
         ws_prev = r["ws_prev"]
         x_pt = self.x_pt
         # per stage i (row i: stage i + 1 of the horizon); the same element-wise operations,
@@ -499,7 +507,7 @@ class ControllerCore:
         s1 = np.arange(1, N + 1, dtype=float)[:, None]
         if not path_preview:
             PC = refs.p_c_des + (v_c * dt) * s1
-            VC = np.repeat(v_c[None], N, axis=0)
+            VC = v_c[None].repeat(N, axis=0)
         else:
             path = [self._path_at(t + (i + 1) * dt) for i in range(N)]
             d_path = np.array([p_i for p_i, _ in path]) - p_path
@@ -522,7 +530,7 @@ class ControllerCore:
         # the foot points per stage (W): where they are now while the foot swings or has been in
         # stance since now, else the touchdown foothold of the stance interval (from its start k)
         stance = np.array(st_of[:N], bool)
-        P = np.repeat(est.points[None], N, axis=0)             # (N, 2, 2, 3)
+        P = est.points[None].repeat(N, axis=0)                 # (N, 2, 2, 3)
         # the footholds on floats (gait.foothold_xy, clamp_foothold_xy: foothold's arithmetic)
         c_x, c_y = com[:2].tolist()
         v_x, v_y = vcom[:2].tolist()
@@ -553,7 +561,7 @@ class ControllerCore:
             PO, VO = along_path(refs.p_o_des), VC
         else:
             PO = refs.p_o_des + (v_o_ref * dt) * s1
-            VO = np.repeat(v_o_ref[None], N, axis=0)
+            VO = v_o_ref[None].repeat(N, axis=0)
         PO[:, 2] = est.p_o[2]
         HC = hand_c[None, :, :] + (PO - est.p_o)[:, None, :]
         r_h = HC - PC[:, None, :]
@@ -577,19 +585,16 @@ class ControllerCore:
         x_ref[:, 26] = -GRAVITY
         F_ref[:, 0:3] = Fh[:, 0]
         F_ref[:, 3:6] = Fh[:, 1]
-        robot = self.robot
-        LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        model, data, jac = self.robot.model, self.data, pin.getFrameJacobian
         J_pt = np.zeros((2, 2, 3, 5))
         J_arm = np.zeros((2, 3, 3))
-        for m, s in enumerate(SIDES):
-            for j, p in enumerate(("toe", "heel")):
-                J = pin.getFrameJacobian(robot.model, self.data, self._fid[f"{s}_{p}"], LWA)
-                J_pt[m, j] = J[:3, 6 + 5 * m:11 + 5 * m]
-            J = pin.getFrameJacobian(robot.model, self.data, self._fid[f"{s}_hand"], LWA)
-            J_arm[m] = J[:3, 16 + 3 * m:19 + 3 * m]
+        for m, j, fid, cols in self._jac_pt:
+            J_pt[m, j] = jac(model, data, fid, _LWA)[:3, cols]
+        for m, fid, cols in self._jac_arm:
+            J_arm[m] = jac(model, data, fid, _LWA)[:3, cols]
         theta_c[0, 2] = yaw_des + wrap(est.rpy[2] - yaw_des)
         return StageData(theta_c=theta_c, theta_o=theta_o, r_h=r_h, r_ho=r_ho, r_p=r_p, box_yaw=box_yaw,
-                         fric_dir=fric, stance=stance, hand_on=np.repeat(hand_on_mpc[None], N, axis=0), x_ref=x_ref,
+                         fric_dir=fric, stance=stance, hand_on=hand_on_mpc[None].repeat(N, axis=0), x_ref=x_ref,
                          F_h_ref=F_ref, J_pt=J_pt, J_arm=J_arm)
 
     def _x0(self, est: Estimate, yaw_des, box_yaw_des):

@@ -59,6 +59,7 @@ class PushState(enum.IntEnum):
 TOE_REACH = 0.10
 #: m, how far the box reference may fall behind the measured box along the push
 BOX_BEHIND = 0.01
+_E_X = np.array([1.0, 0.0, 0.0])
 
 
 def bound_box_reference(p_ref, p_box, n, *, lead: float) -> np.ndarray:
@@ -156,7 +157,7 @@ class PushMachine:
         target = p_o + R_rel @ pose.com_rel_box
         hand_face = p_o + (R_rel @ pose.hand_rel_box.T).T
         hands_rel_com = com + (Rz(yaw) @ pose.hand_rel_com.T).T
-        n_o = Rz(yaw_o) @ np.array([1.0, 0.0, 0.0])   # box face normal (push direction)
+        n_o = Rz(yaw_o) @ _E_X   # box face normal (push direction)
         v_c_ref, v_o_ref = np.zeros(3), np.zeros(3)
         foot_off = self.nominal_off
         if not walking:
@@ -251,8 +252,9 @@ class PushMachine:
                 self._go(PushState.PUSH, t)
         else:   # PUSH
             hands = hand_face + P.preload * n_o
-            for n in np.nonzero(~hand_on)[0]:
-                hands[n] = self._rejoin(hand_site[n], hand_face[n], n_o, p_o, box_size)
+            for n in (0, 1):
+                if not hand_on[n]:
+                    hands[n] = self._rejoin(hand_site[n], hand_face[n], n_o, p_o, box_size)
             foot_off = pose.foot_off
             # the commanded speed reached at a_push from the push's start: a step asks the hands
             # for an impulse while the box still sticks, and the robot pitches into it
