@@ -25,7 +25,7 @@ from kinopush.models import (HECTOR_XML, JOINT_NAMES, SCENE_XML, SITES, TAU_MAX,
                              build_scene)
 from kinopush.robot import (JOINT_V_SLICE, NQ, NV, PinRobot, R_from_quat_wxyz, R_from_rpy,
                             mj_to_pin_a, mj_to_pin_q, mj_to_pin_tau, mj_to_pin_v, pin_to_mj_q,
-                            pin_to_mj_tau, pin_to_mj_v, quat_wxyz_to_xyzw, quat_xyzw_to_wxyz,
+                            pin_qv_from_state, pin_to_mj_tau, pin_to_mj_v, quat_wxyz_to_xyzw, quat_xyzw_to_wxyz,
                             rpy_from_R)
 
 N_SAMPLES = 120
@@ -215,6 +215,24 @@ def test_converter_round_trips(mj):
         assert abs(qacc @ qvel - tau @ v) < 1e-10 * (1 + abs(qacc @ qvel))
     with pytest.raises(ValueError):
         mj_to_pin_q(np.zeros(NQ + 7))  # a box scene's full qpos must be sliced first
+
+
+def test_pin_qv_from_state_is_the_converters_to_the_bit(mj):
+    """The PlantState shortcut the mapper and the controller use gives exactly mj_to_pin_q,
+    mj_to_pin_v and R_from_quat_wxyz of the state's qpos/qvel."""
+    from kinopush.protocol import message_types
+
+    model, _ = mj
+    make = message_types()["PlantState"].make
+    for qpos, qvel, _qacc in random_states(model, n=50, seed=11):
+        st = make(tick=0, t=0.0, p_WB=qpos[0:3], quat_WB_wxyz=qpos[3:7], v_WB_W=qvel[0:3],
+                  omega_WB_B=qvel[3:6], q=qpos[7:23], qd=qvel[6:22], tau_applied=np.zeros(16),
+                  p_WO=np.zeros(3), quat_WO_wxyz=np.array([1.0, 0, 0, 0]), v_WO_W=np.zeros(3),
+                  omega_WO_W=np.zeros(3))
+        q, v, R = pin_qv_from_state(st)
+        assert q.tobytes() == mj_to_pin_q(qpos).tobytes()
+        assert v.tobytes() == mj_to_pin_v(qpos, qvel).tobytes()
+        assert R.tobytes() == R_from_quat_wxyz(qpos[3:7]).tobytes()
 
 
 def test_rpy_round_trip():

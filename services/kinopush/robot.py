@@ -66,7 +66,7 @@ JOINT_Q_SLICE = slice(7, 23)
 __all__ = [
     "NQ", "NV", "JOINT_V_SLICE", "JOINT_Q_SLICE", "PinRobot",
     "quat_wxyz_to_xyzw", "quat_xyzw_to_wxyz", "R_from_quat_wxyz", "rpy_from_R", "R_from_rpy",
-    "mj_to_pin_q", "pin_to_mj_q", "mj_to_pin_v", "pin_to_mj_v", "mj_to_pin_a",
+    "mj_to_pin_q", "pin_to_mj_q", "mj_to_pin_v", "pin_qv_from_state", "pin_to_mj_v", "mj_to_pin_a",
     "mj_to_pin_tau", "pin_to_mj_tau",
 ]
 
@@ -94,6 +94,23 @@ def R_from_quat_wxyz(quat_wxyz) -> np.ndarray:
         [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
         [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
     ])
+
+
+def pin_qv_from_state(state) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(Pinocchio ``q`` (23), ``v`` (22), ``R_WB`` (3, 3)) of a PlantState message: what
+    :func:`mj_to_pin_q` and :func:`mj_to_pin_v` give for its qpos/qvel (quaternion w-x-y-z ->
+    x-y-z-w, the trunk's linear velocity from W into body axes), without building them (the 1 kHz
+    mapper and the controller's estimate call this)."""
+    quat = state.quat_WB_wxyz
+    q = np.concatenate((state.p_WB, quat[1:4], quat[0:1], state.q))
+    w, x, y, z = quat.tolist()
+    R_WB = np.array([   # R_from_quat_wxyz's arithmetic
+        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
+        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
+        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
+    ]).reshape(3, 3)
+    v = np.concatenate((R_WB.T @ state.v_WB_W, state.omega_WB_B, state.qd))
+    return q, v, R_WB
 
 
 def rpy_from_R(R_WB) -> np.ndarray:

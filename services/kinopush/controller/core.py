@@ -44,7 +44,7 @@ import pinocchio as pin
 
 from kinopush.models import TAU_MAX, home_qpos
 from kinopush.protocol import message_types
-from kinopush.robot import PinRobot, R_from_quat_wxyz, mj_to_pin_q, rpy_from_R
+from kinopush.robot import PinRobot, R_from_quat_wxyz, mj_to_pin_q, pin_qv_from_state, rpy_from_R
 from kinopush.tasks import uses_pose_plan
 
 from .gait import GAIT_PERIOD, clamp_foothold_xy, clip, foothold_xy, gait_start_time, phase_at, stance_of_phase
@@ -304,12 +304,7 @@ class ControllerCore:
     # ------------------------------------------------------------------ 1. estimation
     def _estimate(self, state) -> Estimate:
         model, data = self.robot.model, self.data
-        # Pinocchio q, v from the MuJoCo state (as kinopush.robot.mj_to_pin_q / mj_to_pin_v):
-        # quaternion w-x-y-z -> x-y-z-w, base linear velocity from world into body axes
-        quat = state.quat_WB_wxyz
-        q = np.concatenate((state.p_WB, quat[1:4], quat[0:1], state.q))
-        R_WB = R_from_quat_wxyz(quat)
-        v = np.concatenate((R_WB.T @ state.v_WB_W, state.omega_WB_B, state.qd))
+        q, v, R_WB = pin_qv_from_state(state)
         pin.forwardKinematics(model, data, q, v)
         # the CoM and its velocity from these kinematics (pin.centerOfMass(q, v) would redo them)
         com = pin.centerOfMass(model, data, pin.KinematicLevel.VELOCITY, True).copy()

@@ -27,20 +27,10 @@ import pinocchio as pin
 from kinopush.controller.gait import SWING_TIME, clamp_foothold_xy, foothold_xy, norm, swing_point_lists
 from kinopush.mapper.motor import JointPD, torque_command
 from kinopush.models import NJ
-from kinopush.robot import PinRobot, Rz
+from kinopush.robot import PinRobot, Rz, pin_qv_from_state
 from dataclasses import dataclass
 
 SIDES = ("left", "right")
-
-
-def _R_from_quat_wxyz(w: float, x: float, y: float, z: float) -> np.ndarray:
-    """Rotation matrix (3, 3) of the unit quaternion w + x i + y j + z k:
-    :func:`kinopush.robot.R_from_quat_wxyz` with the same arithmetic (identical bits), on floats."""
-    return np.array([
-        1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-        2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-        2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-    ]).reshape(3, 3)
 
 
 @dataclass(frozen=True)
@@ -120,12 +110,7 @@ class MapperCore:
 
     def step(self, *, state, wrench, plan=None):
         model, data = self.robot.model, self.data
-        # Pinocchio q, v from the MuJoCo state (as kinopush.robot.mj_to_pin_q / mj_to_pin_v):
-        # quaternion w-x-y-z -> x-y-z-w, base linear velocity from world into body axes
-        quat = state.quat_WB_wxyz
-        q = np.concatenate((state.p_WB, quat[1:4], quat[0:1], state.q))
-        R_WB = _R_from_quat_wxyz(*quat.tolist())
-        v = np.concatenate((R_WB.T @ state.v_WB_W, state.omega_WB_B, state.qd))
+        q, v, _ = pin_qv_from_state(state)
         # as PinRobot.update: kinematics and joint Jacobians (the frame placements: only the
         # four that are used, below)
         pin.forwardKinematics(model, data, q, v)
