@@ -240,3 +240,41 @@ def test_scalar_only_f64_runs_and_non_float64_arrays():
         m = jc.make(tick=1, tau=tau)
         m.tau = alt
         assert m.encode() == ref
+
+
+@pytest.mark.parametrize("name", sorted(TYPES))
+def test_compiled_encoder_equals_the_plan_walk(name):
+    """Every type's compiled encoder gives the reference encoder's bytes, for random messages and
+    for values the reference converts (lists, float32, 2-D arrays, numpy scalars, a bytes field
+    given as bytearray), and raises the same error for a wrong-length array."""
+    rng = np.random.default_rng(11)
+    mt = TYPES[name]
+    for _ in range(20):
+        msg = _random_message(mt, rng)
+        assert mt.encode(msg) == mt.encode_reference(msg) == msg.encode()
+    msg = _random_message(mt, rng)
+    for f in mt.fields:
+        v = getattr(msg, f.name)
+        if f.kind in ("array", "varray"):
+            alts = [v.tolist(), v.astype(np.float32)]
+            if f.kind == "array" and f.count % 2 == 0:
+                alts.append(v.reshape(2, -1))
+        elif f.kind == "str":
+            alts = [bytearray(v)] if f.fmt == "b" else []
+        elif f.is_float:
+            alts = [np.float64(v), int(round(v))]
+        else:
+            alts = [np.uint8(v), np.int64(v)]
+        for alt in alts:
+            setattr(msg, f.name, alt)
+            assert mt.encode(msg) == mt.encode_reference(msg), (f.name, type(alt))
+        setattr(msg, f.name, v)
+        if f.kind == "array":
+            setattr(msg, f.name, np.zeros(f.count + 1))
+            errors = []
+            for enc in (mt.encode, mt.encode_reference):
+                with pytest.raises(ValueError) as e:
+                    enc(msg)
+                errors.append(str(e.value))
+            assert errors[0] == errors[1] and f.name in errors[0]
+            setattr(msg, f.name, v)

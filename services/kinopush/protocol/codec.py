@@ -128,6 +128,10 @@ class MessageType:
         # every array's length), so the header and length field are one prebuilt prefix
         self._prefix = None if any(k != "fixed" for k, _s, _f in self._segments) else (
             self.header + struct.pack("<I", sum(st.size for _k, st, _f in self._segments)))
+        #: the encoder compiled from the plan (see _compile_encoder); also the message class's
+        #: ``encode`` method
+        self._encode = self._compile_encoder()
+        self.cls.encode = self._encode
 
     @staticmethod
     def _decode_ops(dec):
@@ -165,6 +169,51 @@ class MessageType:
                 else:
                     ops.append(("s", sc.format, ((name, is_float),)))
         return [(k, struct.Struct(a), b) if k == "s" else (k, a, b) for k, a, b in ops]
+
+    def _compile_encoder(self):
+        """:meth:`encode_reference` unrolled for this type: the same statements in the same
+        order for each op of the plan, without the loop over the plan and its dispatch (the
+        hot loops encode ~2,000 frames a second). Built with ``exec`` as dataclasses build their
+        methods; the names it uses are passed in, nothing is read from the manifest text."""
+        env = {"_nd": np.ndarray, "_F8": _F8, "_asarray": np.asarray, "_u32": struct.Struct("<I").pack,
+               "_join": b"".join, "_header": self.header, "_prefix": self._prefix}
+        src = ["def encode(msg):", "    d = msg.__dict__"]
+        out = []
+        for i, (kind, a, b) in enumerate(self._eplan):
+            v = f"v{i}"
+            if kind == "a":
+                env[f"_e{i}"] = f"{self.name}.{a}: expected {b} values"
+                src += [f"    {v} = d[{a!r}]",
+                        f"    if {v}.__class__ is not _nd or {v}.dtype is not _F8:",
+                        f"        {v} = _asarray({v}, dtype='<f8')",
+                        f"    if {v}.size != {b}:",
+                        f"        raise ValueError(_e{i})",
+                        f"    {v} = {v}.tobytes()"]
+                out.append(v)
+            elif kind == "s":
+                env[f"_s{i}"] = a.pack
+                args = ", ".join(f"float(d[{n!r}])" if f else f"int(d[{n!r}])" for n, f in b)
+                src.append(f"    {v} = _s{i}({args})")
+                out.append(v)
+            elif kind == "str":
+                src += [f"    {v} = d[{a!r}]" + ("" if b else ".encode('utf-8')"),
+                        f"    n{i} = _u32(len({v}))"]
+                out += [f"n{i}", v]
+            else:  # "varray"
+                src += [f"    {v} = _asarray(d[{a!r}], dtype='<f8').reshape(-1)",
+                        f"    n{i} = _u32({v}.size)",
+                        f"    {v} = {v}.tobytes()"]
+                out += [f"n{i}", v]
+        if self._prefix is not None:
+            src.append(f"    return _join((_prefix, {', '.join(out)}))")
+        else:
+            src += [f"    body = ({', '.join(out)},)",
+                    "    return _join((_header, _u32(sum(map(len, body))), *body))"]
+        exec("\n".join(src), env)  # noqa: S102 - generated from the plan above
+        fn = env["encode"]
+        fn.__qualname__ = f"{self.name}.encode"
+        fn.__doc__ = f"The wire frame of this {self.name} (bytes)."
+        return fn
 
     @staticmethod
     def _plan(kind, st, flist):
@@ -242,6 +291,12 @@ class MessageType:
 
     # -- codec --------------------------------------------------------------------------
     def encode(self, msg: Message) -> bytes:
+        """The wire frame of ``msg`` (bytes); ValueError if an array has the wrong length."""
+        return self._encode(msg)
+
+    def encode_reference(self, msg: Message) -> bytes:
+        """:meth:`encode` by walking the plan: the reference the compiled encoder is checked
+        against (tests)."""
         prefix = self._prefix
         parts = [self.header, b""] if prefix is None else [prefix]
         d = msg.__dict__
