@@ -133,12 +133,10 @@ class Ring:
         return Ring.DATA + capacity
 
     # -- writer --------------------------------------------------------------------------------
-    def put(self, *parts: bytes) -> bool:
-        """Append one record whose body is ``parts`` joined; False (nothing written) if the ring
-        has no room for it yet. (Parts spare the caller a copy.)"""
-        n = 0
-        for p in parts:
-            n += len(p)
+    def put(self, body: bytes) -> bool:
+        """Append one record of ``body``; False (nothing written) if the ring has no room for it
+        yet."""
+        n = len(body)
         need = (self._REC.size + n + 15) & ~15
         cap = self.capacity
         if need > cap:
@@ -156,13 +154,9 @@ class Ring:
                     return False
             at = self.DATA + off
             if step == need:
-                crc = _seed(head)
-                at += self._REC.size
-                for p in parts:
-                    crc = zlib.crc32(p, crc)
-                    buf[at:at + len(p)] = p
-                    at += len(p)
-                self._REC.pack_into(buf, self.DATA + off, n, crc, head)
+                start = at + self._REC.size
+                buf[start:start + n] = body
+                self._REC.pack_into(buf, at, n, zlib.crc32(body, _seed(head)), head)
                 self._head = head + need
                 self._U64.pack_into(buf, self.HEAD, self._head)
                 return True
@@ -314,9 +308,9 @@ class RecorderProcess:
         kb = self._keys.get(key)
         if kb is None:
             kb = self._keys[key] = key.encode()
-        parts = (_BODY.pack(sim_time_s, time.time_ns(), len(kb)), kb, msg.encode())
-        if not self._ring.put(*parts):
-            self._wait_for_room(parts)
+        body = b"".join((_BODY.pack(sim_time_s, time.time_ns(), len(kb)), kb, msg.encode()))
+        if not self._ring.put(body):
+            self._wait_for_room(body)
         self._until_check -= 1
         if self._until_check <= 0:
             self._until_check = CHECK_EVERY
@@ -324,11 +318,11 @@ class RecorderProcess:
                 self._failure = self._failed()
                 raise self._failure
 
-    def _wait_for_room(self, parts: tuple) -> None:
-        """Write the record of ``parts`` once the child has taken enough of a full ring; raise if
+    def _wait_for_room(self, body: bytes) -> None:
+        """Write the record of ``body`` once the child has taken enough of a full ring; raise if
         it died, or took nothing for ``stall_timeout_s`` (then it is killed)."""
         tail, since = self._ring.tail, time.monotonic()
-        while not self._ring.put(*parts):
+        while not self._ring.put(body):
             if self._proc.poll() is not None:
                 self._failure = self._failed()
                 raise self._failure
