@@ -195,12 +195,19 @@ def test_frame_log_bundles_frames_and_rejects_a_cut():
 @pytest.mark.parametrize("name", sorted(TYPES))
 def test_protobuf_form_is_exact(name):
     """Recordings' protobuf encoding (generated from the manifest): wire -> protobuf -> wire is
-    the same bytes, for every type."""
-    from kinopush.protocol.proto import from_protobuf, to_protobuf
+    the same bytes, for every type; the compiled writer gives the plan walk's bytes, also for
+    integers of one and of ten varint bytes (a negative i32)."""
+    from kinopush.protocol.proto import from_protobuf, to_protobuf, to_protobuf_reference
 
     rng = np.random.default_rng(3)
-    for _ in range(5):
-        msg = _random_message(TYPES[name], rng)
+    mt = TYPES[name]
+    for i in range(5):
+        msg = _random_message(mt, rng)
+        for f in mt.fields:
+            if f.kind == "scalar" and not f.is_float:
+                top = {"B": 255, "H": 2**16 - 1, "I": 2**32 - 1, "Q": 2**64 - 1, "i": -5}[f.fmt]
+                setattr(msg, f.name, (0, 127, 128, top, getattr(msg, f.name))[i])
+        assert to_protobuf(msg) == to_protobuf_reference(msg)
         assert from_protobuf(name, to_protobuf(msg)).encode() == msg.encode()
 
 

@@ -70,7 +70,12 @@ def file_descriptor_set() -> bytes:
     return _pool()[1]
 
 
+_ONE_BYTE = [bytes((i,)) for i in range(0x80)]
+
+
 def _varint(n: int) -> bytes:
+    if 0 <= n < 0x80:           # one byte: most lengths, counts and enums
+        return _ONE_BYTE[n]
     n &= (1 << 64) - 1          # negative int32: ten bytes, two's complement (protobuf's rule)
     out = bytearray()
     while True:
@@ -105,7 +110,14 @@ _F64 = struct.Struct("<d")
 
 def to_protobuf(msg: Message) -> bytes:
     """Protobuf bytes of a message, written directly (a packed double array is its numpy bytes);
-    every field is written, zeros too (valid protobuf: a parser takes them as set)."""
+    every field is written, zeros too (valid protobuf: a parser takes them as set). The
+    per-type writer is :func:`to_protobuf_reference` unrolled (:func:`_writer`)."""
+    return _writer(msg.TYPE.name)(msg)
+
+
+def to_protobuf_reference(msg: Message) -> bytes:
+    """:func:`to_protobuf` by walking the type's plan: the reference its compiled writer is
+    checked against (tests)."""
     d = msg.__dict__
     parts = []
     add = parts.append
@@ -124,6 +136,35 @@ def to_protobuf(msg: Message) -> bytes:
             add(_varint(len(b)))
             add(b)
     return b"".join(parts)
+
+
+@lru_cache(maxsize=None)
+def _writer(type_name: str):
+    """The protobuf writer of one type: the reference's statements for each field of its plan,
+    in order, without the loop and its dispatch (the recorder writes ~2,000 messages a second).
+    Built with ``exec`` from the plan; the names it uses are passed in."""
+    env = {"_asarray": np.asarray, "_f64": _F64.pack, "_varint": _varint, "_join": b"".join}
+    src = ["def to_protobuf(msg):", "    d = msg.__dict__"]
+    out = []
+    for i, (name, kind, prefix) in enumerate(_plan(type_name)):
+        env[f"_p{i}"] = prefix
+        v = f"v{i}"
+        if kind == "P":
+            src.append(f"    {v} = _asarray(d[{name!r}], dtype='<f8').tobytes()")
+        elif kind == "d":
+            src.append(f"    {v} = _f64(d[{name!r}])")
+        elif kind == "v":
+            src.append(f"    {v} = _varint(int(d[{name!r}]))")
+        else:
+            conv = {"p": f"_asarray(d[{name!r}], dtype='<f8').tobytes()", "b": f"bytes(d[{name!r}])",
+                    "s": f"d[{name!r}].encode('utf-8')"}[kind]
+            src += [f"    {v} = {conv}", f"    n{i} = _varint(len({v}))"]
+            out += [f"_p{i}", f"n{i}", v]
+            continue
+        out += [f"_p{i}", v]
+    src.append(f"    return _join(({', '.join(out)},))")
+    exec("\n".join(src), env)  # noqa: S102 - generated from the plan above
+    return env["to_protobuf"]
 
 
 def from_protobuf(type_name: str, data: bytes) -> Message:
