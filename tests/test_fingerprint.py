@@ -1,7 +1,10 @@
 """kinopush fingerprint: the trajectory's digest is reproducible, sees one ulp, ignores only the
 wall-clock fields, and its command validates its arguments."""
 import copy
+import hashlib
 import json
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -67,3 +70,52 @@ def test_the_command_prints_the_digests_and_rejects_bad_arguments(capsys, runs):
     with pytest.raises(SystemExit) as e:
         main(["fingerprint", "push_5kg", "--coupling", "sideways"])
     assert e.value.code == 2
+
+
+# -- golden digests --------------------------------------------------------------------------
+#: short runs whose digests are stored: a torque push (Gauss-Seidel), a motor-level push
+#: (Jacobi), a push through the force on the box (6.0-6.3 s), a walk along a path
+_GOLDEN = {
+    "push_5kg 0.3 s": ("push_5kg", 0.3, {}),
+    "push_10kg 1 s jacobi motor_pd": ("push_10kg", 1.0, {"run": {"coupling": "jacobi"},
+                                                          "mapper": {"command": "motor_pd"}}),
+    "push_disturbance 6.5 s": ("push_disturbance", 6.5, {}),
+    "walk_path 1 s": ("walk_path", 1.0, {}),
+}
+_GOLDEN_FILE = Path(__file__).with_name("golden_fingerprints.json")
+
+
+def _environment() -> dict:
+    """What the bits of a run depend on besides our code: the numerical libraries' versions, the
+    interpreter, and the CPU features numpy and the BLAS dispatch on (a summation order)."""
+    import platform
+    from importlib.metadata import version
+
+    from numpy._core._multiarray_umath import __cpu_features__
+
+    feats = ",".join(sorted(k for k, v in __cpu_features__.items() if v))
+    return {"python": platform.python_version(), "machine": platform.machine(),
+            "cpu_features_sha256": hashlib.sha256(feats.encode()).hexdigest()[:16],
+            **{p: version(p) for p in ("numpy", "scipy", "mujoco", "pin", "osqp", "casadi")}}
+
+
+def test_golden_digests_are_unchanged():
+    """The trajectories of four short runs are the stored ones, to the bit, where the stored
+    environment is this one (elsewhere the test is skipped, naming what differs). A change that
+    means to change the arithmetic refreshes the file: ``KINOPUSH_UPDATE_GOLDEN=1 pytest
+    tests/test_fingerprint.py -k golden``, and says so in its commit."""
+    got = {}
+    for label, (name, duration, over) in _GOLDEN.items():
+        sc = load_scenario(name).with_overrides(run={"duration": duration, **over.get("run", {})},
+                                               **{k: v for k, v in over.items() if k != "run"})
+        got[label] = fingerprint(run_inprocess(sc))["sha256"]["all"]
+    env = _environment()
+    if os.environ.get("KINOPUSH_UPDATE_GOLDEN") == "1":
+        _GOLDEN_FILE.write_text(json.dumps({"environment": env, "digests": got}, indent=2) + "\n")
+    stored = json.loads(_GOLDEN_FILE.read_text())
+    differ = {k: (v, env.get(k)) for k, v in stored["environment"].items() if env.get(k) != v}
+    if differ:
+        pytest.skip(f"golden digests were stored in another environment: {differ} (stored, here)")
+    assert set(stored["digests"]) == set(_GOLDEN)
+    changed = [k for k in _GOLDEN if got[k] != stored["digests"][k]]
+    assert not changed, f"trajectories changed: {changed}"
