@@ -162,6 +162,25 @@ def test_cpu_latency_request_writes_the_value_holds_the_file_and_releases(tmp_pa
         assert lat is None
 
 
+def test_real_time_asks_for_polling_idle_cpus_on_bare_metal_only(tmp_path):
+    """A real-time service asks for a wake-up latency of 0 us where the CPU flags do not name a
+    hypervisor (or cannot be read), and for nothing on a virtual machine, saying why."""
+    from kinopush.sched import RT_CPU_LATENCY_US, on_virtual_machine, rt_cpu_latency
+
+    flags = "flags\t\t: fpu vme de pse tsc msr pae mce cx8 apic sep mtrr sse sse2 avx2"
+    metal, vm = tmp_path / "metal", tmp_path / "vm"
+    metal.write_text(f"processor\t: 0\n{flags}\n\nprocessor\t: 1\n{flags}\n")
+    vm.write_text(f"processor\t: 0\n{flags} hypervisor lahf_lm\n")
+    assert not on_virtual_machine(cpuinfo=str(metal)) and on_virtual_machine(cpuinfo=str(vm))
+    assert not on_virtual_machine(cpuinfo=str(tmp_path / "missing"))
+    assert rt_cpu_latency(cpuinfo=str(metal)) == (RT_CPU_LATENCY_US, "") and RT_CPU_LATENCY_US == 0
+    us, why = rt_cpu_latency(cpuinfo=str(vm))
+    assert us is None and "virtual machine" in why
+    # a flag that only contains the word is not it
+    vm.write_text(f"{flags} not_a_hypervisor_flag\n")
+    assert not on_virtual_machine(cpuinfo=str(vm))
+
+
 @pytest.mark.parametrize("value", ["-1", "fast", "2000000001"])
 def test_cpu_latency_option_out_of_range_exits_2_naming_it(tmp_path, capsys, value):
     from kinopush import SHARE_DIR

@@ -324,12 +324,15 @@ class NodeContext:
                 raise ServiceError(f"{src} does not match the run on the wire: " + "; ".join(diff),
                                    service=self.service)
         # until close(): see kinopush.sched
-        from kinopush.sched import (RT_CPU_LATENCY_US, cpu_latency_request, lockstep_placement,
-                                    realtime_scheduling)
+        from kinopush.sched import cpu_latency_request, lockstep_placement, realtime_scheduling, rt_cpu_latency
 
         if sc.run.timing == "realtime":
             what, restore_sched = realtime_scheduling(self.service, sc.run.coupling)
-            lat, release_lat = cpu_latency_request(RT_CPU_LATENCY_US)
+            us, why = rt_cpu_latency()
+            if us is None:
+                lat, release_lat = f"CPU wake-up latency default ({why})", lambda: None
+            else:
+                lat, release_lat = cpu_latency_request(us)
 
             def restore() -> None:
                 release_lat()

@@ -21,13 +21,14 @@ the plant and the mapper compute at the same time, so the plant takes CPU 0 and 
 CPU 1 (with the controller and planner). The recorder thread runs at a higher nice value in every
 run (``kinopush.launcher``).
 
-A real-time run also asks the kernel's PM QoS for a CPU wake-up latency of 0 us
-(:func:`cpu_latency_request`, as cyclictest does): idle CPUs then poll instead of halting. In a
-virtual machine a halted vCPU is woken through the host, and the thread it runs comes back with
-cold caches; on this project's 2-core VM a bare Zenoh round trip took 0.25 ms with halting and
-0.06 ms with polling, and the MPC update ran ~1.5x faster between the plant's and the mapper's
-ticks (RESULTS-cosim.md). A lockstep run asks for it only when told (``kinopush run
---cpu-latency-us``); it costs idle power while held.
+On bare metal a real-time run also asks the kernel's PM QoS for a CPU wake-up latency of 0 us
+(:func:`cpu_latency_request`, as cyclictest does): idle CPUs then poll instead of halting, and
+no thread waits for a CPU to leave a deep idle state. On a virtual machine it does not
+(:func:`rt_cpu_latency`): a polling vCPU looks busy to the host, which then takes it from the
+guest for milliseconds at a time (steal): on this project's VM polling shortened the round
+trips and the MPC's tail but doubled the missed deadlines (RESULTS-cosim.md). A run that wants
+it anyway holds it with ``kinopush run --cpu-latency-us 0`` (any timing). It costs idle power
+while held.
 """
 from __future__ import annotations
 
@@ -133,8 +134,10 @@ def lockstep_placement(service: str, coupling: str):
 #: the kernel's PM QoS interface: a CPU wake-up latency (int32, us) written to it holds for the
 #: whole machine while the file stays open
 CPU_LATENCY_DEVICE = "/dev/cpu_dma_latency"
-#: wake-up latency a real-time run asks for, us (0: idle CPUs poll)
+#: wake-up latency a real-time run asks for on bare metal, us (0: idle CPUs poll)
 RT_CPU_LATENCY_US = 0
+#: where the CPU flags are read (the x86 ``hypervisor`` flag: the CPUID bit hypervisors set)
+CPUINFO = "/proc/cpuinfo"
 #: the largest request (the kernel's PM QoS default, "no constraint")
 MAX_LATENCY_US = 2_000_000_000
 
@@ -162,6 +165,29 @@ def cpu_latency_request(us: int, *, device: str = CPU_LATENCY_DEVICE):
         if held:
             _try(os.close, held.pop())
     return f"CPU wake-up latency <= {us} us", release
+
+
+def on_virtual_machine(*, cpuinfo: str = CPUINFO) -> bool:
+    """True when this is a virtual machine as its CPU flags say (``hypervisor``, x86); False
+    when they do not say so or cannot be read."""
+    try:
+        with open(cpuinfo) as f:
+            for line in f:
+                if line.startswith("flags"):
+                    return "hypervisor" in line.split(":", 1)[-1].split()
+    except OSError:
+        pass
+    return False
+
+
+def rt_cpu_latency(*, cpuinfo: str = CPUINFO) -> tuple[int | None, str]:
+    """The CPU wake-up latency a real-time service asks for: ``(RT_CPU_LATENCY_US, "")`` on bare
+    metal; ``(None, why)`` on a virtual machine, where idle vCPUs that poll look busy to the host,
+    which then takes them from the guest for milliseconds at a time (measured in
+    RESULTS-cosim.md). ``kinopush run --cpu-latency-us 0`` still holds it for a run."""
+    if on_virtual_machine(cpuinfo=cpuinfo):
+        return None, "not requested on a virtual machine: polling vCPUs invite the host to take them"
+    return RT_CPU_LATENCY_US, ""
 
 
 def _checked_latency_us(us) -> int:
