@@ -20,7 +20,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from .codec import NAMESPACE, Message, message_types
+from .codec import NAMESPACE, Message, compile_function, message_types
 
 _INT = {"u8": "uint32", "u16": "uint32", "u32": "uint32", "u64": "uint64", "i32": "int32"}
 
@@ -163,8 +163,8 @@ def _writer(type_name: str):
             continue
         out += [f"_p{i}", v]
     src.append(f"    return _join(({', '.join(out)},))")
-    exec("\n".join(src), env)  # noqa: S102 - generated from the plan above
-    return env["to_protobuf"]
+    return compile_function(src, env, qualname=f"to_protobuf[{type_name}]",
+                            doc=f"Protobuf bytes of a {type_name}.")
 
 
 def from_protobuf(type_name: str, data: bytes) -> Message:
