@@ -70,12 +70,17 @@ def test_inprocess_equals_multiprocess_to_the_bit(stand_runs):
     assert np.array_equal(B, C)
 
 
-def test_pushing_through_the_cosimulation_equals_the_inprocess_run(tmp_path):
+def test_pushing_through_the_cosimulation_equals_the_inprocess_run(tmp_path, monkeypatch):
     """The 10 kg push (planner plan, hand contact, box friction) through the four processes,
     each started without a scenario file (`kinopush service NAME --connect EP --run ID`: built
     from the run description on the wire): the box is pushed, and the trajectory equals the
     in-process runner's bit for bit. 6 s: approach, contact at ~2.8 s, ~3 s of pushing (the
-    full 13 s run: kinopush run)."""
+    full 13 s run: kinopush run). The plant and the mapper trace their ticks meanwhile
+    (KINOPUSH_TICK_TRACE): tracing changes nothing, and the Gauss-Seidel timeline is causal and
+    adds up to the tick."""
+    from kinopush import ticktrace
+
+    monkeypatch.setenv(ticktrace.ENV, str(tmp_path / "ticks"))
     sc = load_scenario(ROOT / "scenarios" / "push_10kg.toml").with_overrides(run={"duration": 6.0})
     cmds = []
 
@@ -93,12 +98,21 @@ def test_pushing_through_the_cosimulation_equals_the_inprocess_run(tmp_path):
     assert rec[f"kinopush/{sc.run.name}/planner/plan"][0].ok == 1
     ip = run_inprocess(sc)
     assert np.array_equal(state_matrix(mp_states), state_matrix(ip.states))
+    tl = ticktrace.timeline(tmp_path / "ticks", coupling="gauss-seidel")
+    assert tl["ticks"] == sc.n_ticks - 1 and tl["violations"] == 0 and tl["held"] == 0
+    hops = sum(v["mean"] for v in tl["hops"].values())
+    assert abs(hops - tl["tick"]["mean"]) < 1e-6 * tl["tick"]["mean"]
+    assert tl["hops"]["plant_to_publish"]["p99"] == 0.0   # lockstep: no sleep before publishing
 
 
-def test_jacobi_with_the_motor_command_through_the_cosimulation_equals_the_inprocess_run(tmp_path):
+def test_jacobi_with_the_motor_command_through_the_cosimulation_equals_the_inprocess_run(tmp_path, monkeypatch):
     """The other coupling and the motor-level command (JointCommand v2 with gains on the wire)
     over Zenoh: bit for bit the in-process runner's trajectory (4 s of the 10 kg push: the
-    approach and the first contact), and the command is really motor-level on the wire."""
+    approach and the first contact), and the command is really motor-level on the wire. Traced
+    too: every plant tick k steps with command k - 1, made before the plant took it."""
+    from kinopush import ticktrace
+
+    monkeypatch.setenv(ticktrace.ENV, str(tmp_path / "ticks"))
     sc = load_scenario(ROOT / "scenarios" / "push_10kg.toml").with_overrides(
         run={"duration": 4.0, "coupling": "jacobi"}, mapper={"command": "motor_pd"})
     summary = run_multiprocess(sc, run_dir=tmp_path / "mp")
@@ -112,6 +126,10 @@ def test_jacobi_with_the_motor_command_through_the_cosimulation_equals_the_inpro
     ip = run_inprocess(sc)
     assert np.array_equal(state_matrix(mp_states), state_matrix(ip.states))
     assert trajectory_arrays(mp_states)["p_WO"][-1, 0] - mp_states[0].p_WO[0] > 0.05  # touched it
+    plant = ticktrace.load(tmp_path / "ticks", "plant")
+    assert np.array_equal(plant["cmd_tick"][1:], plant["tick"][1:] - 1)
+    tl = ticktrace.timeline(tmp_path / "ticks", coupling="jacobi")
+    assert tl["ticks"] == sc.n_ticks - 2 and tl["violations"] == 0 and tl["held"] == 0
 
 
 def test_a_longer_communication_step_through_the_cosimulation_equals_the_inprocess_run(tmp_path):

@@ -133,6 +133,61 @@ def bare_round_trip(*, n: int = 5000, spin_s: float = 0.0, timeout: float = 120.
             router.close()
 
 
+# --------------------------------------------------------------------------- compute after a block
+#: s, the sleep before each "after a block" step of :func:`compute_after_block`: about what each
+#: side of a lockstep hand-over waits for the other (a Gauss-Seidel tick is ~0.6-1 ms here)
+BLOCK_GAP_S = 0.0005
+
+
+def compute_after_block(sc, result, *, gap_s: float = BLOCK_GAP_S, ticks: int = 2000) -> dict:
+    """The mapper's and the plant's step (us, medians) replayed from an in-process run's
+    states, wrenches and commands (``result``, kept) into fresh cores, in one thread: on even
+    ticks each step runs right after the previous one ("warm"), on odd ticks each after a
+    ``gap_s`` sleep ("after_block"), as a service's step runs after it blocked for its message.
+
+    Where an idle CPU halts and comes back with cold caches (this project's VM: 2-4x), that is
+    a part of the multi-process tick that no transport removes. ``added_us``: what the blocks
+    add to a tick, the two steps in sequence (Gauss-Seidel) or side by side (Jacobi)."""
+    import time
+
+    from kinopush.runner import make_cores
+
+    n = min(ticks, len(result.commands), len(result.states))
+    if n < 2 or not result.wrenches:
+        raise ValueError("compute_after_block needs a kept in-process run of at least 2 ticks")
+    _, _, mapper, plant = make_cores(sc)
+    plant.reset()
+    dec = sc.decimation
+    per = {"mapper": ([], []), "plant": ([], [])}
+    clock, sleep = time.perf_counter, time.sleep
+    for k in range(n):
+        blocked = k % 2
+        wrench = result.wrenches[min(k // dec, len(result.wrenches) - 1)]
+        if blocked:
+            sleep(gap_s)
+        a = clock()
+        mapper.step(state=result.states[k], wrench=wrench)
+        b = clock()
+        if blocked:
+            sleep(gap_s)
+            b2 = clock()
+        else:
+            b2 = b
+        plant.step_command(result.commands[k])
+        c = clock()
+        per["mapper"][blocked].append(b - a)
+        per["plant"][blocked].append(c - b2)
+    out = {"gap_ms": gap_s * 1e3, "ticks": n}
+    for name, (warm, blk) in per.items():
+        out[name] = {"warm_us": float(np.median(warm)) * 1e6, "after_block_us": float(np.median(blk)) * 1e6}
+    m, p = out["mapper"], out["plant"]
+    out["slowdown"] = (m["after_block_us"] + p["after_block_us"]) / (m["warm_us"] + p["warm_us"])
+    out["added_us"] = {
+        "gauss-seidel": m["after_block_us"] + p["after_block_us"] - m["warm_us"] - p["warm_us"],
+        "jacobi": max(m["after_block_us"], p["after_block_us"]) - max(m["warm_us"], p["warm_us"])}
+    return out
+
+
 # --------------------------------------------------------------------------- bench run
 def main_bench_run(argv=None) -> int:
     """Real-time factor through the in-process runner and the multi-process run per coupling,
@@ -214,6 +269,7 @@ def _bench_run(a, lat) -> int:
     # other process idles meanwhile, as in a lockstep tick (a virtual CPU then halts; waking it
     # costs more than a busy hand-over)
     rt_gap = bare_round_trip(n=min(a.round_trips, 2000), spin_s=ip_tick * 1e-3 / 2, connect=conn)
+    blk = compute_after_block(base, ip)
     dec = base.decimation
     t = ip_runs[-1]["timings"]
     out = {
@@ -231,6 +287,7 @@ def _bench_run(a, lat) -> int:
         "multiprocess": {},
         "targets": {"overhead_round_trips": {"gauss-seidel": 1.5, "jacobi": 1.0}, "rtf_inprocess": 6.0},
         "realtime": rt,
+        "compute_after_block": blk,
     }
     for c, runs in mp_runs.items():
         tick = float(np.median([r["tick_ms"] for r in runs]))
@@ -239,6 +296,7 @@ def _bench_run(a, lat) -> int:
             "rtf_steady": base.plant.dt * 1e3 / tick,
             "overhead_ms": tick - ip_tick, "overhead_round_trips": (tick - ip_tick) / rt_ms,
             "overhead_round_trips_with_gaps": (tick - ip_tick) / rt_gap["median"],
+            "overhead_round_trips_after_block": (tick - ip_tick - blk["added_us"][c] * 1e-3) / rt_ms,
             "plant_cmd_wait_ms": runs[-1]["cmd_wait_ms"], "mapper_compute_ms": runs[-1]["mapper_ms"],
             "controller_compute_ms": runs[-1]["controller_ms"]}
     if a.json:
@@ -262,12 +320,18 @@ def _bench_run(a, lat) -> int:
     pt = ipo["per_tick_ms"]
     print(f"      per tick: plant {pt['plant']:.4f} ms, mapper {pt['mapper']:.4f} ms, controller "
           f"{pt['controller']:.4f} ms ({t['controller']['median_ms']:.3f} ms at 1/{dec})")
+    bm, bp = blk["mapper"], blk["plant"]
+    print(f"  steps after a block      mapper {bm['warm_us']:.0f} -> {bm['after_block_us']:.0f} us, plant "
+          f"{bp['warm_us']:.0f} -> {bp['after_block_us']:.0f} us after a {blk['gap_ms']:g} ms sleep "
+          f"({blk['slowdown']:.2f}x; the run's inputs replayed, {blk['ticks']} ticks): what a service "
+          f"pays for blocking on this machine")
     for c, m in out["multiprocess"].items():
         tgt = out["targets"]["overhead_round_trips"][c]
         print(f"  multi-process lockstep {c:<12s} RTF {m['rtf']:6.2f}x   steady {m['rtf_steady']:6.2f}x   "
               f"tick {m['tick_ms']:.4f} ms   overhead {m['overhead_ms']:.4f} ms = "
               f"{m['overhead_round_trips']:.2f} round trips (target <= {tgt}), "
-              f"{m['overhead_round_trips_with_gaps']:.2f} with gaps")
+              f"{m['overhead_round_trips_with_gaps']:.2f} with gaps, "
+              f"{m['overhead_round_trips_after_block']:.2f} beyond the slower steps after a block")
     if rt is not None:
         print(f"  multi-process real time  RTF {rt['rtf']:6.2f}x   deadline misses "
               f"{rt['deadline_misses']} of {rt['ticks']} ticks (verdict: {'ok' if rt['ok'] else 'not ok'})")
@@ -322,15 +386,19 @@ class _Warm:
 def trace_run(sc, *, window: float = 3.0, warmup_s: float | None = None) -> dict:
     """Per process and thread of a multi-process run: CPU, run-queue wait and wake-ups (voluntary
     context switches) per tick over a steady-state window (Linux /proc) that starts once the run
-    reached ``warmup_s`` of sim time (default: a third of its duration)."""
+    reached ``warmup_s`` of sim time (default: a third of its duration); and the timeline of its
+    ticks from then on, hop by hop (:func:`kinopush.ticktrace.timeline`: the plant and the mapper
+    stamp their ticks)."""
     import os
     import threading
     import time
 
+    from kinopush import ticktrace
     from kinopush.launcher import run_multiprocess
 
     res = {}
-    warm = _Warm(sc.run.duration / 3 if warmup_s is None else warmup_s)
+    warm_s = sc.run.duration / 3 if warmup_s is None else warmup_s
+    warm = _Warm(warm_s)
 
     def on_start(procs):
         def go():
@@ -350,8 +418,19 @@ def trace_run(sc, *, window: float = 3.0, warmup_s: float | None = None) -> dict
         threading.Thread(target=go, daemon=True).start()
 
     with tempfile.TemporaryDirectory() as tmp:
-        run_dir = Path(tmp)
-        s = run_multiprocess(sc, run_dir=run_dir, on_start=on_start, progress=warm)
+        run_dir = Path(tmp) / "run"
+        tdir = Path(tmp) / "ticks"
+        before = os.environ.get(ticktrace.ENV)
+        os.environ[ticktrace.ENV] = str(tdir)   # the services inherit it (the launcher's env)
+        try:
+            s = run_multiprocess(sc, run_dir=run_dir, on_start=on_start, progress=warm)
+        finally:
+            if before is None:
+                os.environ.pop(ticktrace.ENV, None)
+            else:
+                os.environ[ticktrace.ENV] = before
+        res["timeline"] = ticktrace.timeline(tdir, coupling=sc.run.coupling,
+                                             ticks=(int(warm_s / sc.plant.dt), sc.n_ticks - 2))
     res["ticks_per_s"] = s["ticks"] / s["wall_time_s"]
     res["summary"] = s
     return res
@@ -397,7 +476,28 @@ def main_bench_trace(argv=None) -> int:
                       f"  wake-ups {g[3] / ticks:5.2f}  preempted {g[4] / ticks:5.2f}")
     print(f"  all         CPU {tot[0] / ticks * 1e6:7.1f} us/tick ({tot[0] / r['window_s']:.2f} cores), "
           f"wake-ups {tot[2] / ticks:.2f}/tick")
+    _print_timeline(r["timeline"])
     return 0
+
+
+def _print_timeline(tl: dict) -> None:
+    from kinopush.ticktrace import HOPS
+
+    adds = "they add up to the tick" if tl["coupling"] == "gauss-seidel" else \
+        "the plant steps while the mapper computes: the hops overlap"
+    print(f"  the tick hop by hop, us ({tl['ticks']} ticks from a third of the run on, one clock for "
+          f"every process; {adds}):" + (f" {tl['held']} ticks held an older command, left out" if tl["held"] else ""))
+    print(f"      {'':<18s} {'median':>8s} {'mean':>8s} {'p90':>8s} {'p99':>8s}")
+    for h, what in HOPS:
+        v = tl["hops"].get(h)
+        if v:
+            print(f"      {h:<18s} {v['median']:8.1f} {v['mean']:8.1f} {v['p90']:8.1f} {v['p99']:8.1f}   {what}")
+    v = tl["tick"]
+    if v:
+        print(f"      {'tick':<18s} {v['median']:8.1f} {v['mean']:8.1f} {v['p90']:8.1f} {v['p99']:8.1f}   "
+              f"state k -> state k + 1 published")
+    if tl["violations"]:
+        print(f"      ({tl['violations']} ticks break causality on the stamps: the timeline is not trustworthy)")
 
 
 def main_bench_soak(argv=None) -> int:

@@ -7,12 +7,11 @@ command (idempotent). Real time: answer the newest state with the newest wrench.
 """
 from __future__ import annotations
 
-import time
-
 from kinopush.coupling import wrench_tick
 from kinopush.mapper.core import MapperCore, MapperParams
 from kinopush.node import DONE, RUNNING, FrameLog, NodeContext, ServiceError, pause_free_gc, timing_stats
 from kinopush.scenario import Scenario
+from kinopush.ticktrace import TickTrace, clock
 
 
 def run_mapper(*, transport, run: str, expect: Scenario | None = None,
@@ -41,12 +40,14 @@ def _serve(ctx: NodeContext, *, expect, core) -> None:
     last_tick, last_payload = -1, None
     compute = []
     log = FrameLog(ctx)
+    trace = TickTrace.from_env("mapper")
     try:
         plan = ctx.fetch_latched("planner", "plan", plan_in, timeout=sc.run.startup_timeout)
         ctx.status(RUNNING)
         restore_gc = pause_free_gc()
         try:
             while not ctx.stop.is_set():
+                t_wait = clock() if trace is not None else 0.0
                 if lockstep:
                     state = state_in.wait_newer(last_tick - 1, 0.25, stop=ctx.stop)
                 else:
@@ -54,6 +55,7 @@ def _serve(ctx: NodeContext, *, expect, core) -> None:
                 if state is None:
                     continue
                 k = state.tick
+                t_state = clock() if trace is not None else 0.0
                 if k == last_tick:  # repeated state: answer again
                     if last_payload is not None:
                         ctx.t.publish(ctx.key("mapper", "joint_cmd"), last_payload)
@@ -75,17 +77,22 @@ def _serve(ctx: NodeContext, *, expect, core) -> None:
                     wrench = wrench_in.latest or wrench_in.wait_any(sc.run.startup_timeout, stop=ctx.stop)
                     if wrench is None:
                         break
-                a = time.perf_counter()
+                a = clock()
                 cmd = core.step(state=state, wrench=wrench, plan=plan)
-                compute.append(time.perf_counter() - a)
+                b = clock()
+                compute.append(b - a)
                 last_payload = ctx.publish("joint_cmd", cmd)
                 log.add(last_payload)
+                if trace is not None:
+                    trace.add((k, t_wait, t_state, a, b, clock()))
                 last_tick = k
                 state_in.discard_upto(k + 1)
                 if k % 1000 == 0:
                     ctx.set_tick(k)
         finally:
             restore_gc()
+            if trace is not None:
+                trace.save()
         ctx.stats.update(steps=len(compute), **timing_stats(compute, "compute"))
         log.flush()
         ctx.status(DONE, "done")

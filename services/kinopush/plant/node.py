@@ -22,6 +22,7 @@ from kinopush.plant.core import PlantCore, validate_command
 from kinopush.plant.friction import friction_model_for
 from kinopush.runspec import initial_qpos_from_wire
 from kinopush.scenario import Scenario, ScenarioError
+from kinopush.ticktrace import TickTrace, clock
 
 #: The plant starts ticking when these are alive (the supervisor publishes the task and records).
 REQUIRED = ("mapper", "controller", "planner", "supervisor")
@@ -83,11 +84,14 @@ def run_plant(*, transport, run: str, expect: Scenario | None = None,
         out.diag(r.diag)
         ctx.status(RUNNING, "running", tick=0)
         ctx.start_heartbeat()
+        trace = TickTrace.from_env("plant")
         with no_gc_pauses():
             if rt:
-                _realtime(ctx, out, core, sc, r, cmd_in, stats)
+                _realtime(ctx, out, core, sc, r, cmd_in, stats, trace)
             else:
-                _lockstep(ctx, out, core, sc, r, cmd_in, stats)
+                _lockstep(ctx, out, core, sc, r, cmd_in, stats, trace)
+        if trace is not None:
+            trace.save()
     except ServiceError as exc:
         if out is not None:
             out.log.flush()
@@ -143,24 +147,27 @@ def _wait_command(ctx, out, sc, r, cmd_in, k: int, need: int):
             out.state(r.state, again=True)
 
 
-def _lockstep(ctx, out, core, sc, r, cmd_in, stats) -> None:
+def _lockstep(ctx, out, core, sc, r, cmd_in, stats, trace=None) -> None:
     coupling = sc.run.coupling
     waits, steps = stats["wait_s"], stats["step_s"]
     t_loop = None
     for k in range(sc.n_ticks):
-        t_pub = time.perf_counter()
+        t_pub = clock()
         if k == 1:
             t_loop = t_pub
         need = command_tick(k, coupling)
         cmd = _wait_command(ctx, out, sc, r, cmd_in, k, need)
-        t_step = time.perf_counter()
+        t_step = clock()
         waits.append(t_step - t_pub)
         cmd_in.discard_upto(need)
         r = core.step_command(cmd)
-        steps.append(time.perf_counter() - t_step)
+        t_stepped = clock()
+        steps.append(t_stepped - t_step)
         out.state(r.state)
         if r.diag is not None:
             out.diag(r.diag)
+        if trace is not None:
+            trace.add((k, cmd.tick, t_pub, t_step, t_stepped, t_stepped, clock()))
         if k % 1000 == 0:
             ctx.set_tick(k)
     if t_loop is not None:  # ticks 1..N-1: the steady state (tick 0 waits for the plan)
@@ -181,7 +188,7 @@ def _sleep_until(t: float) -> None:
         time.sleep(left)
 
 
-def _realtime(ctx, out, core, sc, r, cmd_in, stats) -> None:
+def _realtime(ctx, out, core, sc, r, cmd_in, stats, trace=None) -> None:
     dt = sc.plant.dt
     coupling = sc.run.coupling
     latch = RT_LATCH * dt
@@ -193,6 +200,7 @@ def _realtime(ctx, out, core, sc, r, cmd_in, stats) -> None:
     steps = stats["step_s"]
     t0 = time.perf_counter()
     for k in range(sc.n_ticks):
+        t_wait = clock()
         miss = False
         if k:
             need = command_tick(k, coupling)
@@ -209,19 +217,23 @@ def _realtime(ctx, out, core, sc, r, cmd_in, stats) -> None:
                 if newest is not None and newest.tick > cmd.tick:
                     cmd = newest
             cmd_in.discard_upto(need)
-        t_step = time.perf_counter()
+        t_step = clock()
         r = core.step_command(cmd)
-        steps.append(time.perf_counter() - t_step)
+        t_stepped = clock()
+        steps.append(t_stepped - t_step)
         target = t0 + (k + 1) * dt
-        if time.perf_counter() > target + 0.5 * dt:
+        if t_stepped > target + 0.5 * dt:
             overrun += 1  # the plant itself fell behind the wall clock
             miss = True
         else:
             _sleep_until(target)
+        t_pub = clock()
         out.state(r.state)
-        lateness.append(max(0.0, time.perf_counter() - target))
+        lateness.append(max(0.0, clock() - target))
         if r.diag is not None:
             out.diag(r.diag)
+        if trace is not None:
+            trace.add((k, cmd.tick, t_wait, t_step, t_stepped, t_pub, clock()))
         missed += miss
         _check_lost(ctx)
         if k % 1000 == 0:
