@@ -280,6 +280,24 @@ def test_router_unreachable_exits_7_naming_the_endpoint():
     assert r.returncode == 7 and ep in _one_line(r.stderr)
 
 
+def test_a_bad_zenoh_runtime_variable_exits_2_quoting_it(tmp_path, monkeypatch):
+    """ZENOH_RUNTIME (Zenoh's thread pools, RON) that Zenoh cannot parse: Zenoh panics on it
+    (its own message and backtrace on stderr first), kinopush's last line quotes the value and
+    the parse error, exit 2, no run directory left; an empty one counts as unset."""
+    from kinopush import transport
+
+    r = subprocess.run([*PY, "run", STAND, "--duration", "0.1", "--out", tmp_path], capture_output=True,
+                       text=True, timeout=300, env={**ENV, "ZENOH_RUNTIME": "(rx: (worker_threadz: 1))"})
+    last = r.stderr.strip().splitlines()[-1]
+    assert r.returncode == 2, r.stderr
+    assert last.startswith("kinopush run: ZENOH_RUNTIME='(rx: (worker_threadz: 1))' is not a Zenoh runtime "
+                           "configuration") and "worker_threadz" in last.split("):", 1)[1]
+    assert list(tmp_path.iterdir()) == []
+    monkeypatch.setenv("ZENOH_RUNTIME", "")
+    transport.configure_runtime()
+    assert os.environ["ZENOH_RUNTIME"] == transport.ZENOH_RUNTIME
+
+
 def test_broken_pipe_exits_141_in_one_line():
     p = subprocess.Popen([*PY, "plan", "--mass", "10", "--size", "0.5", "0.5", "0.5", "--mu-ground", "0.5",
                           "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=ENV)

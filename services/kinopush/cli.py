@@ -640,7 +640,7 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_UNWRITABLE if exc.kind == "unwritable" else EXIT_INPUT
     except TransportError as exc:
         print(f"kinopush {cmd}: {exc}", file=sys.stderr)
-        return EXIT_NETWORK
+        return EXIT_INPUT if exc.kind == "runtime" else EXIT_NETWORK
     except SecurityError as exc:
         print(f"kinopush {cmd}: {exc}", file=sys.stderr)
         return EXIT_INPUT

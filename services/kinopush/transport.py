@@ -78,8 +78,9 @@ CONNECT_TIMEOUT_MS = 3000
 
 
 class TransportError(RuntimeError):
-    """A session that cannot be opened. ``kind``: "listen" (e.g. the port is in use) or
-    "connect" (no router at the endpoint, or it refused the credentials); ``endpoint``."""
+    """A session that cannot be opened. ``kind``: "listen" (e.g. the port is in use),
+    "connect" (no router at the endpoint, or it refused the credentials) or "runtime" (the
+    ``ZENOH_RUNTIME`` environment variable is not a runtime configuration); ``endpoint``."""
 
     def __init__(self, message: str, *, kind: str, endpoint: str | None):
         super().__init__(message)
@@ -101,10 +102,11 @@ def is_loopback(endpoint: str) -> bool:
 
 
 def configure_runtime() -> None:
-    """Set :data:`ZENOH_RUNTIME` for this process unless the user set one (call before the
-    first session opens; later calls have no effect on an initialised runtime)."""
-    if ZENOH_RUNTIME:
-        os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
+    """Set :data:`ZENOH_RUNTIME` for this process unless the user set one (an empty value counts
+    as unset; call before the first session opens; later calls have no effect on an initialised
+    runtime)."""
+    if ZENOH_RUNTIME and not os.environ.get("ZENOH_RUNTIME"):
+        os.environ["ZENOH_RUNTIME"] = ZENOH_RUNTIME
 
 
 def zenoh_config(*, mode: str, connect: list[str] | None = None, listen: list[str] | None = None,
@@ -187,7 +189,8 @@ class _ZenohAliveChannel(Channel):
 
 def open_session(*, mode: str, connect: list[str] | None = None, listen: list[str] | None = None,
                  extra: dict | None = None):
-    """``zenoh.open`` that fails with a :class:`TransportError` naming the endpoint."""
+    """``zenoh.open`` that fails with a :class:`TransportError` naming the endpoint (or the
+    ``ZENOH_RUNTIME`` value Zenoh could not parse)."""
     configure_runtime()
     import zenoh
 
@@ -208,6 +211,15 @@ def open_session(*, mode: str, connect: list[str] | None = None, listen: list[st
                                  kind="connect", endpoint=ep) from None
         raise TransportError(f"cannot open a Zenoh session: {text.split(' at /')[0]}",
                              kind="connect", endpoint=None) from None
+    except BaseException as exc:
+        # Zenoh parses ZENOH_RUNTIME when its first runtime starts and panics on a bad one (a
+        # pyo3 PanicException, a BaseException)
+        if type(exc).__name__ != "PanicException" or "SpannedError" not in str(exc):
+            raise
+        raise TransportError(
+            f"ZENOH_RUNTIME={os.environ.get('ZENOH_RUNTIME', '')!r} is not a Zenoh runtime "
+            f"configuration (RON, e.g. {ZENOH_RUNTIME!r}; unset it for kinopush's): "
+            f"{str(exc).split('Err` value: ', 1)[-1]}", kind="runtime", endpoint=None) from None
 
 
 class ZenohTransport(Transport):
