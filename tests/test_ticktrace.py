@@ -79,6 +79,19 @@ def test_ticks_that_held_an_older_command_are_left_out(tmp_path):
     assert tl["held"] == 1 and tl["ticks"] == 18 and tl["violations"] == 0
 
 
+def test_a_trace_that_cannot_be_written_is_logged_by_a_service_not_raised(tmp_path, caplog):
+    import logging
+
+    (tmp_path / "file").write_text("x")
+    tr = TickTrace("plant", tmp_path / "file" / "sub")   # a directory under a file
+    tr.add((0, 0, 0.0, 0.0, 0.0, 0.0, 0.0))
+    with pytest.raises(OSError):
+        tr.save()
+    with caplog.at_level(logging.WARNING):
+        assert tr.save(logging.getLogger("kinopush.plant")) is None
+    assert "tick trace not saved" in caplog.text
+
+
 def test_a_trace_of_other_fields_is_refused(tmp_path):
     np.savez(tmp_path / "plant.npz", rows=np.zeros((3, 4)), fields=np.array(["a", "b", "c", "d"]))
     with pytest.raises(ValueError, match="plant trace: fields"):

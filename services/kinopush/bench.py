@@ -134,8 +134,8 @@ def bare_round_trip(*, n: int = 5000, spin_s: float = 0.0, timeout: float = 120.
 
 
 # --------------------------------------------------------------------------- compute after a block
-#: s, the sleep before each "after a block" step of :func:`compute_after_block`: about what each
-#: side of a lockstep hand-over waits for the other (a Gauss-Seidel tick is ~0.6-1 ms here)
+#: s, the sleep before each "after a block" step of :func:`compute_after_block`: of the order of
+#: what each side of a lockstep hand-over waits for the other
 BLOCK_GAP_S = 0.0005
 
 
@@ -145,8 +145,8 @@ def compute_after_block(sc, result, *, gap_s: float = BLOCK_GAP_S, ticks: int = 
     ticks each step runs right after the previous one ("warm"), on odd ticks each after a
     ``gap_s`` sleep ("after_block"), as a service's step runs after it blocked for its message.
 
-    Where an idle CPU halts and comes back with cold caches (this project's VM: 2-4x), that is
-    a part of the multi-process tick that no transport removes. ``added_us``: what the blocks
+    Where an idle CPU halts and comes back with cold caches (a virtual machine whose host runs
+    other work meanwhile), that is a part of the multi-process tick that no transport removes. ``added_us``: what the blocks
     add to a tick, the two steps in sequence (Gauss-Seidel) or side by side (Jacobi)."""
     import time
 

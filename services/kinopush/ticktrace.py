@@ -50,7 +50,18 @@ class TickTrace:
         d = os.environ.get(ENV)
         return cls(service, Path(d)) if d else None
 
-    def save(self) -> Path:
+    def save(self, log=None) -> Path | None:
+        """Write the rows; with ``log`` (a logger) a failure is logged instead of raised (a
+        service's diagnostics never end its run)."""
+        try:
+            return self._save()
+        except OSError as exc:
+            if log is None:
+                raise
+            log.warning("tick trace not saved to %s: %s", self.path, exc)
+            return None
+
+    def _save(self) -> Path:
         self.path.parent.mkdir(parents=True, exist_ok=True)
         rows = np.asarray(self.rows, dtype=np.float64).reshape(-1, len(FIELDS[self.service]))
         np.savez(self.path, rows=rows, fields=np.array(FIELDS[self.service]))

@@ -92,7 +92,7 @@ def _serve(ctx: NodeContext, *, expect, core) -> None:
         finally:
             restore_gc()
             if trace is not None:
-                trace.save()
+                trace.save(ctx.log)
         ctx.stats.update(steps=len(compute), **timing_stats(compute, "compute"))
         log.flush()
         ctx.status(DONE, "done")

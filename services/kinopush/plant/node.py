@@ -91,7 +91,7 @@ def run_plant(*, transport, run: str, expect: Scenario | None = None,
             else:
                 _lockstep(ctx, out, core, sc, r, cmd_in, stats, trace)
         if trace is not None:
-            trace.save()
+            trace.save(ctx.log)
     except ServiceError as exc:
         if out is not None:
             out.log.flush()
@@ -152,13 +152,13 @@ def _lockstep(ctx, out, core, sc, r, cmd_in, stats, trace=None) -> None:
     waits, steps = stats["wait_s"], stats["step_s"]
     t_loop = None
     for k in range(sc.n_ticks):
-        t_pub = clock()
+        t_wait = clock()
         if k == 1:
-            t_loop = t_pub
+            t_loop = t_wait
         need = command_tick(k, coupling)
         cmd = _wait_command(ctx, out, sc, r, cmd_in, k, need)
         t_step = clock()
-        waits.append(t_step - t_pub)
+        waits.append(t_step - t_wait)
         cmd_in.discard_upto(need)
         r = core.step_command(cmd)
         t_stepped = clock()
@@ -167,7 +167,7 @@ def _lockstep(ctx, out, core, sc, r, cmd_in, stats, trace=None) -> None:
         if r.diag is not None:
             out.diag(r.diag)
         if trace is not None:
-            trace.add((k, cmd.tick, t_pub, t_step, t_stepped, t_stepped, clock()))
+            trace.add((k, cmd.tick, t_wait, t_step, t_stepped, t_stepped, clock()))
         if k % 1000 == 0:
             ctx.set_tick(k)
     if t_loop is not None:  # ticks 1..N-1: the steady state (tick 0 waits for the plan)
