@@ -156,7 +156,8 @@ def test_encode_checks_array_length_and_decode_rejects_non_finite_sum_overflow()
         bad.encode()
     # finite values whose sum overflows must still be accepted (the sum is only a shortcut)
     big = mt.make(tick=1, tau=np.full(16, 1e308))
-    np.testing.assert_array_equal(decode(big.encode()).tau, big.tau)
+    with pytest.warns(RuntimeWarning, match="overflow"):   # numpy's, from the shortcut sum
+        np.testing.assert_array_equal(decode(big.encode()).tau, big.tau)
     nan = mt.make(tick=1, tau=np.zeros(16)).encode()
     nan = nan[:-8] + struct.pack("<d", math.nan)
     with pytest.raises(DecodeError) as e:
