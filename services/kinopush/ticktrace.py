@@ -4,15 +4,16 @@ hop.
 
 A service traces when ``KINOPUSH_TICK_TRACE`` names a directory: the plant and the mapper then
 stamp each tick with ``time.perf_counter()`` (Linux: CLOCK_MONOTONIC, one clock for every
-process of a machine) and write ``<service>.npz`` there when their loop ends. Off by default;
-on, it costs a few clock reads per tick and changes no result.
+process of a machine) and write ``<service>.npz`` there when their loop ends (one run per
+directory: a later run replaces it). Off by default; on, it costs a few clock reads per tick and
+changes no result.
 
 Stamps (s), one row per tick:
 
 * plant, row k (the loop's tick k, whose step makes state k + 1): ``cmd_tick`` the tick of the
   command it steps with (real time: an older one when the coupling's came late); ``t_wait`` the
-  loop iteration starts; ``t_cmd`` it has the command it steps with (lockstep: the coupling's; real time: after
-  the latch); ``t_stepped`` the step is done; ``t_pub`` it starts publishing state k + 1 (real
+  loop iteration starts; ``t_cmd`` it has the command it steps with (lockstep: the coupling's;
+  real time: after the latch); ``t_stepped`` the step is done; ``t_pub`` it starts publishing state k + 1 (real
   time: after sleeping to the tick's wall time; lockstep: = ``t_stepped``); ``t_done`` the
   publications are done.
 * mapper, row k (state k): ``t_wait`` it starts waiting for a state; ``t_state`` state k is
