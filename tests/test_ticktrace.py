@@ -128,3 +128,27 @@ def test_steps_after_a_block_replay_the_run_without_changing_it():
     assert np.array_equal(np.asarray(out.state.q), np.asarray(r.states[120].q))
     with pytest.raises(ValueError, match="kept in-process run"):
         compute_after_block(sc, type(r)(scenario=sc, wall_s=0.0, sim_s=0.0, ticks=0, plan=None, run_dir=None))
+
+
+@pytest.mark.slow
+def test_bench_trace_reports_every_process_and_a_causal_timeline():
+    """`kinopush bench trace --json` on a short standing run through the services: the five
+    processes' figures per tick, and the Gauss-Seidel timeline from a third of the run on: every
+    tick in it, causal, its hops adding up to the tick (no timing asserted)."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    stand = Path(__file__).resolve().parents[1] / "scenarios" / "stand.toml"
+    r = subprocess.run([sys.executable, "-m", "kinopush.cli", "bench", "trace", "--scenario", str(stand),
+                        "--duration", "1.5", "--window", "0.3", "--json"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = json.loads(r.stdout)
+    assert out["ticks"] == 1500 and out["coupling"] == "gauss-seidel"
+    assert set(out["processes"]) == {"plant", "mapper", "controller", "planner", "supervisor"}
+    assert all(p["cpu_us"] > 0 and p["threads"] >= 1 for p in out["processes"].values())
+    tl = out["timeline"]
+    assert tl["ticks"] == 1498 - 500 + 1 and tl["violations"] == 0 and tl["held"] == 0
+    assert sum(h["mean"] for h in tl["hops"].values()) == pytest.approx(tl["tick"]["mean"], rel=1e-9)

@@ -436,14 +436,40 @@ def trace_run(sc, *, window: float = 3.0, warmup_s: float | None = None) -> dict
     return res
 
 
+def _per_tick(r: dict) -> dict:
+    """trace_run's thread rows as figures per tick of its window: per process, and per thread
+    name within it (CPU and run-queue wait in us, wake-ups and preemptions per tick)."""
+    ticks = r["ticks_per_s"] * r["window_s"]
+
+    def figures(cpu, wait, vol, inv, **extra):
+        return {"cpu_us": cpu / ticks * 1e6, "wait_us": wait / ticks * 1e6, "wakeups": vol / ticks,
+                "preempted": inv / ticks, **extra}
+    out = {}
+    for name, p in r["procs"].items():
+        rows = p["rows"]
+        sums = [sum(x[i] for x in rows) for i in range(1, 5)]
+        agg: dict = {}
+        for row in rows:
+            g = agg.setdefault(row[0], [0, 0.0, 0.0, 0, 0])
+            g[0] += 1
+            for i in range(1, 5):
+                g[i] += row[i]
+        out[name] = figures(*sums, threads=p["threads"], core_pct=sums[0] / r["window_s"] * 100,
+                            by_thread={t: figures(*g[1:], count=g[0]) for t, g in
+                                       sorted(agg.items(), key=lambda x: -x[1][1])})
+    return out
+
+
 def main_bench_trace(argv=None) -> int:
-    """Where a tick's time goes across the processes: CPU, run-queue wait and wake-ups per tick."""
+    """Where a tick's time goes across the processes: CPU, run-queue wait and wake-ups per tick,
+    and the tick hop by hop."""
     ap = argparse.ArgumentParser(prog="kinopush bench trace")
     ap.add_argument("--scenario", default=str(SHARE_DIR / "scenarios" / "push_10kg.toml"))
     ap.add_argument("--duration", type=float, default=6.0)
     ap.add_argument("--coupling", choices=("gauss-seidel", "jacobi"), default="gauss-seidel")
     ap.add_argument("--timing", choices=("lockstep", "realtime"), default="lockstep")
     ap.add_argument("--window", type=float, default=3.0, help="s of the steady state traced")
+    ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     sc = _scenario(a.scenario, a.duration, run={"duration": a.duration, "coupling": a.coupling,
                                                 "timing": a.timing})
@@ -453,29 +479,26 @@ def main_bench_trace(argv=None) -> int:
         return 1
     s = r["summary"]
     ticks = r["ticks_per_s"] * r["window_s"]
+    per = _per_tick(r)
+    if a.json:
+        print(json.dumps({"scenario": sc.run.name, "coupling": a.coupling, "timing": a.timing,
+                          "ticks": s["ticks"], "ticks_per_s": r["ticks_per_s"],
+                          "real_time_factor": s["real_time_factor"], "window_s": r["window_s"],
+                          "window_ticks": ticks, "processes": per, "timeline": r["timeline"]}, indent=2))
+        return 0
     print(f"trace: {sc.run.name}, {a.coupling}, {a.timing}: {s['ticks']} ticks at {r['ticks_per_s']:.0f}"
           f" ticks/s (RTF {s['real_time_factor']:.2f}); window {r['window_s']:.2f} s = {ticks:.0f} ticks")
     print("  per tick: CPU us, run-queue wait us, wake-ups (voluntary switches), preemptions")
-    tot = [0.0, 0.0, 0.0, 0.0]
-    for name, p in r["procs"].items():
-        rows = p["rows"]
-        sums = [sum(x[i] for x in rows) for i in range(1, 5)]
-        tot = [x + y for x, y in zip(tot, sums)]
-        print(f"  {name:<11s} {p['threads']:3d} threads  CPU {sums[0] / ticks * 1e6:7.1f}  wait "
-              f"{sums[1] / ticks * 1e6:7.1f}  wake-ups {sums[2] / ticks:5.2f}  preempted {sums[3] / ticks:5.2f}"
-              f"   ({sums[0] / r['window_s'] * 100:4.1f} % of a core)")
-        agg = {}
-        for row in rows:
-            g = agg.setdefault(row[0], [0, 0.0, 0.0, 0, 0])
-            g[0] += 1
-            for i in range(1, 5):
-                g[i] += row[i]
-        for tname, g in sorted(agg.items(), key=lambda x: -x[1][1]):
-            if g[1] / ticks * 1e6 >= 0.5 or g[3] / ticks >= 0.01:
-                print(f"      {tname:<18s} x{g[0]:<2d} CPU {g[1] / ticks * 1e6:7.1f}  wait {g[2] / ticks * 1e6:7.1f}"
-                      f"  wake-ups {g[3] / ticks:5.2f}  preempted {g[4] / ticks:5.2f}")
-    print(f"  all         CPU {tot[0] / ticks * 1e6:7.1f} us/tick ({tot[0] / r['window_s']:.2f} cores), "
-          f"wake-ups {tot[2] / ticks:.2f}/tick")
+    for name, f in per.items():
+        print(f"  {name:<11s} {f['threads']:3d} threads  CPU {f['cpu_us']:7.1f}  wait {f['wait_us']:7.1f}  "
+              f"wake-ups {f['wakeups']:5.2f}  preempted {f['preempted']:5.2f}   ({f['core_pct']:4.1f} % of a core)")
+        for tname, g in f["by_thread"].items():
+            if g["cpu_us"] >= 0.5 or g["wakeups"] >= 0.01:
+                print(f"      {tname:<18s} x{g['count']:<2d} CPU {g['cpu_us']:7.1f}  wait {g['wait_us']:7.1f}"
+                      f"  wake-ups {g['wakeups']:5.2f}  preempted {g['preempted']:5.2f}")
+    cpu = sum(f["cpu_us"] for f in per.values())
+    print(f"  all         CPU {cpu:7.1f} us/tick ({cpu * 1e-6 * ticks / r['window_s']:.2f} cores), "
+          f"wake-ups {sum(f['wakeups'] for f in per.values()):.2f}/tick")
     _print_timeline(r["timeline"])
     return 0
 
