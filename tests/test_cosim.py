@@ -76,8 +76,8 @@ def test_pushing_through_the_cosimulation_equals_the_inprocess_run(tmp_path, mon
     from the run description on the wire): the box is pushed, and the trajectory equals the
     in-process runner's bit for bit. 6 s: approach, contact at ~2.8 s, ~3 s of pushing (the
     full 13 s run: kinopush run). The plant and the mapper trace their ticks meanwhile
-    (KINOPUSH_TICK_TRACE): tracing changes nothing, and the Gauss-Seidel timeline is causal and
-    adds up to the tick."""
+    (KINOPUSH_TICK_TRACE), the controller its updates: tracing changes nothing, and the
+    Gauss-Seidel timeline is causal and adds up to the tick."""
     from kinopush import ticktrace
 
     monkeypatch.setenv(ticktrace.ENV, str(tmp_path / "ticks"))
@@ -103,6 +103,10 @@ def test_pushing_through_the_cosimulation_equals_the_inprocess_run(tmp_path, mon
     hops = sum(v["mean"] for v in tl["hops"].values())
     assert abs(hops - tl["tick"]["mean"]) < 1e-6 * tl["tick"]["mean"]
     assert tl["hops"]["plant_to_publish"]["p99"] == 0.0   # lockstep: no sleep before publishing
+    # the controller traced its updates (every tick k % D == 0 after tick 0), causally
+    ct = ticktrace.controller_timeline(tmp_path / "ticks", coupling="gauss-seidel")
+    # (state N, the last, too: the controller answers it though the mapper does not)
+    assert ct["updates"] == len(range(sc.decimation, sc.n_ticks + 1, sc.decimation)) and ct["violations"] == 0
 
 
 def test_jacobi_with_the_motor_command_through_the_cosimulation_equals_the_inprocess_run(tmp_path, monkeypatch):

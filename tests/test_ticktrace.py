@@ -6,14 +6,22 @@ import numpy as np
 import pytest
 
 from kinopush import ticktrace
-from kinopush.ticktrace import TickTrace, timeline
+from kinopush.ticktrace import TickTrace, controller_timeline, timeline
 
 US = 1e-6
 
 
-def _gauss_seidel_rows(n, *, to_mapper=200, wrench=0, compute=150, to_plant=180, step=140):
+#: the controller's hops of the synthetic Gauss-Seidel rows (us)
+CTRL = {"state_to_controller": 700, "plan_wait": 3, "controller_compute": 4000, "wrench_put": 300,
+        "wrench_to_mapper": 450}
+
+
+def _gauss_seidel_rows(n, *, to_mapper=200, wrench=0, compute=150, to_plant=180, step=140, dec=None,
+                       controller=None):
     """Plant and mapper rows of n ticks with fixed hops (us): each tick k the plant publishes
-    state k at p_pub[k - 1], the mapper has it `to_mapper` later, ..."""
+    state k at p_pub[k - 1], the mapper has it `to_mapper` later, ... With ``dec``, also the
+    controller's rows (one per tick k % dec == 0, hops CTRL), which then list in ``controller``;
+    the mapper's wrench comes CTRL["wrench_to_mapper"] after the controller published it."""
     plant, mapper = [], []
     t = 1000.0
     # tick 0: the plant waits for command 0 (state 0 came from the reset)
@@ -21,6 +29,12 @@ def _gauss_seidel_rows(n, *, to_mapper=200, wrench=0, compute=150, to_plant=180,
     for k in range(n):
         t_state = t_pub_prev + to_mapper * US
         t_in = t_state + wrench * US
+        if dec is not None and k % dec == 0:
+            c_state = t_pub_prev + CTRL["state_to_controller"] * US
+            c_start = c_state + CTRL["plan_wait"] * US
+            c_comp = c_start + CTRL["controller_compute"] * US
+            controller.append((k, t_pub_prev - 0.04, c_state, c_start, c_comp, c_comp + CTRL["wrench_put"] * US))
+            t_in = c_comp + CTRL["wrench_to_mapper"] * US
         t_comp = t_in + compute * US
         t_cmd = t_comp + to_plant * US
         t_stepped = t_cmd + step * US
@@ -30,8 +44,8 @@ def _gauss_seidel_rows(n, *, to_mapper=200, wrench=0, compute=150, to_plant=180,
     return plant, mapper
 
 
-def _save(tmp_path, plant, mapper):
-    for name, rows in (("plant", plant), ("mapper", mapper)):
+def _save(tmp_path, plant, mapper, controller=None):
+    for name, rows in (("plant", plant), ("mapper", mapper)) + ((("controller", controller),) if controller else ()):
         tr = TickTrace(name, tmp_path)
         for r in rows:
             tr.add(r)
@@ -44,8 +58,9 @@ def test_the_environment_switches_tracing_on(tmp_path, monkeypatch):
     monkeypatch.setenv(ticktrace.ENV, str(tmp_path / "t"))
     tr = TickTrace.from_env("mapper")
     assert tr is not None and tr.path == tmp_path / "t" / "mapper.npz"
-    with pytest.raises(ValueError, match="allowed: \\['mapper', 'plant'\\]"):
-        TickTrace("controller", tmp_path)
+    assert TickTrace.from_env("controller").path == tmp_path / "t" / "controller.npz"
+    with pytest.raises(ValueError, match="allowed: \\['controller', 'mapper', 'plant'\\]"):
+        TickTrace("planner", tmp_path)
 
 
 def test_gauss_seidel_hops_are_the_stamps_differences_and_add_up_to_the_tick(tmp_path):
@@ -60,6 +75,38 @@ def test_gauss_seidel_hops_are_the_stamps_differences_and_add_up_to_the_tick(tmp
     assert tl["tick"]["median"] == pytest.approx(sum(want.values()), abs=1e-3)
     # a tick window
     assert timeline(tmp_path, coupling="gauss-seidel", ticks=(10, 19))["ticks"] == 10
+
+
+def test_the_controllers_hops_are_its_stamps_differences_and_explain_the_mappers_wait(tmp_path):
+    ctrl = []
+    plant, mapper = _gauss_seidel_rows(41, dec=8, controller=ctrl)
+    assert controller_timeline(tmp_path, coupling="gauss-seidel") is None   # nothing saved yet
+    _save(tmp_path, plant, mapper, ctrl)
+    ct = controller_timeline(tmp_path, coupling="gauss-seidel")
+    # updates 8, 16, 24, 32, 40 (0 has no plant row before it)
+    assert ct["updates"] == 5 and ct["waited"] == 5 and ct["violations"] == 0
+    for h, v in CTRL.items():
+        assert ct["hops"][h]["median"] == pytest.approx(v, abs=1e-3), h
+    # the mapper had its state 200 us after the publication; the wrench came after the rest (the
+    # put overlaps the wrench's hop)
+    assert ct["hops"]["mapper_wrench_wait"]["median"] == pytest.approx(
+        sum(CTRL.values()) - CTRL["wrench_put"] - 200, abs=1e-3)
+    # and the tick timeline's mean wrench wait is that wait spread over the ticks it spans
+    tl = timeline(tmp_path, coupling="gauss-seidel")
+    assert tl["hops"]["wrench_wait"]["mean"] * tl["ticks"] == pytest.approx(
+        ct["hops"]["mapper_wrench_wait"]["mean"] * 5, rel=1e-9)
+    # Jacobi: the mapper takes wrench k in at tick k + 1 (here: the synthetic tick k + 1 row)
+    ctj = controller_timeline(tmp_path, coupling="jacobi")
+    assert ctj["updates"] == 5 and ctj["hops"]["mapper_wrench_wait"]["median"] == pytest.approx(0, abs=1e-3)
+    # real time: the mapper takes the newest wrench, no wait is matched to an update
+    ctr = controller_timeline(tmp_path, coupling="jacobi", timing="realtime")
+    assert ctr["hops"]["wrench_to_mapper"] == {} and ctr["hops"]["controller_compute"]["median"] == \
+        pytest.approx(CTRL["controller_compute"], abs=1e-3)
+    # a wrench the mapper took in before it was computed
+    k, *rest = mapper[16]
+    mapper[16] = (k, rest[0], rest[1], ctrl[2][4] - 1e-3, rest[3], rest[4])
+    _save(tmp_path, plant, mapper, ctrl)
+    assert controller_timeline(tmp_path, coupling="gauss-seidel")["violations"] == 1
 
 
 def test_stamps_that_break_causality_are_counted(tmp_path):
@@ -152,3 +199,6 @@ def test_bench_trace_reports_every_process_and_a_causal_timeline():
     tl = out["timeline"]
     assert tl["ticks"] == 1498 - 500 + 1 and tl["violations"] == 0 and tl["held"] == 0
     assert sum(h["mean"] for h in tl["hops"].values()) == pytest.approx(tl["tick"]["mean"], rel=1e-9)
+    # the controller's updates in the same span (every 40th tick), causal
+    ct = out["controller_timeline"]
+    assert ct["updates"] == len(range(520, 1498 + 1, 40)) and ct["violations"] == 0

@@ -364,23 +364,29 @@ def _thread_stats(pid: int) -> dict:
 
 class _Warm:
     """A progress sink for run_multiprocess: ``reached`` is set once the run's sim time passed
-    ``t_s`` (the supervisor's view of the states)."""
+    ``t_s``, ``ending`` once it passed ``t_end_s`` (the supervisor's view of the states; both
+    when the run ends)."""
 
-    def __init__(self, t_s: float):
+    def __init__(self, t_s: float, t_end_s: float = float("inf")):
         import threading
 
-        self.t_s = t_s
+        self.t_s, self.t_end_s = t_s, t_end_s
         self.reached = threading.Event()
+        self.ending = threading.Event()
 
     def start(self) -> None:
         pass
 
     def update(self, state, *, misses=None) -> None:
-        if float(state.t) >= self.t_s:
+        t = float(state.t)
+        if t >= self.t_s:
             self.reached.set()
+        if t >= self.t_end_s:
+            self.ending.set()
 
     def close(self) -> None:
         self.reached.set()
+        self.ending.set()
 
 
 def trace_run(sc, *, window: float = 3.0, warmup_s: float | None = None) -> dict:
@@ -388,7 +394,7 @@ def trace_run(sc, *, window: float = 3.0, warmup_s: float | None = None) -> dict
     context switches) per tick over a steady-state window (Linux /proc) that starts once the run
     reached ``warmup_s`` of sim time (default: a third of its duration); and the timeline of its
     ticks from then on, hop by hop (:func:`kinopush.ticktrace.timeline`: the plant and the mapper
-    stamp their ticks)."""
+    stamp their ticks), and of the controller's updates (:func:`kinopush.ticktrace.controller_timeline`)."""
     import os
     import threading
     import time
@@ -398,7 +404,9 @@ def trace_run(sc, *, window: float = 3.0, warmup_s: float | None = None) -> dict
 
     res = {}
     warm_s = sc.run.duration / 3 if warmup_s is None else warmup_s
-    warm = _Warm(warm_s)
+    # the window ends after ``window`` s, or earlier, as the run nears its end (the services are
+    # still there to be read): a fast run gets a shorter window, not none
+    warm = _Warm(warm_s, t_end_s=warm_s + 0.9 * (sc.run.duration - warm_s))
 
     def on_start(procs):
         def go():
@@ -409,7 +417,7 @@ def trace_run(sc, *, window: float = 3.0, warmup_s: float | None = None) -> dict
             pids["supervisor"] = os.getpid()
             a = {n: _thread_stats(p) for n, p in pids.items()}
             t0 = time.monotonic()
-            time.sleep(window)
+            warm.ending.wait(window)
             b = {n: _thread_stats(p) for n, p in pids.items()}
             res["window_s"] = time.monotonic() - t0
             res["procs"] = {n: {"threads": len(b[n]), "rows": [
@@ -429,8 +437,10 @@ def trace_run(sc, *, window: float = 3.0, warmup_s: float | None = None) -> dict
                 os.environ.pop(ticktrace.ENV, None)
             else:
                 os.environ[ticktrace.ENV] = before
-        res["timeline"] = ticktrace.timeline(tdir, coupling=sc.run.coupling,
-                                             ticks=(int(warm_s / sc.plant.dt), sc.n_ticks - 2))
+        span = (int(warm_s / sc.plant.dt), sc.n_ticks - 2)
+        res["timeline"] = ticktrace.timeline(tdir, coupling=sc.run.coupling, ticks=span)
+        res["controller_timeline"] = ticktrace.controller_timeline(
+            tdir, coupling=sc.run.coupling, timing=sc.run.timing, ticks=span)
     res["ticks_per_s"] = s["ticks"] / s["wall_time_s"]
     res["summary"] = s
     return res
@@ -468,7 +478,7 @@ def main_bench_trace(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=6.0)
     ap.add_argument("--coupling", choices=("gauss-seidel", "jacobi"), default="gauss-seidel")
     ap.add_argument("--timing", choices=("lockstep", "realtime"), default="lockstep")
-    ap.add_argument("--window", type=float, default=3.0, help="s of the steady state traced")
+    ap.add_argument("--window", type=float, default=3.0, help="s of the steady state traced (at most: a faster run ends it as the run nears its end)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     sc = _scenario(a.scenario, a.duration, run={"duration": a.duration, "coupling": a.coupling,
@@ -484,7 +494,8 @@ def main_bench_trace(argv=None) -> int:
         print(json.dumps({"scenario": sc.run.name, "coupling": a.coupling, "timing": a.timing,
                           "ticks": s["ticks"], "ticks_per_s": r["ticks_per_s"],
                           "real_time_factor": s["real_time_factor"], "window_s": r["window_s"],
-                          "window_ticks": ticks, "processes": per, "timeline": r["timeline"]}, indent=2))
+                          "window_ticks": ticks, "processes": per, "timeline": r["timeline"],
+                          "controller_timeline": r["controller_timeline"]}, indent=2))
         return 0
     print(f"trace: {sc.run.name}, {a.coupling}, {a.timing}: {s['ticks']} ticks at {r['ticks_per_s']:.0f}"
           f" ticks/s (RTF {s['real_time_factor']:.2f}); window {r['window_s']:.2f} s = {ticks:.0f} ticks")
@@ -500,6 +511,7 @@ def main_bench_trace(argv=None) -> int:
     print(f"  all         CPU {cpu:7.1f} us/tick ({cpu * 1e-6 * ticks / r['window_s']:.2f} cores), "
           f"wake-ups {sum(f['wakeups'] for f in per.values()):.2f}/tick")
     _print_timeline(r["timeline"])
+    _print_controller_timeline(r["controller_timeline"])
     return 0
 
 
@@ -521,6 +533,22 @@ def _print_timeline(tl: dict) -> None:
               f"state k -> state k + 1 published")
     if tl["violations"]:
         print(f"      ({tl['violations']} ticks break causality on the stamps: the timeline is not trustworthy)")
+
+
+def _print_controller_timeline(ct: dict | None) -> None:
+    from kinopush.ticktrace import CONTROLLER_HOPS
+
+    if ct is None:
+        print("  the controller wrote no tick trace (a replacement controller need not)")
+        return
+    print(f"  the controller's updates, us ({ct['updates']} updates in the same span; the wrench hop over "
+          f"the {ct['waited']} the mapper waited for):")
+    for h, what in CONTROLLER_HOPS:
+        v = ct["hops"].get(h)
+        if v:
+            print(f"      {h:<19s} {v['median']:8.1f} {v['mean']:8.1f} {v['p90']:8.1f} {v['p99']:8.1f}   {what}")
+    if ct["violations"]:
+        print(f"      ({ct['violations']} updates break causality on the stamps: not trustworthy)")
 
 
 def main_bench_soak(argv=None) -> int:

@@ -1,9 +1,9 @@
-"""Per-tick timestamps of the plant's and the mapper's loops, and the timeline of a tick built
-from them (``kinopush bench trace``): where the wall time of a multi-process tick goes, hop by
-hop.
+"""Per-tick timestamps of the plant's, the mapper's and the controller's loops, and the timeline
+of a tick built from them (``kinopush bench trace``): where the wall time of a multi-process tick
+goes, hop by hop.
 
-A service traces when ``KINOPUSH_TICK_TRACE`` names a directory: the plant and the mapper then
-stamp each tick with ``time.perf_counter()`` (Linux: CLOCK_MONOTONIC, one clock for every
+A service traces when ``KINOPUSH_TICK_TRACE`` names a directory: the plant, the mapper and the
+controller then stamp each tick (the controller: each update) with ``time.perf_counter()`` (Linux: CLOCK_MONOTONIC, one clock for every
 process of a machine) and write ``<service>.npz`` there when their loop ends (one run per
 directory: a later run replaces it). Off by default; on, it costs a few clock reads per tick and
 changes no result.
@@ -19,6 +19,10 @@ Stamps (s), one row per tick:
 * mapper, row k (state k): ``t_wait`` it starts waiting for a state; ``t_state`` state k is
   decoded; ``t_inputs`` the wrench is there too; ``t_computed`` the command is computed;
   ``t_done`` it is published.
+* controller, one row per update (state k, k a multiple of the decimation): ``t_wait`` it starts
+  waiting for a state; ``t_state`` state k is decoded; ``t_start`` it starts the update (after
+  waiting for the planner's answer to a re-plan request, if it asked for one); ``t_computed``
+  the wrench is computed; ``t_done`` the wrench is published (the preview goes out after).
 """
 from __future__ import annotations
 
@@ -30,7 +34,8 @@ import numpy as np
 
 ENV = "KINOPUSH_TICK_TRACE"
 FIELDS = {"plant": ("tick", "cmd_tick", "t_wait", "t_cmd", "t_stepped", "t_pub", "t_done"),
-          "mapper": ("tick", "t_wait", "t_state", "t_inputs", "t_computed", "t_done")}
+          "mapper": ("tick", "t_wait", "t_state", "t_inputs", "t_computed", "t_done"),
+          "controller": ("tick", "t_wait", "t_state", "t_start", "t_computed", "t_done")}
 clock = time.perf_counter
 
 
@@ -87,6 +92,74 @@ HOPS = (("state_to_mapper", "plant publishes state k -> the mapper has it decode
         ("plant_to_publish", "the plant's step done -> it publishes (real time: the sleep)"))
 
 
+#: the hops of a controller update: (name, what it spans); "wrench_to_mapper" includes the
+#: publication, as the tick's hops do ("wrench_put", the publish call alone, overlaps it: the
+#: receiver may have the wrench before the call returns)
+CONTROLLER_HOPS = (
+    ("state_to_controller", "plant publishes state k -> the controller has it decoded"),
+    ("plan_wait", "the controller waits for the planner's answer to a re-plan request"),
+    ("controller_compute", "the controller computes its wrench (the MPC update)"),
+    ("wrench_to_mapper", "it publishes the wrench -> the mapper has it (lockstep: updates it waited for)"),
+    ("wrench_put", "the controller's publish call alone (overlaps the hop above)"),
+    ("mapper_wrench_wait", "the mapper's wait for that wrench (lockstep)"))
+
+
+def _stats(v) -> dict:
+    a = np.asarray(v) * 1e6
+    return ({"median": float(np.median(a)), "mean": float(a.mean()),
+             "p90": float(np.percentile(a, 90)), "p99": float(np.percentile(a, 99))}
+            if a.size else {})
+
+
+def controller_timeline(directory: Path, *, coupling: str, timing: str = "lockstep",
+                        ticks: tuple[int, int] | None = None) -> dict | None:
+    """The hops of each traced controller update (us: median, mean, p90, p99), or None when the
+    controller wrote no trace (a replacement controller need not).
+
+    Update k: state k from the plant's row k - 1, the controller's row k, and in lockstep the
+    mapper's row of the first tick that uses wrench k (Gauss-Seidel: k; Jacobi: k + 1). The
+    wrench hop is counted only for the updates the mapper was waiting for (it had its state
+    before the wrench was computed), where its end is the mapper's wake-up. ``violations``:
+    updates whose stamps break causality (state k decoded before the plant made it; a wrench
+    taken in before it was computed)."""
+    try:
+        c = load(directory, "controller")
+    except FileNotFoundError:
+        return None
+    p, m = load(directory, "plant"), load(directory, "mapper")
+    p_row = {int(k): i for i, k in enumerate(p["tick"])}
+    m_row = {int(k): i for i, k in enumerate(m["tick"])}
+    lockstep = timing == "lockstep"
+    lag = 1 if coupling == "jacobi" else 0
+    lo, hi = ticks if ticks is not None else (1, 1 << 62)
+    cols = {h: [] for h, _ in CONTROLLER_HOPS}
+    used, bad, waited = 0, 0, 0
+    for i, k in enumerate(c["tick"].astype(int).tolist()):
+        ip0 = p_row.get(k - 1)
+        if not lo <= k <= hi or ip0 is None:
+            continue
+        used += 1
+        t_state, t_start, t_comp, t_done = (c[f][i] for f in ("t_state", "t_start", "t_computed", "t_done"))
+        if t_state < p["t_stepped"][ip0]:
+            bad += 1
+        cols["state_to_controller"].append(t_state - p["t_pub"][ip0])
+        cols["plan_wait"].append(t_start - t_state)
+        cols["controller_compute"].append(t_comp - t_start)
+        cols["wrench_put"].append(t_done - t_comp)
+        im = m_row.get(k + lag)
+        if not lockstep or im is None:
+            continue
+        t_in = m["t_inputs"][im]
+        if t_in < t_comp:
+            bad += 1
+        cols["mapper_wrench_wait"].append(t_in - m["t_state"][im])
+        if m["t_state"][im] < t_comp:
+            waited += 1
+            cols["wrench_to_mapper"].append(t_in - t_comp)
+    return {"updates": used, "waited": waited, "violations": bad,
+            "hops": {h: _stats(v) for h, v in cols.items()}}
+
+
 def timeline(directory: Path, *, coupling: str, ticks: tuple[int, int] | None = None) -> dict:
     """The hops of each traced tick k (plant rows k - 1 and k, mapper row k), in us: median,
     mean, p90 and p99 per hop and of the tick (state k -> state k + 1 publication).
@@ -128,11 +201,5 @@ def timeline(directory: Path, *, coupling: str, ticks: tuple[int, int] | None = 
         cols["plant_to_publish"].append(p["t_pub"][ip] - p["t_stepped"][ip])
         tick_us.append(p["t_pub"][ip] - p["t_pub"][ip0])
 
-    def stats(v) -> dict:
-        a = np.asarray(v) * 1e6
-        return ({"median": float(np.median(a)), "mean": float(a.mean()),
-                 "p90": float(np.percentile(a, 90)), "p99": float(np.percentile(a, 99))}
-                if a.size else {})
-
     return {"coupling": coupling, "ticks": used, "held": held, "violations": bad,
-            "hops": {h: stats(v) for h, v in cols.items()}, "tick": stats(tick_us)}
+            "hops": {h: _stats(v) for h, v in cols.items()}, "tick": _stats(tick_us)}

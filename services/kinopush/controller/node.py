@@ -10,14 +10,13 @@ the same); in real time the answer is used when it arrives.
 """
 from __future__ import annotations
 
-import time
-
 from kinopush.controller.core import ControllerCore
 from kinopush.controller.params import ControllerParams
 from kinopush.controller.preview import preview_message
 from kinopush.node import DONE, RUNNING, NodeContext, ServiceError, pause_free_gc, timing_stats
 from kinopush.runner import plan_request_message
 from kinopush.scenario import Scenario
+from kinopush.ticktrace import TickTrace, clock
 
 
 def run_controller(*, transport, run: str, expect: Scenario | None = None,
@@ -40,13 +39,31 @@ def run_controller(*, transport, run: str, expect: Scenario | None = None,
     plan = ctx.fetch_latched("planner", "plan", plan_in, timeout=sc.run.startup_timeout)
     ctx.status(RUNNING)
     restore_gc = pause_free_gc()  # no collector pauses in the loop
-    last_tick, last_payload, compute = -1, None, []
+    compute: list[float] = []
+    trace = TickTrace.from_env("controller")
+    try:
+        _loop(ctx, sc, core, state_in, plan_in, plan, task, compute, trace)
+    finally:
+        restore_gc()
+        if trace is not None:
+            trace.save(ctx.log)
+    ctx.stats.update(steps=len(compute), **timing_stats(compute, "compute"))
+    ctx.status(DONE, "done")
+    ctx.close()
+
+
+def _loop(ctx, sc, core, state_in, plan_in, plan, task, compute, trace) -> None:
+    dec = sc.decimation
+    lockstep = sc.run.timing == "lockstep"
+    last_tick, last_payload = -1, None
     asked, n_req = None, 0
     while not ctx.stop.is_set():
+        t_wait = clock() if trace is not None else 0.0
         state = state_in.wait_newer(last_tick - 1 if lockstep else last_tick, 0.25, stop=ctx.stop)
         if state is None:
             continue
         k = state.tick
+        t_state = clock() if trace is not None else 0.0
         state_in.discard_upto(k + 1)
         if k == last_tick:
             if last_payload is not None and k % dec == 0:
@@ -64,12 +81,15 @@ def run_controller(*, transport, run: str, expect: Scenario | None = None,
                 plan = newer
             elif lockstep:
                 raise ServiceError(f"no answer to plan request {n_req}", service="planner")
-        a = time.perf_counter()
+        a = clock()
         w = core.step(state=state, plan=plan, task=task)
-        compute.append(time.perf_counter() - a)
+        b = clock()
+        compute.append(b - a)
+        last_payload = ctx.publish("wrench", w)
+        if trace is not None:
+            trace.add((k, t_wait, t_state, a, b, clock()))
         while core.task_problems:
             ctx.log.warning("%s", core.task_problems.pop(0))
-        last_payload = ctx.publish("wrench", w)
         if core.plan_request is not None and core.plan_request is not asked:
             asked = core.plan_request
             n_req += 1
@@ -78,7 +98,3 @@ def run_controller(*, transport, run: str, expect: Scenario | None = None,
         if pv is not None:
             ctx.publish("preview", pv)
         ctx.set_tick(k)
-    restore_gc()
-    ctx.stats.update(steps=len(compute), **timing_stats(compute, "compute"))
-    ctx.status(DONE, "done")
-    ctx.close()
