@@ -39,12 +39,17 @@ class _Outputs:
         self.ctx = ctx
         self.dec = sc.decimation
         self.log = FrameLog(ctx)
-        self._ctrl_key = ctx.key("plant", "state_ctrl")
+        self._state_key = ctx.key("plant", "state")
 
     def state(self, msg, *, again: bool = False) -> None:
-        payload = self.ctx.publish("state", msg)
-        if msg.tick % self.dec == 0:  # the controller's ticks: the same frame again
-            self.ctx.t.publish(self._ctrl_key, payload)
+        if msg.tick % self.dec == 0:
+            # the controller's ticks: the same frame on state_ctrl first. The mapper, waiting
+            # for state k on this CPU, would run before the plant's second publication and delay
+            # the controller's (on the mapper's path at these ticks: it waits for the wrench)
+            payload = self.ctx.publish("state_ctrl", msg)
+            self.ctx.t.publish(self._state_key, payload)
+        else:
+            payload = self.ctx.publish("state", msg)
         if not again:
             self.log.add(payload)
 
