@@ -478,7 +478,8 @@ def main_bench_trace(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=6.0)
     ap.add_argument("--coupling", choices=("gauss-seidel", "jacobi"), default="gauss-seidel")
     ap.add_argument("--timing", choices=("lockstep", "realtime"), default="lockstep")
-    ap.add_argument("--window", type=float, default=3.0, help="s of the steady state traced (at most: a faster run ends it as the run nears its end)")
+    ap.add_argument("--window", type=float, default=3.0,
+                    help="s of the steady state traced (at most: it ends as the run nears its end)")
     ap.add_argument("--json", action="store_true")
     a = ap.parse_args(argv)
     sc = _scenario(a.scenario, a.duration, run={"duration": a.duration, "coupling": a.coupling,

@@ -3,9 +3,9 @@ of a tick built from them (``kinopush bench trace``): where the wall time of a m
 goes, hop by hop.
 
 A service traces when ``KINOPUSH_TICK_TRACE`` names a directory: the plant, the mapper and the
-controller then stamp each tick (the controller: each update) with ``time.perf_counter()`` (Linux: CLOCK_MONOTONIC, one clock for every
-process of a machine) and write ``<service>.npz`` there when their loop ends (one run per
-directory: a later run replaces it). Off by default; on, it costs a few clock reads per tick and
+controller then stamp each tick (the controller: each update) with ``time.perf_counter()``
+(Linux: CLOCK_MONOTONIC, one clock for every process of a machine) and write ``<service>.npz``
+there when their loop ends (one run per directory: a later run replaces it). Off by default; on, it costs a few clock reads per tick and
 changes no result.
 
 Stamps (s), one row per tick:
@@ -121,7 +121,8 @@ def controller_timeline(directory: Path, *, coupling: str, timing: str = "lockst
     wrench hop is counted only for the updates the mapper was waiting for (it had its state
     before the wrench was computed), where its end is the mapper's wake-up. ``violations``:
     updates whose stamps break causality (state k decoded before the plant made it; a wrench
-    taken in before it was computed)."""
+    taken in before it was computed). ``timing``: the run's ("lockstep" or "realtime"; in real
+    time the mapper takes the newest wrench without waiting, so no wrench hop is matched)."""
     try:
         c = load(directory, "controller")
     except FileNotFoundError:
