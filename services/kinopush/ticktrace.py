@@ -104,6 +104,11 @@ CONTROLLER_HOPS = (
     ("mapper_wrench_wait", "the mapper's wait for that wrench (lockstep)"))
 
 
+def _row_of(trace: dict[str, np.ndarray]) -> dict[int, int]:
+    """{tick: row index} of a loaded trace."""
+    return {int(k): i for i, k in enumerate(trace["tick"])}
+
+
 def _stats(v) -> dict:
     a = np.asarray(v) * 1e6
     return ({"median": float(np.median(a)), "mean": float(a.mean()),
@@ -128,8 +133,7 @@ def controller_timeline(directory: Path, *, coupling: str, timing: str = "lockst
     except FileNotFoundError:
         return None
     p, m = load(directory, "plant"), load(directory, "mapper")
-    p_row = {int(k): i for i, k in enumerate(p["tick"])}
-    m_row = {int(k): i for i, k in enumerate(m["tick"])}
+    p_row, m_row = _row_of(p), _row_of(m)
     lockstep = timing == "lockstep"
     lag = 1 if coupling == "jacobi" else 0
     lo, hi = ticks if ticks is not None else (1, 1 << 62)
@@ -174,8 +178,7 @@ def timeline(directory: Path, *, coupling: str, ticks: tuple[int, int] | None = 
     had only after it was made); ``violations`` counts the ticks where it does not hold (0
     unless the stamps are wrong)."""
     p, m = load(directory, "plant"), load(directory, "mapper")
-    p_row = {int(k): i for i, k in enumerate(p["tick"])}
-    m_row = {int(k): i for i, k in enumerate(m["tick"])}
+    p_row, m_row = _row_of(p), _row_of(m)
     jacobi = coupling == "jacobi"
     lo, hi = ticks if ticks is not None else (1, 1 << 62)
     cols = {h: [] for h, _ in HOPS}
