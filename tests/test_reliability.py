@@ -167,6 +167,13 @@ def test_verdict_reasons_and_their_exit_codes():
     assert [r.code for r in judge(late)] == ["deadline_misses"]
     assert exit_code(apply(late, judge(late))) == EXIT_CODES["deadline_misses"] == 5
     assert judge(dict(late, timing="lockstep")) == []  # lockstep has no deadlines
+    # Gauss-Seidel missing mostly through late commands: the message says what to try; not when
+    # the plant overran, nor in Jacobi
+    gs = dict(late, coupling="gauss-seidel", late_commands=9)
+    assert "--coupling jacobi" in judge(gs)[0].message and "9 of them were late commands" in judge(gs)[0].message
+    assert "--coupling" not in judge(dict(gs, late_commands=5))[0].message
+    assert "--coupling" not in judge(dict(gs, coupling="jacobi"))[0].message
+    assert "--coupling" not in judge(late)[0].message
     plan = T["PosePlan"].make(ok=0, message="infeasible: too heavy")
     both = dict(late, fell=True)
     rs = judge(both, plan=plan, plan_needed=True, extra=[Reason.of("service_failed", "x")])

@@ -59,6 +59,18 @@ def fell(p_WB: np.ndarray, rpy_WB: np.ndarray) -> bool:
                 or np.max(np.abs(rpy_WB[:, :2])) > math.radians(FELL_TILT_DEG))
 
 
+def _coupling_hint(summary: dict, misses: int) -> str:
+    """What to try when a Gauss-Seidel real-time run missed mostly through late commands: there
+    the plant's tick waits for the mapper's answer to its own state, so a message round trip and
+    the mapper's compute must fit in the tick; Jacobi gives the mapper a whole tick."""
+    late = summary.get("late_commands")
+    if summary.get("coupling") != "gauss-seidel" or not isinstance(late, int) or 2 * late <= misses:
+        return ""
+    return (f"; {late} of them were late commands: in Gauss-Seidel each tick waits for the answer to "
+            "its own state, a round trip plus the mapper's compute; --coupling jacobi gives the "
+            "mapper a whole tick (one tick of delay, as on the robot's bus)")
+
+
 def judge(summary: dict, *, plan=None, plan_needed: bool = False, extra=()) -> list[Reason]:
     """The reasons a run is not ok, from its summary (and the plan it got), ranked by
     :data:`EXIT_CODES`. ``plan_needed``: the task uses the pushing pose
@@ -77,7 +89,8 @@ def judge(summary: dict, *, plan=None, plan_needed: bool = False, extra=()) -> l
         if misses > REALTIME_MISS_LIMIT * ticks:
             reasons.append(Reason.of(
                 "deadline_misses", f"real time not kept: {misses} of {ticks} ticks missed their "
-                                   f"deadline ({100 * misses / ticks:.1f} % > {100 * REALTIME_MISS_LIMIT:g} %)"))
+                                   f"deadline ({100 * misses / ticks:.1f} % > {100 * REALTIME_MISS_LIMIT:g} %)"
+                                   + _coupling_hint(summary, misses)))
     order = list(EXIT_CODES)
     reasons.sort(key=lambda r: order.index(r.code) if r.code in order else len(order))
     return reasons
