@@ -523,17 +523,18 @@ def _print_timeline(tl: dict) -> None:
         "the plant steps while the mapper computes: the hops overlap"
     print(f"  the tick hop by hop, us ({tl['ticks']} ticks from a third of the run on, one clock for "
           f"every process; {adds}):" + (f" {tl['held']} ticks held an older command, left out" if tl["held"] else ""))
-    print(f"      {'':<18s} {'median':>8s} {'mean':>8s} {'p90':>8s} {'p99':>8s}")
-    for h, what in HOPS:
-        v = tl["hops"].get(h)
-        if v:
-            print(f"      {h:<18s} {v['median']:8.1f} {v['mean']:8.1f} {v['p90']:8.1f} {v['p99']:8.1f}   {what}")
-    v = tl["tick"]
-    if v:
-        print(f"      {'tick':<18s} {v['median']:8.1f} {v['mean']:8.1f} {v['p90']:8.1f} {v['p99']:8.1f}   "
-              f"state k -> state k + 1 published")
+    _print_hops(HOPS + (("tick", "state k -> state k + 1 published"),), {**tl["hops"], "tick": tl["tick"]})
     if tl["violations"]:
         print(f"      ({tl['violations']} ticks break causality on the stamps: the timeline is not trustworthy)")
+
+
+def _print_hops(spec, hops: dict) -> None:
+    """A header and one row per hop of ``spec`` ((name, what it spans)) that has figures (us)."""
+    print(f"      {'':<19s} {'median':>8s} {'mean':>8s} {'p90':>8s} {'p99':>8s}")
+    for h, what in spec:
+        v = hops.get(h)
+        if v:
+            print(f"      {h:<19s} {v['median']:8.1f} {v['mean']:8.1f} {v['p90']:8.1f} {v['p99']:8.1f}   {what}")
 
 
 def _print_controller_timeline(ct: dict | None) -> None:
@@ -544,10 +545,7 @@ def _print_controller_timeline(ct: dict | None) -> None:
         return
     print(f"  the controller's updates, us ({ct['updates']} updates in the same span; the wrench hop over "
           f"the {ct['waited']} the mapper waited for):")
-    for h, what in CONTROLLER_HOPS:
-        v = ct["hops"].get(h)
-        if v:
-            print(f"      {h:<19s} {v['median']:8.1f} {v['mean']:8.1f} {v['p90']:8.1f} {v['p99']:8.1f}   {what}")
+    _print_hops(CONTROLLER_HOPS, ct["hops"])
     if ct["violations"]:
         print(f"      ({ct['violations']} updates break causality on the stamps: not trustworthy)")
 
