@@ -104,7 +104,8 @@ def test_pushing_through_the_cosimulation_equals_the_inprocess_run(tmp_path, mon
     assert abs(hops - tl["tick"]["mean"]) < 1e-6 * tl["tick"]["mean"]
     assert tl["hops"]["plant_to_publish"]["p99"] == 0.0   # lockstep: no sleep before publishing
     # the controller traced its updates (every tick k % D == 0 after tick 0), causally
-    ct = ticktrace.controller_timeline(tmp_path / "ticks", coupling="gauss-seidel")
+    ct = ticktrace.controller_timeline(tmp_path / "ticks", coupling="gauss-seidel",
+                                      latency=sc.wrench_latency)
     # (state N, the last, too: the controller answers it though the mapper does not)
     assert ct["updates"] == len(range(sc.decimation, sc.n_ticks + 1, sc.decimation)) and ct["violations"] == 0
 

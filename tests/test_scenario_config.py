@@ -38,6 +38,8 @@ def test_every_shipped_scenario_loads_and_round_trips():
     ({"box": {"enabled": 1}}, "box.enabled", "true or false"),
     ({"disturbance": [{"force": [0, 1, 0], "start": 99.0}]}, "disturbance[0].start", "run.duration"),
     ({"plant": {"dt": 0.005}, "controller": {"rate_hz": 400.0}}, "controller.rate_hz", "1/plant.dt"),
+    ({"controller": {"latency": -0.001}}, "controller.latency", "0.2"),
+    ({"controller": {"latency": 0.5}}, "controller.latency", "0.2"),
     ({"box": {"size": [0.5, 0.5, 0.5], "position": [0.44, 0.0]}}, "box.position", "0.2 m from the robot"),
     ({"box": {"size": [0.5, 0.5, 0.5], "position": [0.3, 0.3], "yaw": 0.785}}, "box.position", "0.2 m"),
     ({"command": {"mode": "walk", "path_waypoints": [[1.0, 0.0]]}}, "command.path_waypoints",
@@ -168,3 +170,15 @@ def test_a_bad_comm_step_option_exits_2_naming_it(capsys):
         assert e.value.code == 2
         assert (f"{prog}: --comm-step: scenario field 'plant.dt' = 0.003: allowed a divisor of the "
                 "controller period (40 ms)") in capsys.readouterr().err
+
+
+def test_the_wrench_latency_is_the_controller_latency_in_whole_ticks_rounded_up(capsys):
+    """controller.latency (s) -> RunSpec.wrench_latency (ticks): the first tick at or after the
+    wrench's state time + latency; an exact multiple of the tick is not rounded up."""
+    from kinopush.bench import main_bench_run
+
+    for dt, lat, want in ((0.001, 0.01, 10), (0.001, 0.0, 0), (0.004, 0.01, 3), (0.004, 0.012, 3),
+                          (0.005, 0.2, 40), (0.001, 0.0105, 11)):
+        assert from_dict({"plant": {"dt": dt}, "controller": {"latency": lat}}).wrench_latency == want
+    assert main_bench_run(["--controller-latency", "0.3"]) == 2
+    assert "--controller-latency: scenario field 'controller.latency' = 0.3" in capsys.readouterr().err

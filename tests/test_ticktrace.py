@@ -80,9 +80,9 @@ def test_gauss_seidel_hops_are_the_stamps_differences_and_add_up_to_the_tick(tmp
 def test_the_controllers_hops_are_its_stamps_differences_and_explain_the_mappers_wait(tmp_path):
     ctrl = []
     plant, mapper = _gauss_seidel_rows(41, dec=8, controller=ctrl)
-    assert controller_timeline(tmp_path, coupling="gauss-seidel") is None   # nothing saved yet
+    assert controller_timeline(tmp_path, coupling="gauss-seidel", latency=0) is None   # nothing saved yet
     _save(tmp_path, plant, mapper, ctrl)
-    ct = controller_timeline(tmp_path, coupling="gauss-seidel")
+    ct = controller_timeline(tmp_path, coupling="gauss-seidel", latency=0)
     # updates 8, 16, 24, 32, 40 (0 has no plant row before it)
     assert ct["updates"] == 5 and ct["waited"] == 5 and ct["violations"] == 0
     for h, v in CTRL.items():
@@ -96,17 +96,17 @@ def test_the_controllers_hops_are_its_stamps_differences_and_explain_the_mappers
     assert tl["hops"]["wrench_wait"]["mean"] * tl["ticks"] == pytest.approx(
         ct["hops"]["mapper_wrench_wait"]["mean"] * 5, rel=1e-9)
     # Jacobi: the mapper takes wrench k in at tick k + 1 (here: the synthetic tick k + 1 row)
-    ctj = controller_timeline(tmp_path, coupling="jacobi")
+    ctj = controller_timeline(tmp_path, coupling="jacobi", latency=0)
     assert ctj["updates"] == 5 and ctj["hops"]["mapper_wrench_wait"]["median"] == pytest.approx(0, abs=1e-3)
     # real time: the mapper takes the newest wrench, no wait is matched to an update
-    ctr = controller_timeline(tmp_path, coupling="jacobi", timing="realtime")
+    ctr = controller_timeline(tmp_path, coupling="jacobi", latency=0, timing="realtime")
     assert ctr["hops"]["wrench_to_mapper"] == {} and ctr["hops"]["controller_compute"]["median"] == \
         pytest.approx(CTRL["controller_compute"], abs=1e-3)
     # a wrench the mapper took in before it was computed
     k, *rest = mapper[16]
     mapper[16] = (k, rest[0], rest[1], ctrl[2][4] - 1e-3, rest[3], rest[4])
     _save(tmp_path, plant, mapper, ctrl)
-    assert controller_timeline(tmp_path, coupling="gauss-seidel")["violations"] == 1
+    assert controller_timeline(tmp_path, coupling="gauss-seidel", latency=0)["violations"] == 1
 
 
 def test_stamps_that_break_causality_are_counted(tmp_path):

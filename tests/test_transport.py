@@ -84,13 +84,29 @@ def test_zenoh_channel_wake_is_local_and_an_empty_frame_is_malformed():
         router.close()
 
 
-@pytest.mark.parametrize("k,dec,gs,j", [(0, 40, (0, 0), (0, None)), (1, 40, (1, 0), (0, 0)),
-                                        (40, 40, (40, 40), (39, 0)), (41, 40, (41, 40), (40, 40))])
-def test_coupling_schedules(k, dec, gs, j):
+@pytest.mark.parametrize("k,dec,lat,gs,j", [
+    # (k, D, L, Gauss-Seidel (command, wrench), Jacobi (command, wrench))
+    (0, 40, 0, (0, 0), (0, None)), (1, 40, 0, (1, 0), (0, 0)),
+    (40, 40, 0, (40, 40), (39, 0)), (41, 40, 0, (41, 40), (40, 40)),
+    # a wrench latency of L ticks: wrench j answers states from j + L (Jacobi: j + L + 1) on
+    (9, 40, 10, (9, None), (8, None)), (10, 40, 10, (10, 0), (9, None)), (11, 40, 10, (11, 0), (10, 0)),
+    (49, 40, 10, (49, 0), (48, 0)), (50, 40, 10, (50, 40), (49, 0)), (51, 40, 10, (51, 40), (50, 40)),
+    # longer than the controller's period: the mapper answers with an older update's wrench
+    (84, 40, 45, (84, 0), (83, 0)), (85, 40, 45, (85, 40), (84, 0))])
+def test_coupling_schedules(k, dec, lat, gs, j):
     from kinopush.coupling import command_tick, wrench_tick
 
-    assert (command_tick(k, "gauss-seidel"), wrench_tick(k, dec, "gauss-seidel")) == gs
-    assert (command_tick(k, "jacobi"), wrench_tick(k, dec, "jacobi")) == j
+    assert (command_tick(k, "gauss-seidel"), wrench_tick(k, dec, "gauss-seidel", latency=lat)) == gs
+    assert (command_tick(k, "jacobi"), wrench_tick(k, dec, "jacobi", latency=lat)) == j
+
+
+@pytest.mark.parametrize("coupling", ["gauss-seidel", "jacobi"])
+@pytest.mark.parametrize("lat", [0, 1, 10, 39, 40, 45])
+def test_the_first_wrench_tick_is_the_first_state_answered_with_the_first_wrench(coupling, lat):
+    from kinopush.coupling import first_wrench_tick, wrench_tick
+
+    first = first_wrench_tick(coupling, latency=lat)
+    assert [wrench_tick(k, 40, coupling, latency=lat) for k in range(first + 1)] == [None] * first + [0]
 
 
 def test_lockstep_placement_pins_only_a_one_service_process_and_restores():

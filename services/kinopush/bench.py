@@ -150,6 +150,7 @@ def compute_after_block(sc, result, *, gap_s: float = BLOCK_GAP_S, ticks: int = 
     add to a tick, the two steps in sequence (Gauss-Seidel) or side by side (Jacobi)."""
     import time
 
+    from kinopush.coupling import wrench_tick
     from kinopush.runner import make_cores
 
     n = min(ticks, len(result.commands), len(result.states))
@@ -162,7 +163,8 @@ def compute_after_block(sc, result, *, gap_s: float = BLOCK_GAP_S, ticks: int = 
     clock, sleep = time.perf_counter, time.sleep
     for k in range(n):
         blocked = k % 2
-        wrench = result.wrenches[min(k // dec, len(result.wrenches) - 1)]
+        kw = wrench_tick(k, dec, sc.run.coupling, latency=sc.wrench_latency)
+        wrench = None if kw is None else result.wrenches[min(kw // dec, len(result.wrenches) - 1)]
         if blocked:
             sleep(gap_s)
         a = clock()
@@ -204,6 +206,8 @@ def main_bench_run(argv=None) -> int:
     ap.add_argument("--mapper-command", choices=("torque", "motor_pd"), default=None,
                     help="override mapper.command")
     ap.add_argument("--round-trips", type=int, default=5000)
+    ap.add_argument("--controller-latency", type=float, default=None, metavar="S",
+                    help="override controller.latency, s (0: the mapper waits for every MPC update)")
     ap.add_argument("--comm-step", type=float, default=None, metavar="S",
                     help="communication step (plant tick, s) over the scenario's physics step: the "
                          "command holds for the tick, the motor PD runs at every physics step")
@@ -225,7 +229,7 @@ def main_bench_run(argv=None) -> int:
 def _bench_run(a, lat) -> int:
     from kinopush.launcher import run_multiprocess
     from kinopush.runner import run_inprocess
-    from kinopush.scenario import COUPLINGS, comm_step_option
+    from kinopush.scenario import COUPLINGS, ScenarioError, comm_step_option
 
     couplings = [c.strip() for c in a.couplings.split(",") if c.strip()]
     for c in couplings:
@@ -233,7 +237,15 @@ def _bench_run(a, lat) -> int:
             print(f"kinopush bench run: --couplings: {c!r} is not one of {list(COUPLINGS)}")
             return 2
     over = {"mapper": {"command": a.mapper_command}} if a.mapper_command else {}
-    base = _scenario(a.scenario, a.duration, **over)
+    if a.controller_latency is not None:
+        over["controller"] = {"latency": a.controller_latency}
+    try:
+        base = _scenario(a.scenario, a.duration, **over)
+    except ScenarioError as e:
+        import sys
+
+        print(f"kinopush bench run: --controller-latency: {e}", file=sys.stderr)
+        return 2
     base = comm_step_option(base, a.comm_step, prog="kinopush bench run")
     conn = a.connect
     # through a router: the services' own topology there (every message via the router)
@@ -275,6 +287,7 @@ def _bench_run(a, lat) -> int:
     out = {
         "scenario": base.run.name, "sim_time_s": base.run.duration, "repeat": a.repeat,
         "mapper_command": base.mapper.command, "comm_step_s": base.plant.dt, "substeps": base.plant.substeps,
+        "controller_latency_s": base.controller.latency, "wrench_latency_ticks": base.wrench_latency,
         "cpu_latency": lat, "connect": conn,
         "round_trip_ms": {"before": rtt[0], "after": rtt[1], "median": rt_ms, "with_tick_gaps": rt_gap},
         "inprocess": {"rtf": float(np.median([r["rtf"] for r in ip_runs])), "tick_ms": ip_tick,
@@ -304,7 +317,8 @@ def _bench_run(a, lat) -> int:
         return 0
     print(f"benchmark: {base.run.name}, {base.run.duration:.1f} s simulated, {a.repeat} run(s) per "
           f"runner, mapper.command = {base.mapper.command}, communication step {base.plant.dt * 1e3:g} ms "
-          f"({base.plant.substeps} physics step(s) of {base.plant.dt / base.plant.substeps * 1e3:g} ms)"
+          f"({base.plant.substeps} physics step(s) of {base.plant.dt / base.plant.substeps * 1e3:g} ms), "
+          f"controller latency {base.controller.latency * 1e3:g} ms ({base.wrench_latency} ticks)"
           + (f", {lat} (held for the whole benchmark)" if lat else "")
           + (f"; the multi-process runs through the services at {conn}" if conn else ""))
     r0, r1 = rtt
@@ -440,7 +454,7 @@ def trace_run(sc, *, window: float = 3.0, warmup_s: float | None = None) -> dict
         span = (int(warm_s / sc.plant.dt), sc.n_ticks - 2)
         res["timeline"] = ticktrace.timeline(tdir, coupling=sc.run.coupling, ticks=span)
         res["controller_timeline"] = ticktrace.controller_timeline(
-            tdir, coupling=sc.run.coupling, timing=sc.run.timing, ticks=span)
+            tdir, coupling=sc.run.coupling, latency=sc.wrench_latency, timing=sc.run.timing, ticks=span)
     res["ticks_per_s"] = s["ticks"] / s["wall_time_s"]
     res["summary"] = s
     return res

@@ -1,10 +1,10 @@
 """In-process runner: the same service cores as the Zenoh run, wired in one process.
 
 Data flow per plant tick k (identical to the lockstep protocol, see protocol/README.md and
-:mod:`kinopush.coupling`): state_k -> [controller, if k % decimation == 0] -> wrench ->
-mapper -> joint_cmd_k; the plant steps k with joint_cmd_k (Gauss-Seidel) or joint_cmd_(k-1)
-(Jacobi: the mapper's answer to state k waits for step k+1, and the mapper answers state k
-with the newest wrench computed before k). Messages are not re-decoded in process (the codec
+:mod:`kinopush.coupling`): state_k -> [controller, if k % decimation == 0] -> wrench_k; the
+mapper answers state_k with the wrench the coupling and the wrench latency prescribe
+(``coupling.wrench_tick``) -> joint_cmd_k; the plant steps k with joint_cmd_k (Gauss-Seidel) or
+joint_cmd_(k-1) (Jacobi: the mapper's answer to state k waits for step k+1). Messages are not re-decoded in process (the codec
 is exact, so a decoded copy equals the original); the trajectory equals the multi-process
 lockstep run to the bit, in both couplings (tested).
 """
@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from kinopush.coupling import JACOBI
+from kinopush.coupling import JACOBI, wrench_tick
 from kinopush.node import pause_free_gc
 from kinopush.protocol import decode, load_manifest, message_types
 from kinopush.scenario import Scenario
@@ -132,10 +132,12 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
             r = plant.reset()
             state, diag = emit("plant/state", r.state, 0), emit("plant/diag", r.diag, 0)
             dec = sc.decimation
-            jacobi = sc.run.coupling == JACOBI
+            coupling, latency = sc.run.coupling, sc.wrench_latency
+            jacobi = coupling == JACOBI
             wrench = None
+            #: controller tick -> its wrench, until no later state is answered with it
+            wrench_at: dict = {}
             asked, n_req = None, 0
-            used = None  # Jacobi: the wrench the mapper uses (computed before the current tick)
             pending = None  # Jacobi: the mapper's answer to the previous state
             t_loop = None
             restore_gc = pause_free_gc()
@@ -153,6 +155,7 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
                     a = time.perf_counter()
                     wrench = emit("controller/wrench", controller.step(state=state, plan=plan, task=task), k)
                     t_ctrl.append(time.perf_counter() - a)
+                    wrench_at[k] = wrench
                     if rec is not None:
                         pv = preview_message(controller, wrench)
                         if pv is not None:
@@ -169,12 +172,16 @@ def run_inprocess(sc: Scenario, *, run_dir: Path | None = None, keep: bool = Tru
                         log.warning("%s", controller.task_problems.pop(0))
                     if keep:
                         res.wrenches.append(wrench)
+                kw = wrench_tick(k, dec, coupling, latency=latency)
+                if kw is not None and len(wrench_at) > 1:
+                    for j in [j for j in wrench_at if j < kw]:
+                        del wrench_at[j]
                 a = time.perf_counter()
-                cmd = emit("mapper/joint_cmd", mapper.step(state=state, wrench=used if jacobi else wrench,
-                                                          plan=plan), k)
+                cmd = emit("mapper/joint_cmd", mapper.step(
+                    state=state, wrench=None if kw is None else wrench_at[kw], plan=plan), k)
                 b = time.perf_counter()
                 if jacobi:
-                    cmd, pending, used = (cmd if pending is None else pending), cmd, wrench
+                    cmd, pending = (cmd if pending is None else pending), cmd
                 r = plant.step_command(cmd)
                 t_plant.append(time.perf_counter() - b)
                 t_map.append(b - a)

@@ -52,6 +52,7 @@ def run_spec_from_scenario(sc: Scenario, *, session: int):
         substeps=sc.plant.substeps, timing=R.enum_value("timing", sc.run.timing),
         coupling=getattr(sc.run, "coupling", DEFAULT_COUPLING), mapper_command=sc.mapper.command,
         controller_rate_hz=sc.controller.rate_hz, decimation=sc.decimation,
+        controller_latency=sc.controller.latency, wrench_latency=sc.wrench_latency,
         horizon=sc.controller.horizon, timeout=sc.run.timeout,
         startup_timeout=sc.run.startup_timeout, seed=sc.run.seed,
         friction=R.enum_value("friction", sc.plant.friction), fmu_path=_fmu_path(sc),
@@ -116,15 +117,17 @@ def scenario_from_wire(*, run: str, spec, task) -> Scenario:
                   "friction": _enum(R, "friction", spec.friction, "RunSpec.friction"),
                   "fmu": spec.fmu_path, "mu_static": float(spec.mu_static),
                   "v_stribeck": float(spec.v_stribeck), "c_viscous": float(spec.c_viscous)},
-        "controller": {"rate_hz": float(spec.controller_rate_hz), "horizon": int(spec.horizon)},
+        "controller": {"rate_hz": float(spec.controller_rate_hz), "horizon": int(spec.horizon),
+                       "latency": float(spec.controller_latency)},
         "mapper": {"command": spec.mapper_command},
     }
     sc = from_dict(data)
     # the derived numbers a third-party service reads must agree with the ones we derive
-    for name, want in (("n_ticks", sc.n_ticks), ("decimation", sc.decimation)):
+    for name, want, src in (("n_ticks", sc.n_ticks, "duration and dt"),
+                            ("decimation", sc.decimation, "dt and controller_rate_hz"),
+                            ("wrench_latency", sc.wrench_latency, "dt and controller_latency")):
         if int(getattr(spec, name)) != want:
-            raise ScenarioError(f"RunSpec.{name}", int(getattr(spec, name)),
-                                f"{want} (derived from duration, dt and controller_rate_hz)")
+            raise ScenarioError(f"RunSpec.{name}", int(getattr(spec, name)), f"{want} (derived from {src})")
     if abs(float(task.p_box0_W[2]) - sc.box.size[2] / 2) > 1e-12:
         raise ScenarioError("Task.p_box0_W[2]", float(task.p_box0_W[2]),
                             f"the box half height {sc.box.size[2] / 2} (the box rests on the floor)")

@@ -116,6 +116,11 @@ class PlantConfig:
 class ControllerConfig:
     rate_hz: float = _f(25.0, lo=1.0, hi=500.0)
     horizon: int = _f(10, lo=1, hi=50)
+    latency: float = _f(0.01, lo=0.0, hi=0.2,
+                        doc="s, modelled compute time of an MPC update: in lockstep the mapper "
+                            "uses a wrench from the first tick at or after its state's time + "
+                            "latency, as a robot uses its MPC's answer when it is computed (in "
+                            "real time: when it comes)")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -141,6 +146,12 @@ class Scenario:
     def decimation(self) -> int:
         """Plant ticks per controller update."""
         return max(1, int(round(1.0 / (self.controller.rate_hz * self.plant.dt))))
+
+    @property
+    def wrench_latency(self) -> int:
+        """L: plant ticks from a wrench's state to the first state the mapper answers with it,
+        ceil(controller.latency / plant.dt) (protocol/README.md, "Coupling")."""
+        return int(math.ceil(self.controller.latency / self.plant.dt - 1e-9))
 
     @property
     def n_ticks(self) -> int:

@@ -32,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from kinopush.coupling import first_wrench_tick
+
 ENV = "KINOPUSH_TICK_TRACE"
 FIELDS = {"plant": ("tick", "cmd_tick", "t_wait", "t_cmd", "t_stepped", "t_pub", "t_done"),
           "mapper": ("tick", "t_wait", "t_state", "t_inputs", "t_computed", "t_done"),
@@ -116,13 +118,14 @@ def _stats(v) -> dict:
             if a.size else {})
 
 
-def controller_timeline(directory: Path, *, coupling: str, timing: str = "lockstep",
+def controller_timeline(directory: Path, *, coupling: str, latency: int, timing: str = "lockstep",
                         ticks: tuple[int, int] | None = None) -> dict | None:
     """The hops of each traced controller update (us: median, mean, p90, p99), or None when the
     controller wrote no trace (a replacement controller need not).
 
     Update k: state k from the plant's row k - 1, the controller's row k, and in lockstep the
-    mapper's row of the first tick that uses wrench k (Gauss-Seidel: k; Jacobi: k + 1). The
+    mapper's row of the first tick that uses wrench k (``latency``: the run's wrench latency L,
+    ticks; Gauss-Seidel: k + L; Jacobi: k + L + 1). The
     wrench hop is counted only for the updates the mapper was waiting for (it had its state
     before the wrench was computed), where its end is the mapper's wake-up. ``violations``:
     updates whose stamps break causality (state k decoded before the plant made it; a wrench
@@ -135,7 +138,7 @@ def controller_timeline(directory: Path, *, coupling: str, timing: str = "lockst
     p, m = load(directory, "plant"), load(directory, "mapper")
     p_row, m_row = _row_of(p), _row_of(m)
     lockstep = timing == "lockstep"
-    lag = 1 if coupling == "jacobi" else 0
+    lag = first_wrench_tick(coupling, latency=latency)
     lo, hi = ticks if ticks is not None else (1, 1 << 62)
     cols = {h: [] for h, _ in CONTROLLER_HOPS}
     used, bad, waited = 0, 0, 0

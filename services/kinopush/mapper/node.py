@@ -1,13 +1,14 @@
 """Mapper service wiring: plant/state + controller/wrench (+ planner/plan) -> mapper/joint_cmd.
 
 Built from the run description on the wire. Lockstep: for state k, wait for the wrench the
-coupling prescribes (Gauss-Seidel: computed at tick k - k % D; Jacobi: the newest computed before
-k, none at tick 0), answer with joint_cmd k. A repeated state k is answered again with the same
+coupling and the wrench latency L prescribe (``coupling.wrench_tick``: the newest computed from a
+state j with j + L <= k, Gauss-Seidel, or j + L < k, Jacobi; none before the first), answer
+with joint_cmd k. A repeated state k is answered again with the same
 command (idempotent). Real time: answer the newest state with the newest wrench.
 """
 from __future__ import annotations
 
-from kinopush.coupling import wrench_tick
+from kinopush.coupling import first_wrench_tick, wrench_tick
 from kinopush.mapper.core import MapperCore, MapperParams
 from kinopush.node import DONE, RUNNING, FrameLog, NodeContext, ServiceError, pause_free_gc, timing_stats
 from kinopush.scenario import Scenario
@@ -36,7 +37,8 @@ def _serve(ctx: NodeContext, *, expect, core) -> None:
     core = core or MapperCore(params=MapperParams.from_scenario(sc))
     ctx.announce_ready()
     dec = sc.decimation
-    coupling = sc.run.coupling
+    coupling, latency = sc.run.coupling, sc.wrench_latency
+    first = first_wrench_tick(coupling, latency=latency)
     last_tick, last_payload = -1, None
     compute = []
     log = FrameLog(ctx)
@@ -62,10 +64,10 @@ def _serve(ctx: NodeContext, *, expect, core) -> None:
                     state_in.discard_upto(k + 1)
                     continue
                 if lockstep:
-                    kw = wrench_tick(k, dec, coupling)
+                    kw = wrench_tick(k, dec, coupling, latency=latency)
                     wrench = None
                     if kw is not None:
-                        limit = sc.run.startup_timeout if kw == 0 else sc.run.timeout
+                        limit = sc.run.startup_timeout if k <= first else sc.run.timeout
                         wrench = wrench_in.wait_tick(kw, limit, stop=ctx.stop)
                         if wrench is None:
                             if ctx.stop.is_set():

@@ -15,7 +15,7 @@ import time
 
 import numpy as np
 
-from kinopush.coupling import command_tick
+from kinopush.coupling import command_tick, first_wrench_tick
 from kinopush.node import (DONE, ERROR, READY, RUNNING, FrameLog, NodeContext, ServiceError,
                            no_gc_pauses, timing_stats)
 from kinopush.plant.core import PlantCore, validate_command
@@ -45,7 +45,8 @@ class _Outputs:
         if msg.tick % self.dec == 0:
             # the controller's ticks: the same frame on state_ctrl first. The mapper, waiting
             # for state k on this CPU, would run before the plant's second publication and delay
-            # the controller's (on the mapper's path at these ticks: it waits for the wrench)
+            # the controller's (the update is the longer path: the mapper waits for its wrench
+            # when it takes longer than the wrench latency)
             payload = self.ctx.publish("state_ctrl", msg)
             self.ctx.t.publish(self._state_key, payload)
         else:
@@ -134,8 +135,11 @@ def _check_lost(ctx: NodeContext) -> None:
 
 
 def _wait_command(ctx, out, sc, r, cmd_in, k: int, need: int):
-    """The JointCommand of tick ``need`` (lockstep), re-publishing state 0 while tick 0 waits."""
-    limit = sc.run.startup_timeout if k == 0 else sc.run.timeout
+    """The JointCommand of tick ``need`` (lockstep), re-publishing state 0 while tick 0 waits.
+    Tick 0 and the first command that uses the controller's first wrench may take the start-up
+    time (the services joining; the MPC's set-up and first plan)."""
+    first = first_wrench_tick(sc.run.coupling, latency=sc.wrench_latency)
+    limit = sc.run.startup_timeout if k == 0 or need == first else sc.run.timeout
     deadline = time.monotonic() + limit
     while True:
         cmd = cmd_in.wait_tick(need, min(0.25, limit), stop=ctx.interrupt)
