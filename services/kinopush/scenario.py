@@ -116,7 +116,7 @@ class PlantConfig:
 class ControllerConfig:
     rate_hz: float = _f(25.0, lo=1.0, hi=500.0)
     horizon: int = _f(10, lo=1, hi=50)
-    latency: float = _f(0.01, lo=0.0, hi=0.2,
+    latency: float = _f(0.0, lo=0.0, hi=0.2,
                         doc="s, modelled compute time of an MPC update: in lockstep the mapper "
                             "uses a wrench from the first tick at or after its state's time + "
                             "latency, as a robot uses its MPC's answer when it is computed (in "
