@@ -1,8 +1,9 @@
 """Run the outcome tests under other co-simulation settings.
 
-``pytest tests/test_scenarios.py --coupling jacobi --mapper-command motor_pd`` runs every
-scenario a test module loads (through its ``load_scenario``) with ``run.coupling`` and
-``mapper.command`` overridden; without the options nothing changes.
+``pytest tests/test_scenarios.py --coupling jacobi --mapper-command motor_pd
+--controller-latency 0.01`` runs every scenario a test module loads (through its
+``load_scenario``) with ``run.coupling``, ``mapper.command`` and ``controller.latency``
+overridden; without the options nothing changes.
 """
 import pytest
 
@@ -12,6 +13,8 @@ def pytest_addoption(parser):
                      help="override run.coupling of the scenarios the tests load")
     parser.addoption("--mapper-command", choices=("torque", "motor_pd"), default=None,
                      help="override mapper.command of the scenarios the tests load")
+    parser.addoption("--controller-latency", type=float, default=None, metavar="S",
+                     help="override controller.latency (s) of the scenarios the tests load")
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -21,6 +24,8 @@ def _scenario_variant(request):
         over["run"] = {"coupling": request.config.getoption("--coupling")}
     if request.config.getoption("--mapper-command"):
         over["mapper"] = {"command": request.config.getoption("--mapper-command")}
+    if request.config.getoption("--controller-latency") is not None:
+        over["controller"] = {"latency": request.config.getoption("--controller-latency")}
     load = getattr(request.module, "load_scenario", None)
     if not over or load is None:
         yield

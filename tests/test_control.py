@@ -450,7 +450,37 @@ def test_controller_params_are_typed_and_reject_bad_values():
         ControllerParams.from_mapping({"rate_hz": 25.0, "no_such_gain": 1.0})
     assert e.value.field == "no_such_gain" and "known keys" in str(e.value)
     for bad, field in (({"horizon": 1}, "horizon"), ({"rate_hz": 30.0}, "rate_hz"),
-                       ({"observer_gain": 1.5}, "observer_gain"), ({"v_approach": float("nan")}, "v_approach")):
+                       ({"observer_gain": 1.5}, "observer_gain"), ({"v_approach": float("nan")}, "v_approach"),
+                       ({"latency": -0.001}, "latency")):
         with pytest.raises(ParamsError) as e:
             ControllerParams(**bad)
         assert e.value.field == field and "allowed" in str(e.value)
+
+
+def test_with_a_wrench_latency_each_update_plans_for_the_ticks_that_use_it():
+    """controller.latency: the wrench of state j is used over ticks j + L .. j + L + D - 1. The
+    controller plans for tick j + L (the wrench's phase and stance are the gait's there, and
+    the state is predicted to it), and the gait's contact switches fall on those ticks, so no
+    wrench is used across a switch; walking in place stays upright."""
+    from pathlib import Path
+
+    from kinopush.runner import run_inprocess
+    from kinopush.scenario import load_scenario
+    from kinopush.summary import summarize_states
+
+    root = Path(__file__).resolve().parents[1]
+    sc = load_scenario(root / "scenarios" / "walk_in_place.toml").with_overrides(
+        run={"duration": 3.0}, controller={"latency": 0.01})
+    L, D, dt = sc.wrench_latency, sc.decimation, sc.plant.dt
+    r = run_inprocess(sc)
+    walking = [w for w in r.wrenches if w.gait_period > 0]
+    assert L == 10 and len(walking) >= 40
+    t_gait0 = walking[0].tick * dt + L * dt          # the gait starts where its first wrench is used
+    for w in walking:
+        assert w.phase == pytest.approx(phase_at((w.tick + L) * dt + 1e-6, t_gait0), abs=1e-9)
+        assert tuple(int(x) for x in w.stance) == stance_of_phase(w.phase)
+        # one contact set over the ticks that use it
+        assert (w.phase % 0.5) + (D - 1) * dt / w.gait_period < 0.5
+    s = summarize_states(r.states, r.diags, scenario=sc, wall_s=r.wall_s)
+    assert not s["fell"] and max(s["trunk_roll_max_deg"], s["trunk_pitch_max_deg"]) < 5.0
+    assert s["trunk_height_max_dev_m"] < 0.03

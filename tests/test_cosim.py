@@ -111,15 +111,16 @@ def test_pushing_through_the_cosimulation_equals_the_inprocess_run(tmp_path, mon
 
 
 def test_jacobi_with_the_motor_command_through_the_cosimulation_equals_the_inprocess_run(tmp_path, monkeypatch):
-    """The other coupling and the motor-level command (JointCommand v2 with gains on the wire)
-    over Zenoh: bit for bit the in-process runner's trajectory (4 s of the 10 kg push: the
+    """The other coupling, the motor-level command (JointCommand v2 with gains on the wire) and a
+    10 ms wrench latency over Zenoh: bit for bit the in-process runner's trajectory (4 s of the 10 kg push: the
     approach and the first contact), and the command is really motor-level on the wire. Traced
     too: every plant tick k steps with command k - 1, made before the plant took it."""
     from kinopush import ticktrace
 
     monkeypatch.setenv(ticktrace.ENV, str(tmp_path / "ticks"))
     sc = load_scenario(ROOT / "scenarios" / "push_10kg.toml").with_overrides(
-        run={"duration": 4.0, "coupling": "jacobi"}, mapper={"command": "motor_pd"})
+        run={"duration": 4.0, "coupling": "jacobi"}, mapper={"command": "motor_pd"},
+        controller={"latency": 0.01})
     summary = run_multiprocess(sc, run_dir=tmp_path / "mp")
     assert summary["error"] is None and summary["ticks"] == sc.n_ticks
     assert summary["coupling"] == "jacobi"
@@ -135,6 +136,9 @@ def test_jacobi_with_the_motor_command_through_the_cosimulation_equals_the_inpro
     assert np.array_equal(plant["cmd_tick"][1:], plant["tick"][1:] - 1)
     tl = ticktrace.timeline(tmp_path / "ticks", coupling="jacobi")
     assert tl["ticks"] == sc.n_ticks - 2 and tl["violations"] == 0 and tl["held"] == 0
+    # with the wrench latency: each update matched to the mapper's tick k + L + 1, causally
+    ct = ticktrace.controller_timeline(tmp_path / "ticks", coupling="jacobi", latency=sc.wrench_latency)
+    assert sc.wrench_latency == 10 and ct["updates"] >= 90 and ct["violations"] == 0
 
 
 def test_a_longer_communication_step_through_the_cosimulation_equals_the_inprocess_run(tmp_path):
@@ -181,8 +185,10 @@ def test_killing_the_controller_ends_the_run_naming_it(tmp_path):
     assert rec.complete and (tmp_path / "summary.json").exists()
 
 
-def test_nodes_over_the_fake_transport_match_the_runner():
-    """The four node loops in threads on the in-memory bus: same trajectory as run_inprocess."""
+@pytest.mark.parametrize("coupling,latency", [("gauss-seidel", 0.0), ("jacobi", 0.01), ("gauss-seidel", 0.045)])
+def test_nodes_over_the_fake_transport_match_the_runner(coupling, latency):
+    """The four node loops in threads on the in-memory bus: same trajectory as run_inprocess, in
+    both couplings, with a wrench latency too (45 ms: longer than the controller's period)."""
     from kinopush.controller.node import run_controller
     from kinopush.mapper.node import run_mapper
     from kinopush.planner.node import run_planner
@@ -190,7 +196,8 @@ def test_nodes_over_the_fake_transport_match_the_runner():
     from kinopush.runspec import wire_messages
     from kinopush.transport import InMemoryBus, InMemoryTransport
 
-    sc = load_scenario(STAND).with_overrides(run={"duration": 0.5, "name": "fake"})
+    sc = load_scenario(STAND).with_overrides(run={"duration": 0.5, "name": "fake", "coupling": coupling},
+                                             controller={"latency": latency})
     bus = InMemoryBus()
     states = []
     sup = InMemoryTransport(bus)

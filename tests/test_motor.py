@@ -86,10 +86,13 @@ def test_push_10kg_with_a_4ms_communication_step():
 
 def test_mapper_params_reject_a_touchdown_outside_its_range():
     """MapperParams.swing_touchdown in [0.5, 1] (fraction of the swing), touchdown_depth in
-    [0, 0.05] m: anything else is refused, naming the field and the range."""
+    [0, 0.05] m, latency_ticks an integer >= 0: anything else is refused, naming the field and
+    the range."""
     for kw, want in (({"swing_touchdown": 0.3}, "swing_touchdown: 0.3; allowed: [0.5, 1]"),
                      ({"swing_touchdown": 1.2}, "swing_touchdown: 1.2; allowed: [0.5, 1]"),
-                     ({"touchdown_depth": -0.01}, "touchdown_depth: -0.01; allowed: [0, 0.05] m")):
+                     ({"touchdown_depth": -0.01}, "touchdown_depth: -0.01; allowed: [0, 0.05] m"),
+                     ({"latency_ticks": -1}, "latency_ticks: -1; allowed: an integer >= 0"),
+                     ({"latency_ticks": 2.5}, "latency_ticks: 2.5; allowed: an integer >= 0")):
         with pytest.raises(ValueError, match=re.escape(want)):
             MapperParams(**kw)
     assert MapperParams().swing_touchdown == 0.85 and MapperParams().touchdown_depth == 0.01

@@ -34,6 +34,7 @@ forces on the box).
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -181,6 +182,17 @@ class Estimate:
     points: np.ndarray           # (2, 2, 3) toe, heel sites
 
 
+def _ahead(est: Estimate, dt: float) -> Estimate:
+    """``est`` predicted ``dt`` s ahead (the time its wrench starts to be used) at constant
+    velocities: the trunk's CoM and orientation, the box's position and yaw. The hands and feet
+    stay where they are (the stance feet do not move; dt is a few ms)."""
+    R = pin.exp3(est.omega_W * dt) @ est.R_WB
+    rpy_o = est.rpy_o.copy()
+    rpy_o[2] += est.w_o[2] * dt
+    return dataclasses.replace(est, t=est.t + dt, R_WB=R, rpy=rpy_from_R(R), com=est.com + est.vcom * dt,
+                               p_o=est.p_o + est.v_o * dt, rpy_o=rpy_o)
+
+
 class _Refs:
     """The CoM, box and anchor references (W, m), updated in place by the update."""
 
@@ -267,7 +279,9 @@ class ControllerCore:
         #: position waypoints [(t, x, y)] (s, m, m, W): the CoM (walk) or box (push) reference
         self.path = self._waypoints(task.path_waypoints, 3, "path_waypoints")
         self.v_cmd_B = np.array(task.v_cmd_B, float)
-        self.t_gait0 = gait_start_time(float(task.t_start), self.ctrl_dt)
+        # the contact switches fall on controller ticks + the latency: where a wrench starts to
+        # be used, so each update's wrench holds one contact set
+        self.t_gait0 = gait_start_time(float(task.t_start), self.ctrl_dt) + self.P.latency
         self.yaw0 = float(rpy_from_R(R_from_quat_wxyz(state.quat_WB_wxyz))[2])
         self.yaw_des = self.yaw0
         self.box_yaw0 = float(task.yaw_box0)
@@ -635,6 +649,8 @@ class ControllerCore:
             self._new_plan(plan)
             self.plan_request = None
         est = self._estimate(state)
+        if self.P.latency > 0.0:
+            est = _ahead(est, self.P.latency)
         t = est.t
         walking = self.mode in (MODE_WIP, MODE_WALK, MODE_PUSH) and t >= self.t_gait0 - 1e-9
         phase = phase_at(t + 1e-6, self.t_gait0) if walking else 0.0

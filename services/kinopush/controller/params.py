@@ -26,6 +26,10 @@ class ControllerParams:
     #: MPC horizon (stages) and stage length (s, the paper's 0.04 independent of the update rate)
     horizon: int = 10
     mpc_dt: float = 0.04
+    #: s, from a state to the first tick the mapper uses the wrench computed from it (RunSpec
+    #: wrench_latency ticks): each update plans for that time, and the gait's contact switches
+    #: fall on it (delay compensation)
+    latency: float = 0.0
     # --- pushing state machine (kinopush.controller.push)
     v_approach: float = 0.15      # m/s, CoM reference speed walking up to the pose location
     v_reapproach: float = 0.4     # m/s, the same walking back to a box that got away
@@ -77,6 +81,7 @@ class ControllerParams:
             ("plant_dt", 0 < self.plant_dt <= 0.01, "in (0, 0.01] s"),
             ("horizon", isinstance(self.horizon, int) and 2 <= self.horizon <= 50, "an integer in [2, 50]"),
             ("mpc_dt", 0 < self.mpc_dt <= 0.2, "in (0, 0.2] s"),
+            ("latency", 0 <= self.latency <= 0.2, "in [0, 0.2] s"),
             ("observer_gain", 0 <= self.observer_gain <= 1, "in [0, 1]"),
             ("q_com_xy", 0 < self.q_com_xy <= 1e5, "in (0, 1e5]"),
             ("q_com_z", 0 < self.q_com_z <= 1e5, "in (0, 1e5]"),
@@ -114,4 +119,4 @@ class ControllerParams:
     def from_scenario(cls, sc) -> "ControllerParams":
         """The scenario's [controller] section and plant tick (what ``kinopush run`` uses)."""
         return cls(rate_hz=float(sc.controller.rate_hz), horizon=int(sc.controller.horizon),
-                   plant_dt=float(sc.plant.dt))
+                   plant_dt=float(sc.plant.dt), latency=sc.wrench_latency * float(sc.plant.dt))

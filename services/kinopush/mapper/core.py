@@ -53,6 +53,9 @@ class MapperParams:
     #: what the mapper sends (JointCommand): "torque" (kp = kd = 0) or "motor_pd" (joint targets
     #: and gains for the swing legs and hands, protocol/README.md)
     command: str = "torque"
+    #: ticks from a wrench's state to the first tick it is used (RunSpec wrench_latency): its
+    #: gait phase and stance are the ones at that tick (the controller plans for it)
+    latency_ticks: int = 0
 
     def __post_init__(self):
         if self.command not in ("torque", "motor_pd"):
@@ -60,12 +63,14 @@ class MapperParams:
         if not 0.5 <= self.swing_touchdown <= 1.0:
             raise ValueError(f"MapperParams.swing_touchdown: {self.swing_touchdown!r}; allowed: [0.5, 1] "
                              "(fraction of the swing)")
+        if not (isinstance(self.latency_ticks, int) and self.latency_ticks >= 0):
+            raise ValueError(f"MapperParams.latency_ticks: {self.latency_ticks!r}; allowed: an integer >= 0")
         if not 0.0 <= self.touchdown_depth <= 0.05:
             raise ValueError(f"MapperParams.touchdown_depth: {self.touchdown_depth!r}; allowed: [0, 0.05] m")
 
     @classmethod
     def from_scenario(cls, sc) -> "MapperParams":
-        return cls(dt=float(sc.plant.dt), command=str(sc.mapper.command))
+        return cls(dt=float(sc.plant.dt), command=str(sc.mapper.command), latency_ticks=int(sc.wrench_latency))
 
 
 class MapperCore:
@@ -130,7 +135,7 @@ class MapperCore:
         T = wt.gait_period
         if T > 0:
             phase0 = wt.phase
-            phase = phase0 + (state.tick - wt.tick) * self.dt / T
+            phase = phase0 + (state.tick - wt.tick - self.params.latency_ticks) * self.dt / T
             if phase >= wt.phase_end:
                 # past the end of the wrench's half gait cycle: its stance flags are stale (a
                 # wrench one tick old in Jacobi coupling, a late one in real time). Hold the
