@@ -4,9 +4,9 @@ Data flow per plant tick k (identical to the lockstep protocol, see protocol/REA
 :mod:`kinopush.coupling`): state_k -> [controller, if k % decimation == 0] -> wrench_k; the
 mapper answers state_k with the wrench the coupling and the wrench latency prescribe
 (``coupling.wrench_tick``) -> joint_cmd_k; the plant steps k with joint_cmd_k (Gauss-Seidel) or
-joint_cmd_(k-1) (Jacobi: the mapper's answer to state k waits for step k+1). Messages are not re-decoded in process (the codec
-is exact, so a decoded copy equals the original); the trajectory equals the multi-process
-lockstep run to the bit, in both couplings (tested).
+joint_cmd_(k-1) (Jacobi: the mapper's answer to state k waits for step k+1). Messages are not
+re-decoded in process (the codec is exact, so a decoded copy equals the original); the
+trajectory equals the multi-process lockstep run to the bit, in both couplings (tested).
 """
 from __future__ import annotations
 

@@ -3,8 +3,9 @@
 Built from the run description on the wire. Lockstep: for state k, wait for the wrench the
 coupling and the wrench latency L prescribe (``coupling.wrench_tick``: the newest computed from a
 state j with j + L <= k, Gauss-Seidel, or j + L < k, Jacobi; none before the first), answer
-with joint_cmd k. A repeated state k is answered again with the same
-command (idempotent). Real time: answer the newest state with the newest wrench.
+with joint_cmd k. A repeated state k is answered again with the same command (idempotent).
+Real time: answer the newest state with the newest wrench (L does not delay it: the real
+latency applies).
 """
 from __future__ import annotations
 
