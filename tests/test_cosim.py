@@ -158,6 +158,21 @@ def test_a_longer_communication_step_through_the_cosimulation_equals_the_inproce
     assert np.array_equal(state_matrix(mp_states), state_matrix(ip.states))
 
 
+def test_a_plant_whose_done_is_queued_behind_the_recorder_when_its_token_goes_ended_well(tmp_path, monkeypatch):
+    """The plant publishes its final status (done), then leaves (its liveliness token goes, then
+    the process exits). A recorder thread that has not taken the status in yet (behind a backlog:
+    here it never drains during the run) must not make a finished run "left without 'done'": the
+    supervisor takes in what came before it judges the token's loss."""
+    from kinopush import launcher
+
+    monkeypatch.setattr(launcher, "RECORD_PERIOD", 60.0)
+    sc = load_scenario(STAND).with_overrides(run={"duration": 0.3})
+    summary = run_multiprocess(sc, run_dir=tmp_path / "mp")
+    assert summary["error"] is None and summary["ok"] is True and summary["ticks"] == sc.n_ticks
+    states = read_recording(tmp_path / "mp")[f"kinopush/{sc.run.name}/plant/state"]
+    assert sorted({s.tick for s in states}) == list(range(sc.n_ticks + 1))   # nothing lost
+
+
 def test_killing_the_controller_ends_the_run_naming_it(tmp_path):
     sc = load_scenario(STAND).with_overrides(run={"duration": 30.0, "name": "killtest"})
     ep = f"tcp/127.0.0.1:{__import__('kinopush.launcher', fromlist=['free_port']).free_port()}"

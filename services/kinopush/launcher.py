@@ -247,15 +247,15 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
             drain_direct(final)
 
     def final_status_came() -> bool:
-        """A service process exited with code 0: the plant's final status may still be queued
-        for the (niced, periodic) recorder thread, or in flight. Take in what came, here, until
-        it is there or EXIT_GRACE s passed."""
+        """A service process exited with code 0, or a service's liveliness token went: the
+        plant's final status may still be queued for the (niced, periodic) recorder thread, or
+        in flight. Take in what came, here, until it is there or EXIT_GRACE s passed."""
         t_end = time.monotonic() + EXIT_GRACE
         while True:
             record_drain()
             if done.is_set() or time.monotonic() > t_end:
                 return done.is_set()
-            done.wait(RECORD_PERIOD)
+            done.wait(max(0.0, min(RECORD_PERIOD, t_end - time.monotonic())))
 
     rec_stop = threading.Event()
 
@@ -335,7 +335,8 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                     if st.state == ERROR and name != "plant":
                         culprit = _culprit(st.message, default=name)
                         raise RunFailed(f"{name} failed: {st.message}", service=culprit)
-                if task_sent and lost and not done.wait(0.2):  # (its "done" may be on the way)
+                # (its "done" may be queued behind the recorder's backlog, or on the way)
+                if task_sent and lost and not final_status_came():
                     svc = lost[0]
                     raise RunFailed(f"{svc} left the run without 'done' (its liveliness token "
                                     f"disappeared: the process died or disconnected)", service=svc)
