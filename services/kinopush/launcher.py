@@ -36,6 +36,9 @@ RECORD_QUEUE = 1 << 16
 RECORDER_NICE = 5
 #: s, how long a service that exited with code 0 may precede the plant's final status
 EXIT_GRACE = 2.0
+#: s, the same for a service whose liveliness token went: the plant publishes its final status
+#: before it drops its token, so what is left to wait for is a frame in flight
+LOST_GRACE = 0.5
 FRAME_LOG_EVERY = FrameLog.EVERY
 
 
@@ -246,11 +249,11 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                     (on_log if key in frame_logs else on_msg)(*item)
             drain_direct(final)
 
-    def final_status_came() -> bool:
+    def final_status_came(grace: float = EXIT_GRACE) -> bool:
         """A service process exited with code 0, or a service's liveliness token went: the
         plant's final status may still be queued for the (niced, periodic) recorder thread, or
-        in flight. Take in what came, here, until it is there or EXIT_GRACE s passed."""
-        t_end = time.monotonic() + EXIT_GRACE
+        in flight. Take in what came, here, until it is there or ``grace`` s passed."""
+        t_end = time.monotonic() + grace
         while True:
             record_drain()
             if done.is_set() or time.monotonic() > t_end:
@@ -336,7 +339,7 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                         culprit = _culprit(st.message, default=name)
                         raise RunFailed(f"{name} failed: {st.message}", service=culprit)
                 # (its "done" may be queued behind the recorder's backlog, or on the way)
-                if task_sent and lost and not final_status_came():
+                if task_sent and lost and not final_status_came(LOST_GRACE):
                     svc = lost[0]
                     raise RunFailed(f"{svc} left the run without 'done' (its liveliness token "
                                     f"disappeared: the process died or disconnected)", service=svc)
