@@ -134,11 +134,11 @@ def _check_lost(ctx: NodeContext) -> None:
         raise ServiceError(f"the supervisor ended the run: {st.message}", service="supervisor")
 
 
-def _wait_command(ctx, out, sc, r, cmd_in, k: int, need: int):
+def _wait_command(ctx, out, sc, r, cmd_in, k: int, need: int, *, first: int = 0):
     """The JointCommand of tick ``need`` (lockstep), re-publishing state 0 while tick 0 waits.
-    Tick 0 and the first command that uses the controller's first wrench may take the start-up
-    time (the services joining; the MPC's set-up and first plan)."""
-    first = first_wrench_tick(sc.run.coupling, latency=sc.wrench_latency)
+    Tick 0 and the first command that uses the controller's first wrench (``first``:
+    ``coupling.first_wrench_tick``) may take the start-up time (the services joining; the MPC's
+    set-up and first plan)."""
     limit = sc.run.startup_timeout if k == 0 or need == first else sc.run.timeout
     deadline = time.monotonic() + limit
     while True:
@@ -158,6 +158,7 @@ def _wait_command(ctx, out, sc, r, cmd_in, k: int, need: int):
 
 def _lockstep(ctx, out, core, sc, r, cmd_in, stats, trace=None) -> None:
     coupling = sc.run.coupling
+    first = first_wrench_tick(coupling, latency=sc.wrench_latency)
     waits, steps = stats["wait_s"], stats["step_s"]
     t_loop = None
     for k in range(sc.n_ticks):
@@ -165,7 +166,7 @@ def _lockstep(ctx, out, core, sc, r, cmd_in, stats, trace=None) -> None:
         if k == 1:
             t_loop = t_wait
         need = command_tick(k, coupling)
-        cmd = _wait_command(ctx, out, sc, r, cmd_in, k, need)
+        cmd = _wait_command(ctx, out, sc, r, cmd_in, k, need, first=first)
         t_step = clock()
         waits.append(t_step - t_wait)
         cmd_in.discard_upto(need)
