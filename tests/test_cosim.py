@@ -244,6 +244,80 @@ def test_nodes_over_the_fake_transport_match_the_runner(coupling, latency):
     assert np.array_equal(state_matrix(got), state_matrix(ip.states))
 
 
+def test_the_realtime_mapper_uses_a_wrench_from_its_state_plus_the_latency(monkeypatch):
+    """Real time, L = 10 ticks: a wrench that comes early is held until tick j + L (the tick the
+    controller planned it for), one that comes late is used at once. The mapper node on the
+    in-memory bus is fed states one at a time (each answered before the next goes out); its
+    commands equal a MapperCore stepped with the wrenches the rule names."""
+    import kinopush.sched as sched
+    from kinopush.mapper.core import MapperCore, MapperParams
+    from kinopush.mapper.node import run_mapper
+    from kinopush.runspec import wire_messages
+    from kinopush.transport import InMemoryBus, InMemoryTransport
+
+    # the node's real-time scheduling would change this test process's threads
+    monkeypatch.setattr(sched, "realtime_scheduling", lambda service, coupling: ("default", lambda: None))
+    monkeypatch.setattr(sched, "rt_cpu_latency", lambda: (None, "test"))
+    sc = load_scenario(ROOT / "scenarios" / "push_10kg.toml").with_overrides(
+        run={"duration": 0.2, "name": "rtmap"}, controller={"latency": 0.01})
+    assert sc.wrench_latency == 10 and sc.decimation == 40
+    ip = run_inprocess(sc)
+    rt = sc.with_overrides(run={"timing": "realtime"})
+    w = {m.tick: m for m in ip.wrenches}
+    # (wrenches published before this state, state tick, the wrench it must be answered with)
+    feed = [((0,), 0, 0), ((), 5, 0), ((), 39, 0), ((40,), 40, 0), ((), 49, 0), ((), 50, 40),
+            ((), 60, 40), ((), 95, 40), ((80,), 96, 80), ((), 120, 80)]
+    bus = InMemoryBus()
+    T = message_types()
+    sup, plant = InMemoryTransport(bus), InMemoryTransport(bus)
+    cmds, cv = {}, threading.Condition()
+
+    def on_cmd(k, p):
+        msg = T["JointCommand"].decode(p)
+        with cv:
+            cmds[msg.tick] = msg
+            cv.notify_all()
+    sup.subscribe("kinopush/rtmap/mapper/joint_cmd", on_cmd)
+    task, spec = (m.encode() for m in wire_messages(rt, session=1))
+    plan = ip.plan.encode()
+    sup.serve_latched("kinopush/rtmap/supervisor/task", lambda: task)
+    sup.serve_latched("kinopush/rtmap/supervisor/run", lambda: spec)
+    sup.serve_latched("kinopush/rtmap/planner/plan", lambda: plan)
+    man = load_manifest()
+    sup.declare_alive(man.alive_expr("supervisor", run="rtmap"))
+    plant.declare_alive(man.alive_expr("plant", run="rtmap"))
+    errors = []
+
+    def serve():
+        try:
+            run_mapper(run="rtmap", transport=InMemoryTransport(bus))
+        except Exception as exc:  # surfaced below
+            errors.append(exc)
+    th = threading.Thread(target=serve, daemon=True)
+    th.start()
+    ref = MapperCore(params=MapperParams.from_scenario(rt))
+    newest = MapperCore(params=MapperParams.from_scenario(rt))  # the newest wrench that came
+    differs, j_new = [], None
+    try:
+        for pubs, k, j in feed:
+            for jj in pubs:
+                j_new = jj
+                plant.publish("kinopush/rtmap/controller/wrench", w[jj].encode())
+            plant.publish("kinopush/rtmap/plant/state", ip.states[k].encode())
+            with cv:
+                assert cv.wait_for(lambda: k in cmds or errors, timeout=60.0), f"no answer to state {k}"
+            assert not errors
+            want = ref.step(state=ip.states[k], wrench=w[j], plan=ip.plan)
+            assert np.array_equal(cmds[k].tau, want.tau), f"state {k}: not answered with wrench {j}"
+            if not np.array_equal(newest.step(state=ip.states[k], wrench=w[j_new], plan=ip.plan).tau, want.tau):
+                differs.append(k)
+    finally:
+        plant.close()  # the plant leaves: the mapper's run is over
+        th.join(timeout=30)
+    assert not errors and not th.is_alive()
+    assert differs == [40, 49]  # the rule matters: the early wrench gives other torques
+
+
 def test_compose_file_follows_the_manifest():
     """docker-compose.yml: one service per manifest service, each started as a user would (no
     scenario file, no run id: they serve any run, from the wire), a router healthcheck the

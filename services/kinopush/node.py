@@ -172,6 +172,16 @@ class Inbox:
             if not self._block(deadline, stop):
                 return None
 
+    def newest_upto(self, tick: int):
+        """The held message with the largest tick <= ``tick`` (None if there is none; never
+        blocks)."""
+        self.poll()
+        best = None
+        for t in self._by_tick:
+            if t <= tick and (best is None or t > best):
+                best = t
+        return None if best is None else self._by_tick[best]
+
     def discard_upto(self, tick: int) -> None:
         for t in [t for t in self._by_tick if t < tick]:
             del self._by_tick[t]

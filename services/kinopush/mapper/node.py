@@ -4,8 +4,9 @@ Built from the run description on the wire. Lockstep: for state k, wait for the 
 coupling and the wrench latency L prescribe (``coupling.wrench_tick``: the newest computed from a
 state j with j + L <= k, Gauss-Seidel, or j + L < k, Jacobi; none before the first), answer
 with joint_cmd k. A repeated state k is answered again with the same command (idempotent).
-Real time: answer the newest state with the newest wrench (L does not delay it: the real
-latency applies).
+Real time: answer the newest state k with the newest wrench that has come and is due
+(j + L <= k; with L = 0 the newest that came: the real latency applies); before the first one
+is due, the first that came.
 """
 from __future__ import annotations
 
@@ -41,6 +42,7 @@ def _serve(ctx: NodeContext, *, expect, core) -> None:
     coupling, latency = sc.run.coupling, sc.wrench_latency
     first = first_wrench_tick(coupling, latency=latency)
     last_tick, last_payload = -1, None
+    held = None  # real time: the wrench in use
     compute = []
     log = FrameLog(ctx)
     trace = TickTrace.from_env("mapper")
@@ -77,9 +79,18 @@ def _serve(ctx: NodeContext, *, expect, core) -> None:
                                                service="controller")
                         wrench_in.discard_upto(kw)
                 else:
-                    wrench = wrench_in.latest or wrench_in.wait_any(sc.run.startup_timeout, stop=ctx.stop)
-                    if wrench is None:
-                        break
+                    # the newest wrench that is due (j + L <= k: a fast update is held until the
+                    # tick it was planned for, a late one is used when it comes); at start-up,
+                    # the first to come
+                    due = wrench_in.newest_upto(k - latency)
+                    if due is not None:
+                        held = due
+                    elif held is None:
+                        held = wrench_in.wait_any(sc.run.startup_timeout, stop=ctx.stop)
+                        if held is None:
+                            break
+                    wrench = held
+                    wrench_in.discard_upto(wrench.tick)
                 a = clock()
                 cmd = core.step(state=state, wrench=wrench, plan=plan)
                 b = clock()
