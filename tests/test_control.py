@@ -484,3 +484,38 @@ def test_with_a_wrench_latency_each_update_plans_for_the_ticks_that_use_it():
     s = summarize_states(r.states, r.diags, scenario=sc, wall_s=r.wall_s)
     assert not s["fell"] and max(s["trunk_roll_max_deg"], s["trunk_pitch_max_deg"]) < 5.0
     assert s["trunk_height_max_dev_m"] < 0.03
+
+
+def test_with_a_wrench_latency_the_mpc_starts_from_the_com_velocity_reached_when_it_is_used(monkeypatch):
+    """With L > 0 an update plans from tick j + L, and until then the robot is under the wrench
+    in flight (the one sent last). The MPC's initial CoM velocity is the model's step over L
+    under that wrench: closer to the CoM velocity measured at state j + L than holding the
+    velocity measured at j, by at least half, over the updates of a push (the CoM position is
+    advanced at constant velocity in both)."""
+    from pathlib import Path
+
+    from kinopush.runner import make_cores, run_inprocess
+    from kinopush.scenario import load_scenario
+
+    root = Path(__file__).resolve().parents[1]
+    sc = load_scenario(root / "scenarios" / "push_10kg.toml").with_overrides(
+        run={"duration": 4.0}, controller={"latency": 0.01})
+    L, dt = sc.wrench_latency, sc.plant.dt
+    x0s = []
+    solve = LocoManipMPC.solve
+
+    def spy(self, x0, sd, **kw):
+        x0s.append(np.array(x0, float))
+        return solve(self, x0, sd, **kw)
+    monkeypatch.setattr(LocoManipMPC, "solve", spy)
+    cores = make_cores(sc)
+    r = run_inprocess(sc, cores=cores)
+    ctrl = cores[1]
+    assert len(x0s) == len(r.wrenches) >= 90
+    e_model, e_held = [], []
+    for x0, w in list(zip(x0s, r.wrenches))[1:]:   # (the first update has no wrench in flight)
+        now, then = ctrl._estimate(r.states[w.tick]), ctrl._estimate(r.states[w.tick + L])
+        assert np.allclose(x0[3:6], now.com + now.vcom * L * dt, atol=1e-12)
+        e_model.append(np.linalg.norm(x0[9:12] - then.vcom))
+        e_held.append(np.linalg.norm(now.vcom - then.vcom))
+    assert np.mean(e_model) < 0.5 * np.mean(e_held), (np.mean(e_model), np.mean(e_held))

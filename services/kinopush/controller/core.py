@@ -49,7 +49,7 @@ from kinopush.robot import PinRobot, R_from_quat_wxyz, mj_to_pin_q, pin_qv_from_
 from kinopush.tasks import uses_pose_plan
 
 from .gait import GAIT_PERIOD, clamp_foothold_xy, clip, foothold_xy, gait_start_time, phase_at, stance_of_phase
-from .model import NU, NX, Q_PAPER, BoxModel, MpcParams, StageData, foot_wrench
+from .model import NU, NX, Q_PAPER, BoxModel, MpcParams, StageData, foot_wrench, rollout
 from .mpc import LocoManipMPC
 from .observer import DisturbanceObserver
 from .params import ControllerParams
@@ -185,7 +185,8 @@ class Estimate:
 def _ahead(est: Estimate, dt: float) -> Estimate:
     """``est`` predicted ``dt`` s ahead (the time its wrench starts to be used) at constant
     velocities: the trunk's CoM and orientation, the box's position and yaw. The hands and feet
-    stay where they are (the stance feet do not move; dt is a few ms)."""
+    stay where they are (the stance feet do not move; dt is a few ms). (The MPC's initial CoM
+    velocity is then the model's, see ControllerCore.step.)"""
     R = pin.exp3(est.omega_W * dt) @ est.R_WB
     rpy_o = est.rpy_o.copy()
     rpy_o[2] += est.w_o[2] * dt
@@ -239,6 +240,7 @@ class ControllerCore:
         self.task = None
         self.plan = None
         self.prev_U = None
+        self._u_sent = None         # the MPC inputs of the last wrench sent (NU,)
         self.prev_stance = None
         self.fails = 0
         self.refs = None
@@ -648,7 +650,7 @@ class ControllerCore:
         elif plan is not self.plan and self.has_box and plan is not None:
             self._new_plan(plan)
             self.plan_request = None
-        est = self._estimate(state)
+        est = est_now = self._estimate(state)
         if self.P.latency > 0.0:
             est = _ahead(est, self.P.latency)
         t = est.t
@@ -670,6 +672,15 @@ class ControllerCore:
         sd = self._stage_data(est, r, walking=walking, yaw_des=yaw_des, yaw_rate=yaw_rate,
                               box_yaw_des=box_yaw_des, v_fh=v_fh, p_path=p_path)
         x0 = self._x0(est, yaw_des, box_yaw_des)
+        if self.P.latency > 0.0 and self._u_sent is not None:
+            # the CoM at the tick the wrench is first used: the model's step over the latency
+            # from the state now, under the wrench in flight until then (the one sent last). The
+            # trunk's orientation and angular velocity, and the box, stay at constant velocity:
+            # there the single rigid body's step predicted worse (RESULTS-cosim.md)
+            A0, Bv0 = self.mpc.stage0()
+            x_now = self._x0(est_now, yaw_des, box_yaw_des)
+            x_L = rollout(x_now, A0[None], Bv0[None], self._u_sent[None], self.P.latency, self.obs.c)[0]
+            x0[3:6], x0[9:12] = x_L[3:6], x_L[9:12]
         box_live = bool(sd.hand_on[0].any())
         sd.c_acc = self.obs.correct(x0, box_live=box_live)
         g = pin.computeGeneralizedGravity(self.robot.model, self.data_g, self._q)[6:].copy()
@@ -683,6 +694,7 @@ class ControllerCore:
             self.fails += 1
             u0 = self._fallback(stance_now, sd)
         self.prev_stance = stance_now
+        self._u_sent = u0
         A, Bv = self.mpc.stage0()
         self.obs.predict(x0, A, Bv, u0, box_live=box_live)
         self.last_sd = sd

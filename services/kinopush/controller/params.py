@@ -27,8 +27,9 @@ class ControllerParams:
     horizon: int = 10
     mpc_dt: float = 0.04
     #: s, from a state to the first tick the mapper uses the wrench computed from it (RunSpec
-    #: wrench_latency ticks): each update plans for that time, and the gait's contact switches
-    #: fall on it (delay compensation)
+    #: wrench_latency ticks): each update plans for that time (the state predicted to it, the
+    #: CoM under the wrench in flight), and the gait's contact switches fall on it (delay
+    #: compensation)
     latency: float = 0.0
     # --- pushing state machine (kinopush.controller.push)
     v_approach: float = 0.15      # m/s, CoM reference speed walking up to the pose location
