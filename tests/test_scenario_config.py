@@ -182,3 +182,34 @@ def test_the_wrench_latency_is_the_controller_latency_in_whole_ticks_rounded_up(
         assert from_dict({"plant": {"dt": dt}, "controller": {"latency": lat}}).wrench_latency == want
     assert main_bench_run(["--controller-latency", "0.3"]) == 2
     assert "--controller-latency: scenario field 'controller.latency' = 0.3" in capsys.readouterr().err
+
+
+def test_the_grids_and_the_report_take_a_controller_latency_validated_before_any_run(capsys):
+    """kinopush report / robustness / sweep --controller-latency S: every run's scenario gets it
+    (the runner, the mapper and the controller all follow controller.latency); a bad value exits
+    2 naming the field and its range before any run. The robustness grid's --set cannot set the
+    controller's latency alone (the schedule would not follow it): it names the option to use."""
+    from kinopush.controller.report import main_report
+    from kinopush.controller.robustness import main_robustness
+    from kinopush.scenario import latency_option
+    from kinopush.sweep import main_sweep
+
+    for main, argv, prog in ((main_report, [], "kinopush report"),
+                             (main_robustness, ["walk"], "kinopush robustness"),
+                             (main_sweep, ["--n", "2"], "kinopush sweep")):
+        with pytest.raises(SystemExit) as e:
+            main([*argv, "--controller-latency", "0.25"])
+        assert e.value.code == 2
+        err = capsys.readouterr().err
+        assert f"{prog}: --controller-latency: scenario field 'controller.latency' = 0.25" in err
+        assert "allowed in [0.0, 0.2]" in err
+    for bad in ("latency=0.01", "rate_hz=50", "plant_dt=0.002"):
+        with pytest.raises(SystemExit) as e:
+            main_robustness(["walk", "--set", bad])
+        assert "comes from the scenario" in str(e.value.code)
+    with pytest.raises(SystemExit) as e:
+        main_robustness(["walk", "--set", "latency=0.01"])
+    assert "use --controller-latency" in str(e.value.code)
+    sc = from_dict({})
+    assert latency_option(sc, None, prog="x") is sc
+    assert latency_option(sc, 0.01, prog="x").wrench_latency == 10

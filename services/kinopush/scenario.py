@@ -336,6 +336,19 @@ def comm_step_option(sc: Scenario, step_s: float | None, *, prog: str) -> Scenar
         raise SystemExit(2) from None
 
 
+def latency_option(sc: Scenario, latency_s: float | None, *, prog: str) -> Scenario:
+    """``sc`` with ``controller.latency`` = ``latency_s`` for a CLI's ``--controller-latency``
+    (None: ``sc`` unchanged); a bad value prints the field, the value and the allowed range and
+    exits 2."""
+    if latency_s is None:
+        return sc
+    try:
+        return sc.with_overrides(controller={"latency": latency_s})
+    except ScenarioError as e:
+        print(f"{prog}: --controller-latency: {e}", file=sys.stderr)
+        raise SystemExit(2) from None
+
+
 def shipped_scenarios() -> list[str]:
     """Names of the scenarios that ship with the package (``kinopush run NAME``)."""
     from kinopush import SHARE_DIR

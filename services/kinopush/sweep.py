@@ -237,14 +237,20 @@ def main_sweep(argv=None) -> int:
                     help="local processes (default) or Ray (the ray extra)")
     ap.add_argument("--address", default=None,
                     help="--backend ray: the Ray cluster's address (e.g. ray://HEAD:10001 or auto); default: a local Ray")
+    ap.add_argument("--controller-latency", type=float, default=None, metavar="S",
+                    help="override controller.latency of every setup, s (the MPC's modelled compute time)")
     ap.add_argument("--json", type=Path, default=None, help="also write the rows to this file (rewritten as rows arrive)")
     ap.add_argument("--plot", type=Path, default=None, help="write the success map over mass x friction (PNG)")
     a = ap.parse_args(argv)
     if a.address and a.backend != "ray":
         ap.error("--address needs --backend ray")
-    scs = sweep_scenarios(n=a.n, seed=a.seed, speed=a.speed, duration=a.duration)
+    from kinopush.scenario import latency_option
+
+    scs = [latency_option(sc, a.controller_latency, prog="kinopush sweep")
+           for sc in sweep_scenarios(n=a.n, seed=a.seed, speed=a.speed, duration=a.duration)]
     print(f"push sweep: {a.n} setups (seed {a.seed}; sides 0.3-1 m, mass 1-20 kg, mu_g 0.2-0.7), "
-          f"loco_manip+pose, {a.speed} m/s, {a.duration} s each", flush=True)
+          f"loco_manip+pose, {a.speed} m/s, {a.duration} s each"
+          + (f", controller latency {a.controller_latency * 1e3:g} ms" if a.controller_latency else ""), flush=True)
     jobs = list(enumerate(scs))
     stream = run_ray(jobs, address=a.address, workers=a.jobs) if a.backend == "ray" else run_local(jobs, workers=a.jobs)
     rows: list[SweepRow] = []

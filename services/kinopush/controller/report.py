@@ -149,7 +149,7 @@ def format_table(rows) -> str:
 
 def main_report(argv=None) -> int:
     from kinopush.runner import run_inprocess
-    from kinopush.scenario import comm_step_option, load_scenario
+    from kinopush.scenario import comm_step_option, latency_option, load_scenario
 
     ap = argparse.ArgumentParser(prog="kinopush report")
     ap.add_argument("--quick", action="store_true", help="4 s per run (smoke test)")
@@ -159,6 +159,8 @@ def main_report(argv=None) -> int:
     ap.add_argument("--mapper-command", choices=("torque", "motor_pd"), help="override mapper.command")
     ap.add_argument("--comm-step", type=float, default=None, metavar="S",
                     help="communication step (plant tick, s) over each scenario's physics step")
+    ap.add_argument("--controller-latency", type=float, default=None, metavar="S",
+                    help="override controller.latency, s (the MPC's modelled compute time)")
     a = ap.parse_args(argv)
     variant = {k: v for k, v in (("run", {"coupling": a.coupling}),
                                  ("mapper", {"command": a.mapper_command})) if next(iter(v.values()))}
@@ -172,6 +174,7 @@ def main_report(argv=None) -> int:
         if ov:
             sc = sc.with_overrides(**ov)
         sc = comm_step_option(sc, a.comm_step, prog="kinopush report")
+        sc = latency_option(sc, a.controller_latency, prog="kinopush report")
         r = run_inprocess(sc)
         rows.append(outcome(name, r))
         print(format_table(rows[-1:]).splitlines()[-1], flush=True)

@@ -246,16 +246,25 @@ def _run_case(args) -> GridRow:
     return run_case(*args)
 
 
+#: ControllerParams fields set from the scenario (ControllerParams.from_scenario) that the rest of
+#: the loop follows as well: overriding them for the controller alone would break the schedule
+_SCENARIO_OWNED = {"latency": "use --controller-latency", "rate_hz": "not a --set parameter",
+                   "plant_dt": "not a --set parameter"}
+
+
 def _parse_set(items) -> dict:
     """``["name=value", ...]`` -> {name: value} for ControllerParams (numbers)."""
     import dataclasses
 
     from kinopush.controller.params import ControllerParams
 
-    types = {f.name: f.type for f in dataclasses.fields(ControllerParams)}
+    types = {f.name: f.type for f in dataclasses.fields(ControllerParams) if f.name not in _SCENARIO_OWNED}
     out = {}
     for it in items or ():
         name, _, val = it.partition("=")
+        if name in _SCENARIO_OWNED:
+            raise SystemExit(f"kinopush robustness: --set {it!r}: {name} comes from the scenario, which the "
+                             f"runner and the mapper follow too: {_SCENARIO_OWNED[name]}")
         if name not in types:
             raise SystemExit(f"kinopush robustness: --set {it!r}: unknown controller parameter; known: {sorted(types)}")
         try:
@@ -305,9 +314,13 @@ def main_robustness(argv=None) -> int:
                     help="disturbance grid: forces (N, each in [1, 300]; default 80,120,150)")
     ap.add_argument("--starts", default=None, metavar="S,S,..",
                     help="disturbance grid: start times (s, each in [2, 12]; default 3,6,9)")
+    ap.add_argument("--controller-latency", type=float, default=None, metavar="S",
+                    help="override controller.latency of every case, s (the MPC's modelled compute time)")
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                     help="override a ControllerParams field (what-if studies; repeatable)")
     a = ap.parse_args(argv)
+    from kinopush.scenario import latency_option
+
     over = _parse_set(a.set)
     if not (5.0 <= a.rate <= 20.0):
         ap.error(f"--rate {a.rate}: allowed in [5, 20] deg/s")
@@ -316,8 +329,9 @@ def main_robustness(argv=None) -> int:
     forces = DIST_FORCES if a.forces is None else _floats(a.forces, name="--forces", lo=1.0, hi=300.0, unit="N", ap=ap)
     starts = DIST_STARTS if a.starts is None else _floats(a.starts, name="--starts", lo=2.0, hi=12.0, unit="s", ap=ap)
     grids = ("disturbance", "turn", "neighbours", "walk") if a.grid == "all" else (a.grid,)
-    cs = [c for g in grids for c in cases(g, rate_deg_s=a.rate, forces=forces, starts=starts)
-          if a.only is None or a.only in c[1]]
+    cs = [(g, name, latency_option(sc, a.controller_latency, prog="kinopush robustness"))
+          for g in grids for _, name, sc in cases(g, rate_deg_s=a.rate, forces=forces, starts=starts)
+          if a.only is None or a.only in name]
     jobs = [(c, over) for c in cs]
     if a.jobs == 1:
         rows = [_run_case(j) for j in jobs]
