@@ -5,7 +5,7 @@ coupling and the wrench latency L prescribe (``coupling.wrench_tick``: the newes
 state j with j + L <= k, Gauss-Seidel, or j + L < k, Jacobi; none before the first), answer
 with joint_cmd k. A repeated state k is answered again with the same command (idempotent).
 Real time: answer the newest state k with the newest wrench that has come and is due
-(j + L <= k; with L = 0 the newest that came: the real latency applies); before the first one
+(j + L <= k: each wrench from the later of tick j + L and its arrival); before the first one
 is due, the first that came.
 """
 from __future__ import annotations
