@@ -180,8 +180,14 @@ def test_the_wrench_latency_is_the_controller_latency_in_whole_ticks_rounded_up(
     for dt, lat, want in ((0.001, 0.01, 10), (0.001, 0.0, 0), (0.004, 0.01, 3), (0.004, 0.012, 3),
                           (0.005, 0.2, 40), (0.001, 0.0105, 11)):
         assert from_dict({"plant": {"dt": dt}, "controller": {"latency": lat}}).wrench_latency == want
-    assert main_bench_run(["--controller-latency", "0.3"]) == 2
+    with pytest.raises(SystemExit) as e:
+        main_bench_run(["--controller-latency", "0.3"])
+    assert e.value.code == 2
     assert "--controller-latency: scenario field 'controller.latency' = 0.3" in capsys.readouterr().err
+    # another bad field is not blamed on the option
+    assert main_bench_run(["--duration", "5000"]) == 2
+    err = capsys.readouterr().err
+    assert "scenario field 'run.duration' = 5000.0" in err and "--controller-latency" not in err
 
 
 def test_the_grids_and_the_report_take_a_controller_latency_validated_before_any_run(capsys):

@@ -229,7 +229,7 @@ def main_bench_run(argv=None) -> int:
 def _bench_run(a, lat) -> int:
     from kinopush.launcher import run_multiprocess
     from kinopush.runner import run_inprocess
-    from kinopush.scenario import COUPLINGS, ScenarioError, comm_step_option
+    from kinopush.scenario import COUPLINGS, ScenarioError, comm_step_option, latency_option
 
     couplings = [c.strip() for c in a.couplings.split(",") if c.strip()]
     for c in couplings:
@@ -237,15 +237,14 @@ def _bench_run(a, lat) -> int:
             print(f"kinopush bench run: --couplings: {c!r} is not one of {list(COUPLINGS)}")
             return 2
     over = {"mapper": {"command": a.mapper_command}} if a.mapper_command else {}
-    if a.controller_latency is not None:
-        over["controller"] = {"latency": a.controller_latency}
     try:
         base = _scenario(a.scenario, a.duration, **over)
     except ScenarioError as e:
         import sys
 
-        print(f"kinopush bench run: --controller-latency: {e}", file=sys.stderr)
+        print(f"kinopush bench run: {e}", file=sys.stderr)
         return 2
+    base = latency_option(base, a.controller_latency, prog="kinopush bench run")
     base = comm_step_option(base, a.comm_step, prog="kinopush bench run")
     conn = a.connect
     # through a router: the services' own topology there (every message via the router)
