@@ -252,6 +252,7 @@ def test_the_realtime_mapper_uses_a_wrench_from_its_state_plus_the_latency(monke
     import kinopush.sched as sched
     from kinopush.mapper.core import MapperCore, MapperParams
     from kinopush.mapper.node import run_mapper
+    from kinopush.node import RUNNING
     from kinopush.runspec import wire_messages
     from kinopush.transport import InMemoryBus, InMemoryTransport
 
@@ -278,6 +279,14 @@ def test_the_realtime_mapper_uses_a_wrench_from_its_state_plus_the_latency(monke
             cmds[msg.tick] = msg
             cv.notify_all()
     sup.subscribe("kinopush/rtmap/mapper/joint_cmd", on_cmd)
+    running = []
+
+    def on_status(k, p):  # the mapper has its inboxes and the plan: states reach it from now on
+        if T["ServiceStatus"].decode(p).state == RUNNING:
+            with cv:
+                running.append(True)
+                cv.notify_all()
+    sup.subscribe("kinopush/rtmap/mapper/status", on_status)
     task, spec = (m.encode() for m in wire_messages(rt, session=1))
     plan = ip.plan.encode()
     sup.serve_latched("kinopush/rtmap/supervisor/task", lambda: task)
@@ -295,6 +304,8 @@ def test_the_realtime_mapper_uses_a_wrench_from_its_state_plus_the_latency(monke
             errors.append(exc)
     th = threading.Thread(target=serve, daemon=True)
     th.start()
+    with cv:
+        assert cv.wait_for(lambda: running or errors, timeout=60.0) and not errors, errors
     ref = MapperCore(params=MapperParams.from_scenario(rt))
     newest = MapperCore(params=MapperParams.from_scenario(rt))  # the newest wrench that came
     differs, j_new = [], None

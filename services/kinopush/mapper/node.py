@@ -83,14 +83,14 @@ def _serve(ctx: NodeContext, *, expect, core) -> None:
                     # tick it was planned for, a late one is used when it comes); at start-up,
                     # the first to come
                     due = wrench_in.newest_upto(k - latency)
-                    if due is not None:
-                        held = due
-                    elif held is None:
-                        held = wrench_in.wait_any(sc.run.startup_timeout, stop=ctx.stop)
-                        if held is None:
+                    if due is None and held is None:
+                        due = wrench_in.wait_any(sc.run.startup_timeout, stop=ctx.stop)
+                        if due is None:
                             break
+                    if due is not None and due is not held:  # (older ones are no longer needed)
+                        held = due
+                        wrench_in.discard_upto(held.tick)
                     wrench = held
-                    wrench_in.discard_upto(wrench.tick)
                 a = clock()
                 cmd = core.step(state=state, wrench=wrench, plan=plan)
                 b = clock()
