@@ -142,6 +142,35 @@ def test_lockstep_placement_pins_only_a_one_service_process_and_restores():
             assert what == f"CPU {cpus[slot]}" and during == [cpus[slot]], k
 
 
+def test_real_time_controller_shares_the_mapper_priority_only_with_a_cpu_to_spare():
+    """With two CPUs the controller's SCHED_FIFO priority equals the mapper's (a waking mapper
+    then takes the other CPU instead of preempting the MPC update); on one CPU it is below the
+    mapper's (the 1 kHz answer must preempt it). Checked on the policy and, in a child process
+    (SCHED_FIFO needs CAP_SYS_NICE), on what a controller process gets with one and two CPUs."""
+    import json
+    import subprocess
+    import sys
+
+    from kinopush.sched import rt_priority
+
+    assert rt_priority("plant", 2) > rt_priority("mapper", 2) == rt_priority("controller", 2)
+    assert rt_priority("plant", 1) > rt_priority("mapper", 1) > rt_priority("controller", 1)
+    assert rt_priority("planner", 2) is None and rt_priority("supervisor", 1) is None
+    cpus = sorted(os.sched_getaffinity(0))
+    code = ("import json, os\nfrom kinopush import sched\nout = []\n"
+            f"for cs in ({cpus!r}, {cpus[:1]!r}):\n"
+            "    os.sched_setaffinity(0, set(cs))\n"
+            "    what, restore = sched.realtime_scheduling('controller', 'jacobi')\n"
+            "    out.append([len(cs), what])\n"
+            "    restore()\n"
+            "print(json.dumps(out))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    for n, what in json.loads(r.stdout):
+        if not what.startswith("SCHED_FIFO"):
+            pytest.skip(f"SCHED_FIFO not permitted here ({what})")
+        assert what == f"SCHED_FIFO {rt_priority('controller', n)}", (n, what)
+
+
 def _fds_on(path) -> int:
     n = 0
     for fd in os.listdir("/proc/self/fd"):

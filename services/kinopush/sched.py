@@ -2,9 +2,14 @@
 
 On a 2-core machine shared with other work, a real-time run keeps its deadlines only if the
 services on the tick's path run as soon as their message arrives. So in a real-time run each of
-them asks for the Linux real-time policy SCHED_FIFO (the plant above the mapper above the
-controller: the 1 kHz loop before the 25 Hz MPC), which needs CAP_SYS_NICE (root, or
+them asks for the Linux real-time policy SCHED_FIFO, which needs CAP_SYS_NICE (root, or
 ``docker run --cap-add SYS_NICE``); failing that, a lower nice value; failing that, nothing.
+The plant is above the mapper and the controller, which share a priority. Linux wakes a
+real-time task on the CPU it ran on last when that CPU runs a task of lower priority (which it
+preempts), and looks for another CPU only when it runs one of equal or higher priority. So with
+the controller below the mapper, the mapper's 1 kHz answers preempted the MPC update even when
+the other CPU was idle; at equal priority they go to the other CPU, which the plant leaves free
+between its steps, and the update runs through (RESULTS-cosim.md).
 None of them spins: each blocks until its input arrives, and the kernel's real-time throttle
 (``sched_rt_runtime_us``, 95 % by default) leaves the rest of the machine its share.
 
@@ -37,8 +42,11 @@ import contextlib
 import os
 import struct
 
-#: SCHED_FIFO priority (1..99) per service; others keep the default policy
-RT_PRIORITY = {"plant": 30, "mapper": 29, "controller": 28}
+#: SCHED_FIFO priority (1..99) per service with two or more CPUs; others keep the default policy.
+#: The mapper and the controller are equal (neither preempts the other; module docstring)
+RT_PRIORITY = {"plant": 30, "mapper": 29, "controller": 29}
+#: the same on one CPU: there the mapper has nowhere else to go, so it preempts the MPC update
+RT_PRIORITY_ONE_CPU = {"plant": 30, "mapper": 29, "controller": 28}
 #: nice value asked for when SCHED_FIFO is not permitted
 RT_NICE = -5
 #: CPU slot (index into the CPUs this process may use) per coupling and service (none: not pinned)
@@ -69,17 +77,23 @@ def _threads() -> list[int]:
         return [0]
 
 
+def rt_priority(service: str, n_cpus: int) -> int | None:
+    """SCHED_FIFO priority of a service in a real-time run on ``n_cpus`` CPUs (None: the default
+    policy)."""
+    return (RT_PRIORITY if n_cpus >= 2 else RT_PRIORITY_ONE_CPU).get(service)
+
+
 def realtime_scheduling(service: str, coupling: str):
     """Give every thread of this process (its Zenoh threads too; threads started later inherit
     the caller's) the service's real-time scheduling. Returns ``(what, restore)``: what was
     applied ("SCHED_FIFO 30, CPU 0", "nice -5" or "default") and a function that puts the
     previous scheduling back (a long-lived service serves a lockstep run next)."""
-    prio = RT_PRIORITY.get(service)
-    if prio is None:
+    if service not in RT_PRIORITY:
         return "default", lambda: None
     tids = _threads()
     try:
         before = {t: (os.sched_getscheduler(t), os.sched_getparam(t), os.sched_getaffinity(t)) for t in tids}
+        prio = rt_priority(service, len(before[tids[0]][2]))
         for t in tids:
             os.sched_setscheduler(t, os.SCHED_FIFO, os.sched_param(prio))
     except (OSError, AttributeError):
