@@ -142,33 +142,88 @@ def test_lockstep_placement_pins_only_a_one_service_process_and_restores():
             assert what == f"CPU {cpus[slot]}" and during == [cpus[slot]], k
 
 
-def test_real_time_controller_shares_the_mapper_priority_only_with_a_cpu_to_spare():
-    """With two CPUs the controller's SCHED_FIFO priority equals the mapper's (a waking mapper
-    then takes the other CPU instead of preempting the MPC update); on one CPU it is below the
-    mapper's (the 1 kHz answer must preempt it). Checked on the policy and, in a child process
-    (SCHED_FIFO needs CAP_SYS_NICE), on what a controller process gets with one and two CPUs."""
+def test_the_controller_shares_the_mapper_priority_where_neither_needs_to_preempt_the_other():
+    """The controller's SCHED_FIFO priority equals the mapper's where the kernel places them on
+    two or more CPUs (a waking mapper then takes the other CPU instead of preempting the MPC
+    update) and in lockstep without a controller latency (the update is on the tick's path); it
+    is below where the mapper is pinned with it or on one CPU and must answer ticks during the
+    update (real time; lockstep with a latency). Checked on the policy and, in a child process
+    that runs one service (SCHED_FIFO needs CAP_SYS_NICE), on what each service gets, that
+    lockstep pins as before, and that everything is restored."""
     import json
     import subprocess
     import sys
 
-    from kinopush.sched import rt_priority
+    from kinopush.sched import LOCKSTEP_CPU, rt_priority
 
-    assert rt_priority("plant", 2) > rt_priority("mapper", 2) == rt_priority("controller", 2)
-    assert rt_priority("plant", 1) > rt_priority("mapper", 1) > rt_priority("controller", 1)
-    assert rt_priority("planner", 2) is None and rt_priority("supervisor", 1) is None
+    assert rt_priority("plant", with_mapper=True) > rt_priority("mapper", with_mapper=True) \
+        == rt_priority("controller", with_mapper=True)
+    assert rt_priority("plant", with_mapper=False) > rt_priority("mapper", with_mapper=False) \
+        > rt_priority("controller", with_mapper=False)
+    assert rt_priority("planner", with_mapper=True) is None
     cpus = sorted(os.sched_getaffinity(0))
-    code = ("import json, os\nfrom kinopush import sched\nout = []\n"
+    code = ("import json, os\nfrom kinopush import sched\nsched.one_service_process()\nout = []\n"
             f"for cs in ({cpus!r}, {cpus[:1]!r}):\n"
             "    os.sched_setaffinity(0, set(cs))\n"
-            "    what, restore = sched.realtime_scheduling('controller', 'jacobi')\n"
-            "    out.append([len(cs), what])\n"
-            "    restore()\n"
+            "    for svc, lat, c in (('controller', None, 'jacobi'), ('controller', None, 'gauss-seidel'),\n"
+            "                        ('controller', 0, 'jacobi'), ('controller', 10, 'jacobi'),\n"
+            "                        ('controller', 10, 'gauss-seidel'), ('mapper', 0, 'jacobi'),\n"
+            "                        ('plant', 10, 'gauss-seidel'), ('planner', 0, 'jacobi')):\n"
+            "        if lat is None:\n"
+            "            what, restore = sched.realtime_scheduling(svc, c)\n"
+            "        else:\n"
+            "            what, restore = sched.lockstep_scheduling(svc, c, latency_ticks=lat)\n"
+            "        during = [os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, sorted(os.sched_getaffinity(0))]\n"
+            "        restore()\n"
+            "        after = [os.sched_getscheduler(0), sorted(os.sched_getaffinity(0))]\n"
+            "        out.append([cs, svc, lat, c, what, during, after])\n"
             "print(json.dumps(out))\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    for n, what in json.loads(r.stdout):
-        if not what.startswith("SCHED_FIFO"):
+    for cs, svc, lat, c, what, (policy, prio, during), after in json.loads(r.stdout):
+        case = (cs, svc, lat, c, what)
+        assert after == [os.SCHED_OTHER, cs], case  # restored
+        two = len(cs) >= 2
+        if svc == "planner":
+            assert policy == os.SCHED_OTHER and during == ([cs[1]] if two else cs), case
+            continue
+        if policy != os.SCHED_FIFO:
             pytest.skip(f"SCHED_FIFO not permitted here ({what})")
-        assert what == f"SCHED_FIFO {rt_priority('controller', n)}", (n, what)
+        if lat is None:  # real time: Gauss-Seidel pinned, Jacobi placed by the kernel
+            pinned = two and c == "gauss-seidel"
+            assert during == ([cs[1]] if pinned else cs), case
+            assert what == f"SCHED_FIFO {prio}" + (f", CPU {cs[1]}" if pinned else ""), case
+            with_mapper = two and not pinned
+        else:  # lockstep: pinned on two or more CPUs
+            assert during == ([cs[LOCKSTEP_CPU[c][svc]]] if two else cs), case
+            assert what == (f"CPU {during[0]}" if two else "not pinned") + f", SCHED_FIFO {prio}", case
+            with_mapper = lat == 0
+        assert prio == rt_priority(svc, with_mapper=with_mapper), case
+
+
+def test_the_lockstep_supervisor_runs_below_the_services_and_its_children_start_default():
+    """The process that supervises a lockstep run asks for SCHED_FIFO below every service (so its
+    recorder keeps up with them), the service processes it starts get the default policy (they
+    ask for their own), and the restore puts the default back. In a child (CAP_SYS_NICE)."""
+    import json
+    import subprocess
+    import sys
+
+    from kinopush.sched import RT_PRIORITY, SUPERVISOR_PRIORITY
+
+    assert SUPERVISOR_PRIORITY < min(RT_PRIORITY.values())
+    code = ("import json, os, subprocess, sys\nfrom kinopush import sched\n"
+            "what, restore = sched.supervisor_lockstep_scheduling()\n"
+            "during = [os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK, os.sched_getparam(0).sched_priority]\n"
+            "child = int(subprocess.run([sys.executable, '-c', 'import os; print(os.sched_getscheduler(0))'],\n"
+            "                           capture_output=True, text=True, check=True).stdout)\n"
+            "restore()\n"
+            "print(json.dumps([what, during, child, os.sched_getscheduler(0)]))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    what, during, child, after = json.loads(r.stdout)
+    assert after == os.SCHED_OTHER and child == os.SCHED_OTHER, (what, child, after)
+    if what == "default":
+        pytest.skip("SCHED_FIFO not permitted here")
+    assert what == f"SCHED_FIFO {SUPERVISOR_PRIORITY}" and during == [os.SCHED_FIFO, SUPERVISOR_PRIORITY]
 
 
 def _fds_on(path) -> int:

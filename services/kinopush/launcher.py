@@ -25,6 +25,7 @@ from kinopush.node import DONE, ERROR, STATE_NAMES, FrameLog, other_runs_text
 from kinopush.protocol import DecodeError, decode, load_manifest, message_types, peek_schema, unpack_frames
 from kinopush.recording import Recorder, StopSignals
 from kinopush.scenario import Scenario
+from kinopush.sched import supervisor_lockstep_scheduling
 from kinopush.security import SECURE_ENV
 
 log = logging.getLogger("kinopush.launcher")
@@ -314,8 +315,12 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
             log.exception("supervisor status publish failed")
 
     stop = StopSignals(on_signal=lambda: (done.set(), wake.set()))
+    restore_sched = lambda: None  # noqa: E731
     with stop:
         try:
+            if sc.run.timing == "lockstep":  # below the services, above the rest (kinopush.sched)
+                what, restore_sched = supervisor_lockstep_scheduling()
+                log.info("supervisor scheduling: %s", what)
             for name in SERVICES if spawn else ():
                 logs[name] = open(run_dir / f"{name}.log", "wb")
                 procs[name] = subprocess.Popen(
@@ -413,6 +418,7 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
             recorder.join()
             record_drain(final=True)  # what is left, at the supervisor's priority: nothing left behind
             sup.close()
+            restore_sched()
             # a state re-sent at start-up (subscription race) is recorded twice: keep one per tick
             states[:] = sorted({s.tick: s for s in states}.values(), key=lambda s: s.tick)
             diags[:] = sorted({d.tick: d for d in diags}.values(), key=lambda d: d.tick)

@@ -334,7 +334,7 @@ class NodeContext:
                 raise ServiceError(f"{src} does not match the run on the wire: " + "; ".join(diff),
                                    service=self.service)
         # until close(): see kinopush.sched
-        from kinopush.sched import cpu_latency_request, lockstep_placement, realtime_scheduling, rt_cpu_latency
+        from kinopush.sched import cpu_latency_request, lockstep_scheduling, realtime_scheduling, rt_cpu_latency
 
         if sc.run.timing == "realtime":
             what, restore_sched = realtime_scheduling(self.service, sc.run.coupling)
@@ -350,8 +350,9 @@ class NodeContext:
             self._restore_sched = restore
             self.log.info("real-time scheduling: %s; %s", what, lat)
         else:
-            what, self._restore_sched = lockstep_placement(self.service, sc.run.coupling)
-            self.log.info("lockstep CPU placement: %s", what)
+            what, self._restore_sched = lockstep_scheduling(self.service, sc.run.coupling,
+                                                            latency_ticks=int(sc.wrench_latency))
+            self.log.info("lockstep scheduling: %s", what)
         return sc, spec, task
 
     # -- liveliness ----------------------------------------------------------------------

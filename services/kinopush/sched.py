@@ -1,30 +1,39 @@
-"""CPU scheduling of the services in a real-time run.
+"""CPU scheduling of the services, in real time and in lockstep.
 
 On a 2-core machine shared with other work, a real-time run keeps its deadlines only if the
-services on the tick's path run as soon as their message arrives. So in a real-time run each of
-them asks for the Linux real-time policy SCHED_FIFO, which needs CAP_SYS_NICE (root, or
-``docker run --cap-add SYS_NICE``); failing that, a lower nice value; failing that, nothing.
-The plant is above the mapper and the controller, which share a priority. Linux wakes a
-real-time task on the CPU it ran on last when that CPU runs a task of lower priority (which it
-preempts), and looks for another CPU only when it runs one of equal or higher priority. So with
-the controller below the mapper, the mapper's 1 kHz answers preempted the MPC update even when
-the other CPU was idle; at equal priority they go to the other CPU, which the plant leaves free
-between its steps, and the update runs through (RESULTS-cosim.md).
-None of them spins: each blocks until its input arrives, and the kernel's real-time throttle
-(``sched_rt_runtime_us``, 95 % by default) leaves the rest of the machine its share.
+services on the tick's path run as soon as their message arrives. So each of them asks for the
+Linux real-time policy SCHED_FIFO, which needs CAP_SYS_NICE (root, or ``docker run --cap-add
+SYS_NICE``); failing that, a lower nice value; failing that, nothing. None of them spins: each
+blocks until its input arrives, and the kernel's real-time throttle (``sched_rt_runtime_us``,
+95 % by default) leaves the rest of the machine its share.
 
-With SCHED_FIFO, in Gauss-Seidel they are also placed on CPUs (when there are at least two): the
-plant and the mapper take turns, so they share one CPU (a hand-over then needs no wake-up of an
-idle CPU, which costs hundreds of microseconds in a virtual machine) and the controller gets the
-other. In Jacobi the kernel places them (pinned like Gauss-Seidel, or the plant and the mapper on
-a CPU each, missed more deadlines). Measured in services/kinopush/RESULTS-cosim.md.
-Lockstep runs keep the default policy (their result does not depend on scheduling, only their
-speed does), but on a machine with at least two CPUs the services are placed on CPUs
-(:func:`lockstep_placement`): in Gauss-Seidel the plant and the mapper take turns, so they share
-CPU 0 (a hand-over then wakes no idle CPU) and the controller and planner take CPU 1; in Jacobi
-the plant and the mapper compute at the same time, so the plant takes CPU 0 and the mapper
-CPU 1 (with the controller and planner). The recorder thread runs at a higher nice value in every
-run (``kinopush.launcher``).
+Priorities: the plant above the mapper, the mapper above the controller, except where the
+kernel places the services on two or more CPUs (not pinned): there the controller shares the
+mapper's priority (in lockstep also without a controller latency: :func:`lockstep_scheduling`).
+Linux wakes a real-time task on the CPU it ran on last when that CPU runs a task of lower
+priority (which it preempts), and looks for another CPU only when it runs one of equal or higher
+priority. So with the controller below the mapper, the mapper's 1 kHz answers preempted the MPC
+update even when the other CPU was idle; at equal priority they go to the other CPU, which the
+plant leaves free between its steps, and the update runs through. Where the mapper is pinned to
+the controller's CPU and must answer ticks during the update, it stays above.
+
+Real time, CPUs: in Gauss-Seidel the services are placed on CPUs (when there are at least two):
+the plant and the mapper take turns, so they share one CPU (a hand-over then needs no wake-up of
+an idle CPU, which costs hundreds of microseconds in a virtual machine) and the controller gets
+the other. In Jacobi the kernel places them (pinned like Gauss-Seidel, or the plant and the
+mapper on a CPU each, missed more deadlines).
+
+Lockstep: a run's result does not depend on scheduling, only its speed does. On a machine with
+at least two CPUs the services are placed on CPUs (:func:`lockstep_placement`): in Gauss-Seidel
+the plant and the mapper take turns, so they share CPU 0 and the controller and planner take
+CPU 1; in Jacobi the plant and the mapper compute at the same time, so the plant takes CPU 0 and
+the mapper CPU 1 (with the controller and planner). The plant, the mapper and the controller
+also ask for SCHED_FIFO (:func:`lockstep_scheduling`): a message that wakes one of them then runs
+it at once, instead of waiting behind the supervisor's recorder and router, which take 20-40 % of
+a core; the supervisor then asks for SCHED_FIFO below them (:func:`supervisor_lockstep_scheduling`),
+so that its recorder keeps up with the faster run. The recorder thread runs at a higher nice
+value in every run (``kinopush.launcher``; it matters where the supervisor has the default policy).
+Measured in services/kinopush/RESULTS-cosim.md.
 
 On bare metal a real-time run also asks the kernel's PM QoS for a CPU wake-up latency of 0 us
 (:func:`cpu_latency_request`, as cyclictest does): idle CPUs then poll instead of halting, and
@@ -42,11 +51,11 @@ import contextlib
 import os
 import struct
 
-#: SCHED_FIFO priority (1..99) per service with two or more CPUs; others keep the default policy.
-#: The mapper and the controller are equal (neither preempts the other; module docstring)
-RT_PRIORITY = {"plant": 30, "mapper": 29, "controller": 29}
-#: the same on one CPU: there the mapper has nowhere else to go, so it preempts the MPC update
-RT_PRIORITY_ONE_CPU = {"plant": 30, "mapper": 29, "controller": 28}
+#: SCHED_FIFO priority (1..99) per service; others keep the default policy. Where the kernel
+#: places the services on two or more CPUs the controller takes the mapper's (:func:`rt_priority`)
+RT_PRIORITY = {"plant": 30, "mapper": 29, "controller": 28}
+#: SCHED_FIFO priority of the process that supervises a lockstep run (below every service)
+SUPERVISOR_PRIORITY = 10
 #: nice value asked for when SCHED_FIFO is not permitted
 RT_NICE = -5
 #: CPU slot (index into the CPUs this process may use) per coupling and service (none: not pinned)
@@ -60,7 +69,8 @@ _ONE_SERVICE = False
 
 
 def one_service_process() -> None:
-    """Declare that this process runs a single service (enables :func:`lockstep_placement`)."""
+    """Declare that this process runs a single service (enables :func:`lockstep_placement` and
+    :func:`lockstep_scheduling`)."""
     global _ONE_SERVICE
     _ONE_SERVICE = True
 
@@ -77,10 +87,55 @@ def _threads() -> list[int]:
         return [0]
 
 
-def rt_priority(service: str, n_cpus: int) -> int | None:
-    """SCHED_FIFO priority of a service in a real-time run on ``n_cpus`` CPUs (None: the default
-    policy)."""
-    return (RT_PRIORITY if n_cpus >= 2 else RT_PRIORITY_ONE_CPU).get(service)
+def rt_priority(service: str, *, with_mapper: bool) -> int | None:
+    """SCHED_FIFO priority of a service (None: the default policy). ``with_mapper``: the
+    controller takes the mapper's priority, so neither preempts the other (module docstring)."""
+    if service == "controller" and with_mapper:
+        return RT_PRIORITY["mapper"]
+    return RT_PRIORITY.get(service)
+
+
+def _ask_fifo(tids: list[int], prio: int, *, reset_on_fork: bool = False, nice: bool = True):
+    """SCHED_FIFO ``prio`` for the threads (``reset_on_fork``: processes they start get the
+    default policy); failing that, nice RT_NICE for the process (if ``nice``); failing that,
+    nothing. ``(what, restore)``."""
+    policy = os.SCHED_FIFO | (os.SCHED_RESET_ON_FORK if reset_on_fork else 0)
+    try:
+        before = {t: (os.sched_getscheduler(t), os.sched_getparam(t)) for t in tids}
+        for t in tids:
+            os.sched_setscheduler(t, policy, os.sched_param(prio))
+    except (OSError, AttributeError):
+        if not nice:
+            return "default", lambda: None
+        try:
+            nice0 = os.getpriority(os.PRIO_PROCESS, 0)
+            os.setpriority(os.PRIO_PROCESS, 0, RT_NICE)
+            return f"nice {RT_NICE}", lambda: _try(os.setpriority, os.PRIO_PROCESS, 0, nice0)
+        except (OSError, AttributeError):
+            return "default", lambda: None
+
+    def restore() -> None:
+        # threads started since inherited the policy: they go back to the default
+        for t in _threads():
+            policy, param = before.get(t, (os.SCHED_OTHER, os.sched_param(0)))
+            _try(os.sched_setscheduler, t, policy, param)
+    return f"SCHED_FIFO {prio}", restore
+
+
+def _pin(tids: list[int], cpus: list[int], cpu: int):
+    """Pin the threads (allowed on ``cpus``) to ``cpu``; returns the restore."""
+    before = {}
+    for t in tids:
+        try:
+            before[t] = os.sched_getaffinity(t)
+        except OSError:  # a thread that has ended
+            continue
+        _try(os.sched_setaffinity, t, {cpu})
+
+    def restore() -> None:
+        for t in _threads():
+            _try(os.sched_setaffinity, t, before.get(t, set(cpus)))
+    return restore
 
 
 def realtime_scheduling(service: str, coupling: str):
@@ -92,31 +147,58 @@ def realtime_scheduling(service: str, coupling: str):
         return "default", lambda: None
     tids = _threads()
     try:
-        before = {t: (os.sched_getscheduler(t), os.sched_getparam(t), os.sched_getaffinity(t)) for t in tids}
-        prio = rt_priority(service, len(before[tids[0]][2]))
-        for t in tids:
-            os.sched_setscheduler(t, os.SCHED_FIFO, os.sched_param(prio))
+        cpus = sorted(os.sched_getaffinity(0))
     except (OSError, AttributeError):
-        try:
-            nice0 = os.getpriority(os.PRIO_PROCESS, 0)
-            os.setpriority(os.PRIO_PROCESS, 0, RT_NICE)
-            return f"nice {RT_NICE}", lambda: _try(os.setpriority, os.PRIO_PROCESS, 0, nice0)
-        except (OSError, AttributeError):
-            return "default", lambda: None
-    applied = f"SCHED_FIFO {prio}"
-    cpus = sorted(before[tids[0]][2])
-    if len(cpus) >= 2 and coupling in RT_CPU:
+        cpus = []
+    pinned = len(cpus) >= 2 and coupling in RT_CPU
+    what, restore_fifo = _ask_fifo(tids, rt_priority(service, with_mapper=len(cpus) >= 2 and not pinned))
+    if not what.startswith("SCHED_FIFO"):
+        return what, restore_fifo
+    restore_pin = lambda: None  # noqa: E731
+    if pinned:
         cpu = cpus[RT_CPU[coupling][service]]
-        for t in tids:
-            _try(os.sched_setaffinity, t, {cpu})
-        applied += f", CPU {cpu}"
+        restore_pin = _pin(tids, cpus, cpu)
+        what += f", CPU {cpu}"
 
     def restore() -> None:
-        for t in _threads():
-            policy, param, cpus_t = before.get(t, (os.SCHED_OTHER, os.sched_param(0), set(cpus)))
-            _try(os.sched_setscheduler, t, policy, param)
-            _try(os.sched_setaffinity, t, cpus_t)
-    return applied, restore
+        restore_fifo()
+        restore_pin()
+    return what, restore
+
+
+def lockstep_scheduling(service: str, coupling: str, *, latency_ticks: int):
+    """A lockstep run's scheduling for a process that runs this service alone
+    (:func:`one_service_process`): its CPU placement (:func:`lockstep_placement`), and for the
+    plant, the mapper and the controller SCHED_FIFO at :func:`rt_priority` (their result does not
+    depend on it, only their speed). The controller shares the mapper's priority where the
+    kernel places them on two or more CPUs, as in real time, and with ``latency_ticks`` = 0: the
+    MPC update is then on the tick's path (the tick after the controller's waits for its
+    wrench), and it ran faster uninterrupted than preempted by the mapper's one answer during it
+    (Jacobi; RESULTS-cosim.md). With a latency the mapper answers ticks during the update, so it
+    preempts it. Returns ``(what, restore)`` ("CPU 1, SCHED_FIFO 29", "not pinned, nice -5",
+    "CPU 1" for the planner, "default", ...)."""
+    where, restore_pin = lockstep_placement(service, coupling)
+    if not _ONE_SERVICE or service not in RT_PRIORITY:
+        return where, restore_pin
+    try:
+        placed = where == "default" and len(os.sched_getaffinity(0)) >= 2
+    except (OSError, AttributeError):
+        placed = False
+    how, restore_fifo = _ask_fifo(_threads(), rt_priority(service, with_mapper=placed or latency_ticks == 0))
+
+    def restore() -> None:
+        restore_fifo()
+        restore_pin()
+    return f"{'not pinned' if where == 'default' else where}, {how}", restore
+
+
+def supervisor_lockstep_scheduling():
+    """For the process that supervises a lockstep run (its router and recorder): SCHED_FIFO
+    :data:`SUPERVISOR_PRIORITY`, below every service, for all its threads, and the default policy
+    for the processes it starts. With the services at SCHED_FIFO the recorder would otherwise
+    write only with the CPU they leave, and fall behind a lockstep run (RESULTS-cosim.md).
+    ``(what, restore)``; nothing where it is not permitted."""
+    return _ask_fifo(_threads(), SUPERVISOR_PRIORITY, reset_on_fork=True, nice=False)
 
 
 def lockstep_placement(service: str, coupling: str):
