@@ -209,22 +209,14 @@ def lockstep_placement(service: str, coupling: str):
     slot = LOCKSTEP_CPU.get(coupling, {}).get(service)
     if slot is None or not _ONE_SERVICE:
         return "default", lambda: None
-    tids = _threads()
     try:
-        before = {t: os.sched_getaffinity(t) for t in tids}
+        cpus = sorted(os.sched_getaffinity(0))
     except (OSError, AttributeError):
         return "default", lambda: None
-    cpus = sorted(before[tids[0]])
     if len(cpus) < 2:
         return "default", lambda: None
     cpu = cpus[slot]
-    for t in tids:
-        _try(os.sched_setaffinity, t, {cpu})
-
-    def restore() -> None:
-        for t in _threads():
-            _try(os.sched_setaffinity, t, before.get(t, set(cpus)))
-    return f"CPU {cpu}", restore
+    return f"CPU {cpu}", _pin(_threads(), cpus, cpu)
 
 
 #: the kernel's PM QoS interface: a CPU wake-up latency (int32, us) written to it holds for the
