@@ -294,3 +294,18 @@ def test_cpu_latency_option_out_of_range_exits_2_naming_it(tmp_path, capsys, val
     err = capsys.readouterr().err
     assert "--cpu-latency-us" in err and "0..2000000000" in err
     assert not any(tmp_path.iterdir())  # nothing started, nothing written
+
+
+def test_zenoh_sessions_do_not_use_shared_memory():
+    """Every session kinopush opens (services, router, tools) has Zenoh's shared-memory transport
+    off: its lazily built pool blocked a publisher's first large puts for milliseconds, which a
+    real-time run paid as missed deadlines at its start (RESULTS-cosim.md); the other settings
+    stay as they were."""
+    import json as _json
+
+    from kinopush.transport import zenoh_config
+
+    for mode in ("peer", "client", "router"):
+        conf = zenoh_config(mode=mode, connect=["tcp/127.0.0.1:7447"] if mode != "router" else None)
+        assert _json.loads(conf.get_json("transport/shared_memory/enabled")) is False, mode
+        assert _json.loads(conf.get_json("scouting/multicast/enabled")) is False, mode

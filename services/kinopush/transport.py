@@ -111,9 +111,9 @@ def configure_runtime() -> None:
 
 def zenoh_config(*, mode: str, connect: list[str] | None = None, listen: list[str] | None = None,
                  extra: dict | None = None):
-    """A Zenoh config with multicast scouting off and explicit endpoints (see FACTS); a peer or
-    router listens on loopback unless told otherwise. A session that connects tries for
-    CONNECT_TIMEOUT_MS, then fails. ``extra``: more settings, config
+    """A Zenoh config with multicast scouting and shared memory off and explicit endpoints (see
+    FACTS); a peer or router listens on loopback unless told otherwise. A session that connects
+    tries for CONNECT_TIMEOUT_MS, then fails. ``extra``: more settings, config
     path -> value (e.g. the credentials of kinopush.security).
 
     (Zenoh's low-latency unicast transport is not used: it lost subscriptions at start-up, see
@@ -124,6 +124,10 @@ def zenoh_config(*, mode: str, connect: list[str] | None = None, listen: list[st
     conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    # Zenoh's shared-memory transport sends payloads over 3 KB (FrameLogs, plans, previews)
+    # through a pool it sets up lazily: a publisher's first few such puts then blocked for ~5 ms,
+    # and every real-time run missed 15-40 deadlines at its start (RESULTS-cosim.md)
+    conf.insert_json5("transport/shared_memory/enabled", "false")
     if connect:
         conf.insert_json5("connect/endpoints", json.dumps(connect))
         conf.insert_json5("connect/timeout_ms", str(CONNECT_TIMEOUT_MS))
