@@ -309,3 +309,45 @@ def test_zenoh_sessions_do_not_use_shared_memory():
         conf = zenoh_config(mode=mode, connect=["tcp/127.0.0.1:7447"] if mode != "router" else None)
         assert _json.loads(conf.get_json("transport/shared_memory/enabled")) is False, mode
         assert _json.loads(conf.get_json("scouting/multicast/enabled")) is False, mode
+
+
+def test_bench_realtime_refuses_bad_arguments_naming_the_field_and_range(capsys):
+    """kinopush bench realtime: a bad --runs, --host-load or --host-load-period-ms exits 2 with a
+    message that names the option and its range, before any run starts."""
+    from kinopush.rt_bench import main_bench_realtime
+
+    for argv, text in ((["--runs", "0"], "--runs must be in [1, 1000], got 0"),
+                       (["--host-load", "0.95"], "--host-load must be in [0, 0.9], got 0.95"),
+                       (["--host-load", "lots"], "--host-load must be a number in [0, 0.9], got 'lots'"),
+                       (["--host-load-period-ms", "0.1"], "--host-load-period-ms must be in [0.5, 1000], got 0.1")):
+        with pytest.raises(SystemExit) as exc:
+            main_bench_realtime(argv)
+        assert exc.value.code == 2 and text in capsys.readouterr().err, argv
+
+
+def test_host_load_runs_one_fifo_process_per_cpu_above_the_services_and_stops():
+    """The emulated host load: one process per CPU this process may use, pinned to it, at
+    SCHED_FIFO above every service; all gone when the block ends. Where SCHED_FIFO is not
+    permitted it refuses with the reason (a load at the default policy would load nothing).
+    Bad parameters are refused; no duty starts nothing."""
+    from kinopush.rt_bench import HOST_LOAD_PRIORITY, HostLoad, HostLoadError
+    from kinopush.sched import RT_PRIORITY
+
+    assert HOST_LOAD_PRIORITY > max(RT_PRIORITY.values())
+    for bad in ({"duty": -0.1, "period_s": 0.004}, {"duty": 0.95, "period_s": 0.004},
+                {"duty": 0.1, "period_s": 1e-5}):
+        with pytest.raises(ValueError, match="host load (duty|period) must be in"):
+            HostLoad(**bad)
+    with HostLoad(duty=0.0, period_s=0.004) as h:
+        assert h.procs == []
+    cpus = sorted(os.sched_getaffinity(0))
+    try:
+        with HostLoad(duty=0.05, period_s=0.01) as h:
+            procs = list(h.procs)
+            seen = [(sorted(os.sched_getaffinity(p.pid)), os.sched_getscheduler(p.pid),
+                     os.sched_getparam(p.pid).sched_priority) for p in procs]
+    except HostLoadError as exc:
+        assert "SCHED_FIFO" in exc.why
+        return
+    assert seen == [([c], os.SCHED_FIFO, HOST_LOAD_PRIORITY) for c in cpus]
+    assert all(p.poll() is not None for p in procs)

@@ -464,6 +464,9 @@ def cmd_bench(args, rest) -> int:
     if args.what == "soak":
         from kinopush.bench import main_bench_soak
         return main_bench_soak(rest)
+    if args.what == "realtime":
+        from kinopush.rt_bench import main_bench_realtime
+        return main_bench_realtime(rest)
     if args.what == "record":
         from kinopush.record_bench import main_bench_record
         return main_bench_record(rest)
@@ -559,8 +562,9 @@ def build_parser() -> argparse.ArgumentParser:
     se.add_argument("action", choices=("init",))
     se.add_argument("dir")
     sub.add_parser("plan", help="solve the pushing pose (see kinopush plan --help)", add_help=False)
-    b = sub.add_parser("bench", help="benchmarks: run | plan | mpc | fmu | record | trace | soak", add_help=False)
-    b.add_argument("what", choices=("run", "plan", "mpc", "fmu", "record", "trace", "soak"))
+    b = sub.add_parser("bench", help="benchmarks: run | plan | mpc | fmu | record | trace | soak | realtime",
+                       add_help=False)
+    b.add_argument("what", choices=("run", "plan", "mpc", "fmu", "record", "trace", "soak", "realtime"))
     sub.add_parser("report", help="run the scenarios and print the outcome table", add_help=False)
     fp = sub.add_parser("fingerprint", help="SHA-256 of every frame of an in-process run (wall-clock fields "
                         "zeroed): equal in two checkouts when a change kept the arithmetic")
