@@ -11,7 +11,9 @@ load nothing, so the bench refuses to run it there.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -39,7 +41,13 @@ class HostLoadError(RuntimeError):
 
 
 def _hog(cpu: int, duty: float, period_s: float) -> None:
-    """The load on one CPU: pinned, SCHED_FIFO, busy ``duty`` of every period, until killed."""
+    """The load on one CPU: pinned, SCHED_FIFO, busy ``duty`` of every period, until killed or
+    its parent (the bench) is gone: a real-time busy loop must not outlive it."""
+    parent = os.getppid()
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass  # the parent check below still ends it
     try:
         os.sched_setaffinity(0, {cpu})
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(HOST_LOAD_PRIORITY))
@@ -49,7 +57,7 @@ def _hog(cpu: int, duty: float, period_s: float) -> None:
     print("ok", flush=True)
     busy = duty * period_s
     t = time.perf_counter() + (cpu % 2) * period_s / 2
-    while True:
+    while os.getppid() == parent:
         t += period_s
         end = time.perf_counter() + busy
         while time.perf_counter() < end:
