@@ -316,10 +316,11 @@ def test_bench_realtime_refuses_bad_arguments_naming_the_field_and_range(capsys)
     message that names the option and its range, before any run starts."""
     from kinopush.rt_bench import main_bench_realtime
 
-    for argv, text in ((["--runs", "0"], "--runs must be in [1, 1000], got 0"),
-                       (["--host-load", "0.95"], "--host-load must be in [0, 0.9], got 0.95"),
-                       (["--host-load", "lots"], "--host-load must be a number in [0, 0.9], got 'lots'"),
-                       (["--host-load-period-ms", "0.1"], "--host-load-period-ms must be in [0.5, 1000], got 0.1")):
+    for argv, text in ((["--runs", "0"], "argument --runs: 0: allowed in [1, 1000]"),
+                       (["--host-load", "0.95"], "argument --host-load: 0.95: allowed in [0.0, 0.9]"),
+                       (["--host-load", "lots"], "argument --host-load: 'lots' is not a number"),
+                       (["--host-load-period-ms", "0.1"], "argument --host-load-period-ms: 0.1: allowed in [0.5, 1000.0]"),
+                       (["--duration", "0"], "argument --duration: 0.0: allowed in (0.0, 3600.0]")):
         with pytest.raises(SystemExit) as exc:
             main_bench_realtime(argv)
         assert exc.value.code == 2 and text in capsys.readouterr().err, argv

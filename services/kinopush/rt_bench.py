@@ -23,6 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from kinopush import SHARE_DIR
+from kinopush.argtypes import ranged
 
 #: SCHED_FIFO priority of the host load (above every service: kinopush.sched.RT_PRIORITY)
 HOST_LOAD_PRIORITY = 50
@@ -110,18 +111,6 @@ class HostLoad:
         self.stop()
 
 
-def _checked(name: str, lo: float, hi: float, kind=float):
-    def parse(text: str):
-        try:
-            v = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number in [{lo:g}, {hi:g}], got {text!r}") from None
-        if not lo <= v <= hi:
-            raise argparse.ArgumentTypeError(f"{name} must be in [{lo:g}, {hi:g}], got {text}")
-        return v
-    return parse
-
-
 def main_bench_realtime(argv=None) -> int:
     """Repeated real-time runs of a scenario, with or without the host load: per run the deadline
     misses, the controller's compute median and p99, the box's displacement and whether the robot
@@ -131,13 +120,13 @@ def main_bench_realtime(argv=None) -> int:
 
     ap = argparse.ArgumentParser(prog="kinopush bench realtime", description=main_bench_realtime.__doc__)
     ap.add_argument("--scenario", default=str(SHARE_DIR / "scenarios" / "push_10kg.toml"))
-    ap.add_argument("--runs", type=_checked("--runs", 1, 1000, int), default=3)
+    ap.add_argument("--runs", type=ranged(int, 1, 1000), default=3)
     ap.add_argument("--coupling", choices=("gauss-seidel", "jacobi"), default="jacobi")
-    ap.add_argument("--duration", type=_checked("--duration", 0.1, 3600.0), default=None,
+    ap.add_argument("--duration", type=ranged(float, 0.0, 3600.0, lo_open=True), default=None,
                     help="s of simulated time (default: the scenario's)")
-    ap.add_argument("--host-load", type=_checked("--host-load", 0.0, MAX_DUTY), default=0.0,
+    ap.add_argument("--host-load", type=ranged(float, 0.0, MAX_DUTY), default=0.0,
                     help="fraction of every period the load takes from each CPU (default 0: none)")
-    ap.add_argument("--host-load-period-ms", type=_checked("--host-load-period-ms", *PERIOD_MS), default=4.0)
+    ap.add_argument("--host-load-period-ms", type=ranged(float, *PERIOD_MS), default=4.0)
     ap.add_argument("--out", default=None, help="keep the runs here (default: a temporary directory)")
     a = ap.parse_args(argv)
     base = load_scenario(a.scenario)

@@ -25,13 +25,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from kinopush import SHARE_DIR
+from kinopush.argtypes import ranged
 
 TEMPLATE = SHARE_DIR / "scenarios" / "push_10kg.toml"
 FACE_X = 0.35          # m, box face ahead of the trunk at the start (as the scenario files)
@@ -211,27 +211,14 @@ def summary_lines(rows) -> list[str]:
     return out
 
 
-def _ranged(kind, lo, hi, *, lo_open: bool = False):
-    """argparse type: a ``kind`` (int or float) in [lo, hi] (or (lo, hi] with ``lo_open``)."""
-    def f(text):
-        try:
-            v = kind(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if kind is int else 'a number'}") from None
-        if not (math.isfinite(v) and (lo < v if lo_open else lo <= v) and v <= hi):
-            raise argparse.ArgumentTypeError(f"{v}: allowed in {'(' if lo_open else '['}{lo}, {hi}]")
-        return v
-    return f
-
-
 def main_sweep(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="kinopush sweep", description=__doc__.splitlines()[0])
-    ap.add_argument("--n", type=_ranged(int, 1, 100_000), default=50,
+    ap.add_argument("--n", type=ranged(int, 1, 100_000), default=50,
                     help="number of setups (1-100000; default: the pose benchmark's 50)")
     ap.add_argument("--seed", type=int, default=2024)
-    ap.add_argument("--speed", type=_ranged(float, 0.0, 0.5, lo_open=True), default=0.3, help="push speed, m/s, (0, 0.5]")
-    ap.add_argument("--duration", type=_ranged(float, 0.0, 60.0, lo_open=True), default=13.0, help="sim time per setup, s, (0, 60]")
-    ap.add_argument("--jobs", type=_ranged(int, 1, 64), default=2,
+    ap.add_argument("--speed", type=ranged(float, 0.0, 0.5, lo_open=True), default=0.3, help="push speed, m/s, (0, 0.5]")
+    ap.add_argument("--duration", type=ranged(float, 0.0, 60.0, lo_open=True), default=13.0, help="sim time per setup, s, (0, 60]")
+    ap.add_argument("--jobs", type=ranged(int, 1, 64), default=2,
                     help="parallel runs (1-64): local processes, or the workers of a local Ray")
     ap.add_argument("--backend", choices=("local", "ray"), default="local",
                     help="local processes (default) or Ray (the ray extra)")
