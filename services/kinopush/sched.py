@@ -98,7 +98,7 @@ def rt_priority(service: str, *, with_mapper: bool) -> int | None:
 def _ask_fifo(tids: list[int], prio: int, *, reset_on_fork: bool = False, nice: bool = True):
     """SCHED_FIFO ``prio`` for the threads (``reset_on_fork``: processes they start get the
     default policy); failing that, nice RT_NICE for the process (if ``nice``); failing that,
-    nothing. ``(what, restore)``."""
+    nothing. ``(fifo, what, restore)``: ``fifo`` True if SCHED_FIFO was applied."""
     policy = os.SCHED_FIFO | (os.SCHED_RESET_ON_FORK if reset_on_fork else 0)
     try:
         before = {t: (os.sched_getscheduler(t), os.sched_getparam(t)) for t in tids}
@@ -106,20 +106,20 @@ def _ask_fifo(tids: list[int], prio: int, *, reset_on_fork: bool = False, nice: 
             os.sched_setscheduler(t, policy, os.sched_param(prio))
     except (OSError, AttributeError):
         if not nice:
-            return "default", lambda: None
+            return False, "default", lambda: None
         try:
             nice0 = os.getpriority(os.PRIO_PROCESS, 0)
             os.setpriority(os.PRIO_PROCESS, 0, RT_NICE)
-            return f"nice {RT_NICE}", lambda: _try(os.setpriority, os.PRIO_PROCESS, 0, nice0)
+            return False, f"nice {RT_NICE}", lambda: _try(os.setpriority, os.PRIO_PROCESS, 0, nice0)
         except (OSError, AttributeError):
-            return "default", lambda: None
+            return False, "default", lambda: None
 
     def restore() -> None:
         # threads started since inherited the policy: they go back to the default
         for t in _threads():
-            policy, param = before.get(t, (os.SCHED_OTHER, os.sched_param(0)))
-            _try(os.sched_setscheduler, t, policy, param)
-    return f"SCHED_FIFO {prio}", restore
+            was, param = before.get(t, (os.SCHED_OTHER, os.sched_param(0)))
+            _try(os.sched_setscheduler, t, was, param)
+    return True, f"SCHED_FIFO {prio}", restore
 
 
 def _pin(tids: list[int], cpus: list[int], cpu: int):
@@ -151,8 +151,8 @@ def realtime_scheduling(service: str, coupling: str):
     except (OSError, AttributeError):
         cpus = []
     pinned = len(cpus) >= 2 and coupling in RT_CPU
-    what, restore_fifo = _ask_fifo(tids, rt_priority(service, with_mapper=len(cpus) >= 2 and not pinned))
-    if not what.startswith("SCHED_FIFO"):
+    fifo, what, restore_fifo = _ask_fifo(tids, rt_priority(service, with_mapper=len(cpus) >= 2 and not pinned))
+    if not fifo:
         return what, restore_fifo
     restore_pin = lambda: None  # noqa: E731
     if pinned:
@@ -184,7 +184,7 @@ def lockstep_scheduling(service: str, coupling: str, *, latency_ticks: int):
         placed = where == "default" and len(os.sched_getaffinity(0)) >= 2
     except (OSError, AttributeError):
         placed = False
-    how, restore_fifo = _ask_fifo(_threads(), rt_priority(service, with_mapper=placed or latency_ticks == 0))
+    _, how, restore_fifo = _ask_fifo(_threads(), rt_priority(service, with_mapper=placed or latency_ticks == 0))
 
     def restore() -> None:
         restore_fifo()
@@ -198,7 +198,8 @@ def supervisor_lockstep_scheduling():
     for the processes it starts. With the services at SCHED_FIFO the recorder would otherwise
     write only with the CPU they leave, and fall behind a lockstep run (RESULTS-cosim.md).
     ``(what, restore)``; nothing where it is not permitted."""
-    return _ask_fifo(_threads(), SUPERVISOR_PRIORITY, reset_on_fork=True, nice=False)
+    _, what, restore = _ask_fifo(_threads(), SUPERVISOR_PRIORITY, reset_on_fork=True, nice=False)
+    return what, restore
 
 
 def lockstep_placement(service: str, coupling: str):
