@@ -174,6 +174,15 @@ def test_verdict_reasons_and_their_exit_codes():
     assert "--coupling" not in judge(dict(gs, late_commands=5))[0].message
     assert "--coupling" not in judge(dict(gs, coupling="jacobi"))[0].message
     assert "--coupling" not in judge(late)[0].message
+    # a run that did not keep up: the message names the next communication step the scenario takes
+    # (and the motor command, which holds the joints between commands); none past the longest
+    stepped = dict(late, comm_step_s=0.001, physics_step_s=0.001, controller_rate_hz=25.0,
+                   mapper_command="torque")
+    assert "--comm-step 0.002 --mapper-command motor_pd" in judge(stepped)[0].message
+    pd = judge(dict(stepped, comm_step_s=0.002, mapper_command="motor_pd"))[0].message
+    assert "--comm-step 0.004)" in pd and "--mapper-command" not in pd
+    assert "--comm-step" not in judge(dict(stepped, comm_step_s=0.005))[0].message
+    assert "--comm-step" not in judge(late)[0].message and judge(dict(stepped, timing="lockstep")) == []
     plan = T["PosePlan"].make(ok=0, message="infeasible: too heavy")
     both = dict(late, fell=True)
     rs = judge(both, plan=plan, plan_needed=True, extra=[Reason.of("service_failed", "x")])

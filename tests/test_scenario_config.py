@@ -1,4 +1,5 @@
 """Scenario files: validation at the boundary, exit code 2 with a message naming the field."""
+import json
 import subprocess
 import sys
 import tomllib
@@ -157,19 +158,55 @@ def test_a_communication_step_is_a_whole_number_of_physics_steps_dividing_the_co
     with pytest.raises(ScenarioError) as e:
         with_comm_step(base, 0.008)      # divides 40 ms, but over plant.dt's bound (5 ms)
     assert e.value.field == "plant.dt"
+    # comm_steps lists exactly the steps with_comm_step takes (the verdict's hint picks from it)
+    from kinopush.scenario import comm_steps
+
+    for phys, rate in ((0.001, 25.0), (0.0005, 25.0), (0.001, 50.0), (0.001, 30.0)):
+        b = base.with_overrides(plant={"dt": phys}, controller={"rate_hz": rate})
+        ok = comm_steps(physics_step_s=phys, controller_rate_hz=rate)
+        for n in range(1, 12):
+            try:
+                with_comm_step(b, n * phys)
+                took = True
+            except ScenarioError:
+                took = False
+            assert took == any(abs(s - n * phys) < 1e-12 for s in ok), (phys, rate, n)
+    assert comm_steps(physics_step_s=0.001, controller_rate_hz=25.0) == [0.001, 0.002, 0.004, 0.005]
 
 
-def test_a_bad_comm_step_option_exits_2_naming_it(capsys):
-    """kinopush bench run / report --comm-step: validated against the scenario before any run."""
-    from kinopush.bench import main_bench_run
+def test_a_bad_comm_step_option_exits_2_naming_it(capsys, tmp_path):
+    """kinopush run / supervise / bench run / bench realtime / bench soak / report --comm-step:
+    validated against the scenario before any run (no run directory is made)."""
+    from kinopush.bench import main_bench_run, main_bench_soak
     from kinopush.controller.report import main_report
+    from kinopush.rt_bench import main_bench_realtime
 
-    for main, prog in ((main_bench_run, "kinopush bench run"), (main_report, "kinopush report")):
+    push = str(ROOT / "scenarios" / "push_10kg.toml")
+    out = tmp_path / "runs"
+    for entry, prog, args in (
+            (main_bench_run, "kinopush bench run", []), (main_report, "kinopush report", []),
+            (main_bench_realtime, "kinopush bench realtime", []),
+            (main_bench_soak, "kinopush bench soak", ["--scenario", push]),
+            (lambda a: main(["run", push, "--out", str(out)] + a), "kinopush run", []),
+            (lambda a: main(["supervise", push, "--out", str(out)] + a), "kinopush supervise", [])):
         with pytest.raises(SystemExit) as e:
-            main(["--comm-step", "0.003"])
+            entry(args + ["--comm-step", "0.003"])
         assert e.value.code == 2
         assert (f"{prog}: --comm-step: scenario field 'plant.dt' = 0.003: allowed a divisor of the "
                 "controller period (40 ms)") in capsys.readouterr().err
+    assert not out.exists()
+
+
+def test_run_takes_a_communication_step_and_the_motor_command(tmp_path):
+    """kinopush run --comm-step 0.002 --mapper-command motor_pd: the plant ticks every 2 ms (two
+    1 ms physics steps) and the summary says how the run was stepped."""
+    out = tmp_path / "runs"
+    assert main(["run", str(ROOT / "scenarios" / "stand.toml"), "--runner", "inprocess", "--duration",
+                "0.2", "--comm-step", "0.002", "--mapper-command", "motor_pd", "--quiet",
+                "--out", str(out)]) == 0
+    s = json.loads(next(out.glob("stand-*/summary.json")).read_text())
+    assert (s["ticks"], s["comm_step_s"], s["physics_step_s"], s["mapper_command"]) == (100, 0.002, 0.001, "motor_pd")
+    assert s["sim_time_s"] == pytest.approx(0.2) and not s["fell"]
 
 
 def test_the_wrench_latency_is_the_controller_latency_in_whole_ticks_rounded_up(capsys):

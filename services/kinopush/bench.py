@@ -194,7 +194,7 @@ def compute_after_block(sc, result, *, gap_s: float = BLOCK_GAP_S, ticks: int = 
 def main_bench_run(argv=None) -> int:
     """Real-time factor through the in-process runner and the multi-process run per coupling,
     the bare Zenoh round trip, and the per-tick overhead as a multiple of it (one run)."""
-    from kinopush.scenario import COUPLINGS
+    from kinopush.scenario import COUPLINGS, add_command_options
     from kinopush.sched import cpu_latency_held, latency_us_arg
 
     ap = argparse.ArgumentParser(prog="kinopush bench run")
@@ -203,14 +203,10 @@ def main_bench_run(argv=None) -> int:
     ap.add_argument("--repeat", type=int, default=1, help="runs per runner (medians are printed)")
     ap.add_argument("--couplings", default=",".join(COUPLINGS),
                     help=f"comma-separated, of {', '.join(COUPLINGS)}")
-    ap.add_argument("--mapper-command", choices=("torque", "motor_pd"), default=None,
-                    help="override mapper.command")
+    add_command_options(ap)
     ap.add_argument("--round-trips", type=int, default=5000)
     ap.add_argument("--controller-latency", type=float, default=None, metavar="S",
                     help="override controller.latency, s (0: the mapper waits for every MPC update)")
-    ap.add_argument("--comm-step", type=float, default=None, metavar="S",
-                    help="communication step (plant tick, s) over the scenario's physics step: the "
-                         "command holds for the tick, the motor PD runs at every physics step")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--realtime", action="store_true",
                     help="also run the scenario in real-time mode: its real-time factor and deadline misses")
@@ -229,23 +225,22 @@ def main_bench_run(argv=None) -> int:
 def _bench_run(a, lat) -> int:
     from kinopush.launcher import run_multiprocess
     from kinopush.runner import run_inprocess
-    from kinopush.scenario import COUPLINGS, ScenarioError, comm_step_option, latency_option
+    from kinopush.scenario import COUPLINGS, ScenarioError, command_options, latency_option
 
     couplings = [c.strip() for c in a.couplings.split(",") if c.strip()]
     for c in couplings:
         if c not in COUPLINGS:
             print(f"kinopush bench run: --couplings: {c!r} is not one of {list(COUPLINGS)}")
             return 2
-    over = {"mapper": {"command": a.mapper_command}} if a.mapper_command else {}
     try:
-        base = _scenario(a.scenario, a.duration, **over)
+        base = _scenario(a.scenario, a.duration)
     except ScenarioError as e:
         import sys
 
         print(f"kinopush bench run: {e}", file=sys.stderr)
         return 2
     base = latency_option(base, a.controller_latency, prog="kinopush bench run")
-    base = comm_step_option(base, a.comm_step, prog="kinopush bench run")
+    base = command_options(base, a, prog="kinopush bench run")
     conn = a.connect
     # through a router: the services' own topology there (every message via the router)
     mp_kw = {"spawn": False, "connect": conn} if conn else {}
@@ -566,22 +561,26 @@ def _print_controller_timeline(ct: dict | None) -> None:
 def main_bench_soak(argv=None) -> int:
     """Real-time soak: walking in place for minutes in real time; deadline misses, no fall."""
     from kinopush.launcher import run_multiprocess
+    from kinopush.scenario import add_command_options, command_options
 
     ap = argparse.ArgumentParser(prog="kinopush bench soak")
     ap.add_argument("--scenario", default=str(SHARE_DIR / "scenarios" / "walk_in_place.toml"))
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--coupling", choices=("gauss-seidel", "jacobi"), default="jacobi",
                     help="default jacobi: the real robot's bus (the mapper has 1.8 ticks, not 0.8)")
+    add_command_options(ap)
     ap.add_argument("--out", default=None, help="keep the run here (default: a temporary directory)")
     a = ap.parse_args(argv)
     sc = _scenario(a.scenario, a.minutes * 60.0, run={"duration": a.minutes * 60.0,
                                                        "timing": "realtime", "coupling": a.coupling})
+    sc = command_options(sc, a, prog="kinopush bench soak")
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(a.out) if a.out else Path(tmp)
         s = run_multiprocess(sc, run_dir=out / sc.run.name)
     miss = s.get("deadline_misses") or 0
     ratio = miss / max(1, s["ticks"])
-    print(f"soak: {sc.run.name}, {a.minutes:g} min real time ({a.coupling}): {s['ticks']} ticks, "
+    print(f"soak: {sc.run.name}, {a.minutes:g} min real time ({a.coupling}, communication step "
+          f"{sc.plant.dt * 1e3:g} ms, mapper.command = {sc.mapper.command}): {s['ticks']} ticks, "
           f"RTF {s['real_time_factor']:.3f}")
     print(f"  deadline misses {miss} ({ratio * 100:.3f} % of ticks; target < 1 %): late commands "
           f"{s.get('late_commands')}, plant overruns {s.get('overruns')}")

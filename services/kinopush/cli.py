@@ -16,7 +16,7 @@ import logging
 import sys
 from pathlib import Path
 
-from kinopush.scenario import COUPLINGS
+from kinopush.scenario import COUPLINGS, add_command_options
 from kinopush.sched import latency_us_arg
 from kinopush.verdict import EXIT_BROKEN_PIPE, EXIT_CODES, EXIT_INPUT, EXIT_OK
 
@@ -79,6 +79,14 @@ def _overrides(args, *, with_name: bool = True) -> dict:
     return o
 
 
+def _load_run(args, prog: str):
+    """The scenario of ``kinopush run`` / ``supervise``: the file with the CLI's overrides
+    (``--mapper-command`` and ``--comm-step`` included: a bad step exits 2 naming ``plant.dt``)."""
+    from kinopush.scenario import command_options
+
+    return command_options(_load(args.scenario, _overrides(args, with_name=False)), args, prog=prog)
+
+
 def _claim(args, sc):
     """Claim the run directory: (scenario with the run id as its key prefix, RunDir). Without
     --run the id is unique (NAME-YYYYmmdd-HHMMSS): the wire-only services join any run id."""
@@ -130,8 +138,7 @@ def _progress(sc, args):
 def cmd_run(args) -> int:
     from kinopush.sched import cpu_latency_held
 
-    sc = _load(args.scenario, _overrides(args, with_name=False))
-    sc, rd = _claim(args, sc)
+    sc, rd = _claim(args, _load_run(args, "kinopush run"))
     with cpu_latency_held(args.cpu_latency_us) as lat:
         if lat is not None:
             print(f"kinopush run: {lat}", flush=True)
@@ -180,10 +187,9 @@ def _cmd_run(args, sc, rd) -> int:
 def cmd_supervise(args) -> int:
     from kinopush.launcher import RunFailed, run_multiprocess
 
-    sc = _load(args.scenario, _overrides(args, with_name=False))
     # the services join any run id from the wire (unless started with --run ID: then give the
     # same --run here); without --run the id is unique, as for `kinopush run`
-    sc, rd = _claim(args, sc)
+    sc, rd = _claim(args, _load_run(args, "kinopush supervise"))
     secure = _secure_arg(args)
     try:
         summary = run_multiprocess(sc, run_dir=rd.path, spawn=False, connect=args.connect,
@@ -500,6 +506,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--duration", type=float, help="override run.duration, s")
     r.add_argument("--timing", choices=("lockstep", "realtime"), help="override run.timing")
     r.add_argument("--coupling", choices=COUPLINGS, help="override run.coupling")
+    add_command_options(r)
     r.add_argument("--cpu-latency-us", type=latency_us_arg, metavar="US", help=CPU_LATENCY_HELP)
     r.add_argument("--listen", help=f"endpoint of the run's Zenoh router (default {DEFAULT_ENDPOINT}, "
                    "or a free loopback port if that is taken; the run prints it)")
@@ -529,6 +536,7 @@ def build_parser() -> argparse.ArgumentParser:
     su.add_argument("--duration", type=float)
     su.add_argument("--timing", choices=("lockstep", "realtime"))
     su.add_argument("--coupling", choices=COUPLINGS)
+    add_command_options(su)
     su.add_argument("--quiet", action="store_true", help="no progress line")
     e = sub.add_parser("echo", help="print decoded messages of a key expression (latched ones "
                        "fetched too; enum fields by name)")

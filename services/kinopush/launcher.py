@@ -433,7 +433,6 @@ def run_multiprocess(sc: Scenario, *, run_dir: Path, endpoint: str | None = None
                      "recorder_dropped_by_key": dict(rec.dropped)}
             extra.update(_status_figures(statuses, lockstep=sc.run.timing == "lockstep"))
             summary = summarize_states(states, diags, scenario=sc, wall_s=wall, extra=extra)
-            summary["coupling"] = sc.run.coupling
             summary["service_states"] = {n: STATE_NAMES[s.state] for n, s in statuses.items()}
             failure = []
             if error is not None:

@@ -116,7 +116,7 @@ def main_bench_realtime(argv=None) -> int:
     misses, the controller's compute median and p99, the box's displacement and whether the robot
     fell; then their median and worst. Exit 1 if a run failed its verdict."""
     from kinopush.launcher import RunFailed, run_multiprocess
-    from kinopush.scenario import load_scenario
+    from kinopush.scenario import add_command_options, command_options, load_scenario
 
     ap = argparse.ArgumentParser(prog="kinopush bench realtime", description=main_bench_realtime.__doc__)
     ap.add_argument("--scenario", default=str(SHARE_DIR / "scenarios" / "push_10kg.toml"))
@@ -127,15 +127,18 @@ def main_bench_realtime(argv=None) -> int:
     ap.add_argument("--host-load", type=ranged(float, 0.0, MAX_DUTY), default=0.0,
                     help="fraction of every period the load takes from each CPU (default 0: none)")
     ap.add_argument("--host-load-period-ms", type=ranged(float, *PERIOD_MS), default=4.0)
+    add_command_options(ap)
     ap.add_argument("--out", default=None, help="keep the runs here (default: a temporary directory)")
     a = ap.parse_args(argv)
-    base = load_scenario(a.scenario)
+    base = command_options(load_scenario(a.scenario), a, prog="kinopush bench realtime")
     run = {"timing": "realtime", "coupling": a.coupling}
     if a.duration is not None:
         run["duration"] = a.duration
     load = (f"host load {100 * a.host_load:g} % of every {a.host_load_period_ms:g} ms on each CPU "
             f"(SCHED_FIFO {HOST_LOAD_PRIORITY})" if a.host_load else "no host load")
-    print(f"bench realtime: {base.run.name}, {a.runs} runs, {a.coupling}, {load}")
+    print(f"bench realtime: {base.run.name}, {a.runs} runs, {a.coupling}, communication step "
+          f"{base.plant.dt * 1e3:g} ms ({base.plant.substeps} physics step(s)), mapper.command = "
+          f"{base.mapper.command}, {load}")
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(a.out) if a.out else Path(tmp)

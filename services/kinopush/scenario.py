@@ -324,6 +324,20 @@ def with_comm_step(sc: Scenario, step_s: float) -> Scenario:
     return sc.with_overrides(plant={"dt": n * phys, "substeps": n})
 
 
+def comm_steps(*, physics_step_s: float, controller_rate_hz: float) -> list[float]:
+    """Every communication step (s) :func:`with_comm_step` accepts over this physics step and
+    controller rate: whole multiples of the physics step, within plant.dt's range, that divide
+    the controller period; ascending."""
+    hi = next(f.metadata["hi"] for f in dataclasses.fields(PlantConfig) if f.name == "dt")
+    period = 1.0 / controller_rate_hz
+    out = []
+    for n in range(1, int(hi / physics_step_s + 1e-9) + 1):
+        ticks = period / (n * physics_step_s)
+        if abs(ticks - round(ticks)) <= 1e-6:
+            out.append(n * physics_step_s)
+    return out
+
+
 def comm_step_option(sc: Scenario, step_s: float | None, *, prog: str) -> Scenario:
     """:func:`with_comm_step` for a CLI's ``--comm-step`` (None: ``sc`` unchanged); a bad step
     prints the field, the value and the allowed values and exits 2."""
@@ -334,6 +348,28 @@ def comm_step_option(sc: Scenario, step_s: float | None, *, prog: str) -> Scenar
     except ScenarioError as e:
         print(f"{prog}: --comm-step: {e}", file=sys.stderr)
         raise SystemExit(2) from None
+
+
+COMM_STEP_HELP = ("communication step (plant tick, s), a whole multiple of the physics step that "
+                  "divides the controller period: the command holds for the tick and the motor PD "
+                  "runs at every physics step (default: the scenario's plant.dt, 1 ms)")
+
+
+def add_command_options(ap) -> None:
+    """``--mapper-command`` and ``--comm-step`` on a CLI's argparse parser: what the mapper sends
+    and how often (a real-time run on a machine too slow for the paper's 1 kHz keeps up with a
+    longer step); :func:`command_options` applies them."""
+    ap.add_argument("--mapper-command", choices=MAPPER_COMMANDS, help="override mapper.command")
+    ap.add_argument("--comm-step", type=float, metavar="S", help=COMM_STEP_HELP)
+
+
+def command_options(sc: Scenario, args, *, prog: str) -> Scenario:
+    """``sc`` with the ``--mapper-command`` and ``--comm-step`` of :func:`add_command_options`
+    (absent or None: unchanged); a bad step exits 2 naming ``plant.dt`` and its allowed values."""
+    command = getattr(args, "mapper_command", None)
+    if command:
+        sc = sc.with_overrides(mapper={"command": command})
+    return comm_step_option(sc, getattr(args, "comm_step", None), prog=prog)
 
 
 def latency_option(sc: Scenario, latency_s: float | None, *, prog: str) -> Scenario:

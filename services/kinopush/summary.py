@@ -32,17 +32,25 @@ def trajectory_arrays(states, diags=None) -> dict[str, np.ndarray]:
     return out
 
 
+def _run_fields(sc: Scenario) -> dict:
+    """How the run was simulated and coupled (the verdict's hints use them)."""
+    return {"timing": sc.run.timing, "coupling": sc.run.coupling,
+            "comm_step_s": sc.plant.dt, "physics_step_s": sc.plant.dt / sc.plant.substeps,
+            "controller_rate_hz": sc.controller.rate_hz, "mapper_command": sc.mapper.command}
+
+
 def summarize_states(states, diags, *, scenario: Scenario, wall_s: float, extra: dict | None = None) -> dict:
     a = trajectory_arrays(states, diags)
+    run = _run_fields(scenario)
     if not a:
-        return {"scenario": scenario.run.name, "ticks": 0, **(extra or {})}
+        return {"scenario": scenario.run.name, "ticks": 0, **run, **(extra or {})}
     sim = float(a["t"][-1])
     z = a["p_WB"][:, 2]
     dz = z - z[0]
     box_disp = a["p_WO"][-1, :2] - a["p_WO"][0, :2]
     out = {
         "scenario": scenario.run.name,
-        "timing": scenario.run.timing,
+        **run,
         "ticks": len(states) - 1,
         "sim_time_s": sim,
         "wall_time_s": wall_s,

@@ -71,6 +71,24 @@ def _coupling_hint(summary: dict, misses: int) -> str:
             "mapper a whole tick (one tick of delay, as on the robot's bus)")
 
 
+def _comm_step_hint(summary: dict) -> str:
+    """What to try when a real-time run did not keep up: the next communication step this
+    scenario allows (the command then holds for longer, and the services run that much less
+    often). The default 1 ms is the paper's; a machine too slow for it still runs in real time."""
+    from kinopush.scenario import comm_steps
+
+    step, phys, rate = (summary.get(k) for k in ("comm_step_s", "physics_step_s", "controller_rate_hz"))
+    if not all(isinstance(v, (int, float)) and v > 0 for v in (step, phys, rate)):
+        return ""
+    longer = [s for s in comm_steps(physics_step_s=phys, controller_rate_hz=rate) if s > step * (1 + 1e-9)]
+    if not longer:
+        return ""
+    pd = "" if summary.get("mapper_command") == "motor_pd" else " --mapper-command motor_pd"
+    return (f"; the services did not keep up with a {step * 1e3:g} ms communication step on this "
+            f"machine: a longer one (e.g. --comm-step {longer[0]:g}{pd}) holds each command for "
+            f"{longer[0] / phys:g} physics steps of {phys * 1e3:g} ms, with the motor PD at each")
+
+
 def judge(summary: dict, *, plan=None, plan_needed: bool = False, extra=()) -> list[Reason]:
     """The reasons a run is not ok, from its summary (and the plan it got), ranked by
     :data:`EXIT_CODES`. ``plan_needed``: the task uses the pushing pose
@@ -90,7 +108,7 @@ def judge(summary: dict, *, plan=None, plan_needed: bool = False, extra=()) -> l
             reasons.append(Reason.of(
                 "deadline_misses", f"real time not kept: {misses} of {ticks} ticks missed their "
                                    f"deadline ({100 * misses / ticks:.1f} % > {100 * REALTIME_MISS_LIMIT:g} %)"
-                                   + _coupling_hint(summary, misses)))
+                                   + _coupling_hint(summary, misses) + _comm_step_hint(summary)))
     order = list(EXIT_CODES)
     reasons.sort(key=lambda r: order.index(r.code) if r.code in order else len(order))
     return reasons

@@ -149,21 +149,18 @@ def format_table(rows) -> str:
 
 def main_report(argv=None) -> int:
     from kinopush.runner import run_inprocess
-    from kinopush.scenario import comm_step_option, latency_option, load_scenario
+    from kinopush.scenario import add_command_options, command_options, latency_option, load_scenario
 
     ap = argparse.ArgumentParser(prog="kinopush report")
     ap.add_argument("--quick", action="store_true", help="4 s per run (smoke test)")
     ap.add_argument("--only", nargs="*", default=None, help="run names containing these strings")
     ap.add_argument("--scenarios", default=str(SHARE_DIR / "scenarios"))
     ap.add_argument("--coupling", choices=("gauss-seidel", "jacobi"), help="override run.coupling")
-    ap.add_argument("--mapper-command", choices=("torque", "motor_pd"), help="override mapper.command")
-    ap.add_argument("--comm-step", type=float, default=None, metavar="S",
-                    help="communication step (plant tick, s) over each scenario's physics step")
+    add_command_options(ap)
     ap.add_argument("--controller-latency", type=float, default=None, metavar="S",
                     help="override controller.latency, s (the MPC's modelled compute time)")
     a = ap.parse_args(argv)
-    variant = {k: v for k, v in (("run", {"coupling": a.coupling}),
-                                 ("mapper", {"command": a.mapper_command})) if next(iter(v.values()))}
+    variant = {"run": {"coupling": a.coupling}} if a.coupling else {}
     rows = []
     for name, fn, ov in _runs(a.quick):
         if a.only and not any(s in name for s in a.only):
@@ -173,7 +170,7 @@ def main_report(argv=None) -> int:
             sc = sc.with_overrides(**variant)
         if ov:
             sc = sc.with_overrides(**ov)
-        sc = comm_step_option(sc, a.comm_step, prog="kinopush report")
+        sc = command_options(sc, a, prog="kinopush report")
         sc = latency_option(sc, a.controller_latency, prog="kinopush report")
         r = run_inprocess(sc)
         rows.append(outcome(name, r))
