@@ -85,9 +85,10 @@ _GOLDEN = {
 _GOLDEN_FILE = Path(__file__).with_name("golden_fingerprints.json")
 
 
-def _environment() -> dict:
-    """What the bits of a run depend on besides our code: the numerical libraries' versions, the
-    interpreter, and the CPU features numpy and the BLAS dispatch on (a summation order)."""
+def _environment() -> tuple[dict, str]:
+    """What the bits of a run depend on besides our code: (the numerical libraries' versions and
+    the interpreter, a digest of the CPU features numpy and the BLAS dispatch on: a summation
+    order)."""
     import platform
     from importlib.metadata import version
 
@@ -95,27 +96,39 @@ def _environment() -> dict:
 
     feats = ",".join(sorted(k for k, v in __cpu_features__.items() if v))
     return {"python": platform.python_version(), "machine": platform.machine(),
-            "cpu_features_sha256": hashlib.sha256(feats.encode()).hexdigest()[:16],
-            **{p: version(p) for p in ("numpy", "scipy", "mujoco", "pin", "osqp", "casadi")}}
+            **{p: version(p) for p in ("numpy", "scipy", "mujoco", "pin", "osqp", "casadi")}}, \
+        hashlib.sha256(feats.encode()).hexdigest()[:16]
 
 
 def test_golden_digests_are_unchanged():
-    """The trajectories of four short runs are the stored ones, to the bit, where the stored
-    environment is this one (elsewhere the test is skipped, naming what differs). A change that
-    means to change the arithmetic refreshes the file: ``KINOPUSH_UPDATE_GOLDEN=1 pytest
-    tests/test_fingerprint.py -k golden``, and says so in its commit."""
+    """The trajectories of four short runs are the stored ones, to the bit, where digests are
+    stored for this environment: the libraries' versions, and digests per CPU-feature set (two
+    Intel VMs gave the same bits, an AMD EPYC one others). Elsewhere the test is skipped, naming
+    what differs. A change that means to change the arithmetic refreshes the file:
+    ``KINOPUSH_UPDATE_GOLDEN=1 pytest tests/test_fingerprint.py -k golden`` (it keeps other CPUs'
+    digests only where this CPU's did not change), and says so in its commit; on a new CPU the same
+    command adds its digests."""
     got = {}
     for label, (name, duration, over) in _GOLDEN.items():
         sc = load_scenario(name).with_overrides(run={"duration": duration, **over.get("run", {})},
                                                **{k: v for k, v in over.items() if k != "run"})
         got[label] = fingerprint(run_inprocess(sc))["sha256"]["all"]
-    env = _environment()
+    env, cpu = _environment()
     if os.environ.get("KINOPUSH_UPDATE_GOLDEN") == "1":
-        _GOLDEN_FILE.write_text(json.dumps({"environment": env, "digests": got}, indent=2) + "\n")
+        old = json.loads(_GOLDEN_FILE.read_text()) if _GOLDEN_FILE.exists() else {}
+        by_cpu = old.get("digests_by_cpu", {}) if old.get("environment") == env else {}
+        if by_cpu.get(cpu, got) != got:  # the arithmetic changed: the other CPUs' digests are stale
+            by_cpu = {}
+        by_cpu[cpu] = got
+        _GOLDEN_FILE.write_text(json.dumps({"environment": env, "digests_by_cpu": by_cpu}, indent=2) + "\n")
     stored = json.loads(_GOLDEN_FILE.read_text())
     differ = {k: (v, env.get(k)) for k, v in stored["environment"].items() if env.get(k) != v}
     if differ:
         pytest.skip(f"golden digests were stored in another environment: {differ} (stored, here)")
-    assert set(stored["digests"]) == set(_GOLDEN)
-    changed = [k for k in _GOLDEN if got[k] != stored["digests"][k]]
+    if cpu not in stored["digests_by_cpu"]:
+        pytest.skip(f"no golden digests stored for this CPU's features ({cpu}; stored: "
+                    f"{sorted(stored['digests_by_cpu'])})")
+    want = stored["digests_by_cpu"][cpu]
+    assert set(want) == set(_GOLDEN)
+    changed = [k for k in _GOLDEN if got[k] != want[k]]
     assert not changed, f"trajectories changed: {changed}"
