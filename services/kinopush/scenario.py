@@ -338,9 +338,23 @@ def comm_steps(*, physics_step_s: float, controller_rate_hz: float) -> list[floa
     return out
 
 
-def comm_step_option(sc: Scenario, step_s: float | None, *, prog: str) -> Scenario:
-    """:func:`with_comm_step` for a CLI's ``--comm-step`` (None: ``sc`` unchanged); a bad step
-    prints the field, the value and the allowed values and exits 2."""
+def add_command_options(ap) -> None:
+    """``--mapper-command`` and ``--comm-step`` on a CLI's argparse parser: what the mapper sends
+    and how often (a real-time run on a machine too slow for the paper's 1 kHz keeps up with a
+    longer step); :func:`command_options` applies them."""
+    ap.add_argument("--mapper-command", choices=MAPPER_COMMANDS, help="override mapper.command")
+    ap.add_argument("--comm-step", type=float, metavar="S",
+                    help="communication step (plant tick, s), a whole multiple of the physics step "
+                         "that divides the controller period: the command holds for the tick and the "
+                         "motor PD runs at every physics step (default: the scenario's plant.dt, 1 ms)")
+
+
+def command_options(sc: Scenario, args, *, prog: str) -> Scenario:
+    """``sc`` with the ``--mapper-command`` and ``--comm-step`` of :func:`add_command_options`
+    (absent or None: unchanged); a bad step exits 2 naming ``plant.dt`` and its allowed values."""
+    command, step_s = getattr(args, "mapper_command", None), getattr(args, "comm_step", None)
+    if command:
+        sc = sc.with_overrides(mapper={"command": command})
     if step_s is None:
         return sc
     try:
@@ -348,28 +362,6 @@ def comm_step_option(sc: Scenario, step_s: float | None, *, prog: str) -> Scenar
     except ScenarioError as e:
         print(f"{prog}: --comm-step: {e}", file=sys.stderr)
         raise SystemExit(2) from None
-
-
-COMM_STEP_HELP = ("communication step (plant tick, s), a whole multiple of the physics step that "
-                  "divides the controller period: the command holds for the tick and the motor PD "
-                  "runs at every physics step (default: the scenario's plant.dt, 1 ms)")
-
-
-def add_command_options(ap) -> None:
-    """``--mapper-command`` and ``--comm-step`` on a CLI's argparse parser: what the mapper sends
-    and how often (a real-time run on a machine too slow for the paper's 1 kHz keeps up with a
-    longer step); :func:`command_options` applies them."""
-    ap.add_argument("--mapper-command", choices=MAPPER_COMMANDS, help="override mapper.command")
-    ap.add_argument("--comm-step", type=float, metavar="S", help=COMM_STEP_HELP)
-
-
-def command_options(sc: Scenario, args, *, prog: str) -> Scenario:
-    """``sc`` with the ``--mapper-command`` and ``--comm-step`` of :func:`add_command_options`
-    (absent or None: unchanged); a bad step exits 2 naming ``plant.dt`` and its allowed values."""
-    command = getattr(args, "mapper_command", None)
-    if command:
-        sc = sc.with_overrides(mapper={"command": command})
-    return comm_step_option(sc, getattr(args, "comm_step", None), prog=prog)
 
 
 def latency_option(sc: Scenario, latency_s: float | None, *, prog: str) -> Scenario:
