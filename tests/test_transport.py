@@ -326,6 +326,27 @@ def test_bench_realtime_refuses_bad_arguments_naming_the_field_and_range(capsys)
         assert exc.value.code == 2 and text in capsys.readouterr().err, argv
 
 
+def test_host_steal_is_read_from_the_cpu_line_of_proc_stat(tmp_path):
+    """The steal the real-time benches print beside each run: the 8th value of /proc/stat's
+    aggregate cpu line, in clock ticks, as seconds; None for a file without it."""
+    import os
+
+    from kinopush.rt_bench import host_steal_s, steal_text
+
+    f = tmp_path / "stat"
+    hz = os.sysconf("SC_CLK_TCK")
+    f.write_text(f"cpu  10 0 5 900 1 0 2 {3 * hz} 0 0\ncpu0 5 0 2 450 0 0 1 {hz} 0 0\n")
+    assert host_steal_s(str(f)) == 3.0
+    for bad in ("cpu0 1 2 3 4 5 6 7 8\n", "cpu 1 2 3\n", "cpu 1 2 3 4 5 6 7 x\n", ""):
+        f.write_text(bad)
+        assert host_steal_s(str(f)) is None, bad
+    assert host_steal_s(str(tmp_path / "missing")) is None
+    assert steal_text(1.0, 3.5) == "host steal 2.50 s" and steal_text(None, 3.5) == "host steal unknown"
+    here = host_steal_s()
+    if here is not None:  # this machine's own: a count since boot, which never goes down
+        assert 0.0 <= here <= host_steal_s()
+
+
 def test_host_load_runs_one_fifo_process_per_cpu_above_the_services_and_stops():
     """The emulated host load: one process per CPU this process may use, pinned to it, at
     SCHED_FIFO above every service; all gone when the block ends. Where SCHED_FIFO is not

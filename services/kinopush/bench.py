@@ -561,6 +561,7 @@ def _print_controller_timeline(ct: dict | None) -> None:
 def main_bench_soak(argv=None) -> int:
     """Real-time soak: walking in place for minutes in real time; deadline misses, no fall."""
     from kinopush.launcher import run_multiprocess
+    from kinopush.rt_bench import host_steal_s, steal_text
     from kinopush.scenario import add_command_options, command_options
 
     ap = argparse.ArgumentParser(prog="kinopush bench soak")
@@ -574,14 +575,16 @@ def main_bench_soak(argv=None) -> int:
     sc = _scenario(a.scenario, a.minutes * 60.0, run={"duration": a.minutes * 60.0,
                                                        "timing": "realtime", "coupling": a.coupling})
     sc = command_options(sc, a, prog="kinopush bench soak")
+    steal0 = host_steal_s()
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(a.out) if a.out else Path(tmp)
         s = run_multiprocess(sc, run_dir=out / sc.run.name)
+    steal = steal_text(steal0, host_steal_s())
     miss = s.get("deadline_misses") or 0
     ratio = miss / max(1, s["ticks"])
     print(f"soak: {sc.run.name}, {a.minutes:g} min real time ({a.coupling}, communication step "
           f"{sc.plant.dt * 1e3:g} ms, mapper.command = {sc.mapper.command}): {s['ticks']} ticks, "
-          f"RTF {s['real_time_factor']:.3f}")
+          f"RTF {s['real_time_factor']:.3f}, {steal}")
     print(f"  deadline misses {miss} ({ratio * 100:.3f} % of ticks; target < 1 %): late commands "
           f"{s.get('late_commands')}, plant overruns {s.get('overruns')}")
     if s.get("state_lateness_ms"):

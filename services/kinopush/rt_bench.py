@@ -33,6 +33,25 @@ MAX_DUTY = 0.9
 PERIOD_MS = (0.5, 1000.0)
 
 
+def host_steal_s(path: str = "/proc/stat") -> float | None:
+    """CPU time (s, summed over the CPUs) the hypervisor has taken from this guest since boot:
+    the ``steal`` column of the aggregate ``cpu`` line of /proc/stat. None where it is not there
+    (not Linux, an old kernel, a malformed file). A real-time run's misses follow it."""
+    try:
+        with open(path) as f:
+            fields = f.readline().split()
+        if fields[0] != "cpu":
+            return None
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def steal_text(before: float | None, after: float | None) -> str:
+    """``host steal X s`` over an interval, or ``host steal unknown``."""
+    return "host steal unknown" if before is None or after is None else f"host steal {after - before:.2f} s"
+
+
 class HostLoadError(RuntimeError):
     """The host load could not start (``why``: the reason, e.g. no CAP_SYS_NICE)."""
 
@@ -152,19 +171,21 @@ def main_bench_realtime(argv=None) -> int:
             for i in range(a.runs):
                 sc = base.with_overrides(run={**run, "name": f"{base.run.name}-rt{i + 1}"})
                 run_dir = out / sc.run.name
+                steal0 = host_steal_s()
                 try:
                     s = run_multiprocess(sc, run_dir=run_dir)
                 except RunFailed as exc:
-                    print(f"  run {i + 1}: failed: {exc}")
+                    print(f"  run {i + 1}: failed: {exc} ({steal_text(steal0, host_steal_s())})")
                     rows.append(None)
                     continue
+                steal = steal_text(steal0, host_steal_s())
                 rows.append(s)
                 c = s.get("controller_compute_ms") or {}
                 print(f"  run {i + 1}: misses {s.get('deadline_misses')} of {s['ticks']} "
                       f"({100 * (s.get('deadline_misses') or 0) / max(1, s['ticks']):.2f} %; late commands "
                       f"{s.get('late_commands')}, plant overruns {s.get('overruns')}), controller median / "
                       f"p99 {c.get('median_ms', float('nan')):.2f} / {c.get('p99_ms', float('nan')):.2f} ms, "
-                      f"box {s['box_displacement_m']:.3f} m, {'FELL' if s['fell'] else 'no fall'}; "
+                      f"box {s['box_displacement_m']:.3f} m, {'FELL' if s['fell'] else 'no fall'}, {steal}; "
                       f"verdict {'ok' if s['ok'] else 'NOT OK: ' + '; '.join(r.get('message', '') for r in s.get('reasons') or [])}")
         finally:
             host.stop()
