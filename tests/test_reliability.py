@@ -433,8 +433,8 @@ def test_sigkill_of_the_supervisor_loses_under_1_percent(tmp_path):
     obs = Observer(ep, run)
     try:
         # What a SIGKILL loses is what the recorder had not written yet: a lag of its drain
-        # period and its open chunk, ~130 messages on a slow 2-core VM under host steal. 1 % of a
-        # run of the size of a short push (20000 messages, the 13 s push sends ~4x that).
+        # period and its open chunk, ~130 messages on a slow 2-core VM under host steal. 1 % of
+        # 20000: about the size of the 13 s push's recording (21479 in one real-time run).
         assert obs.wait(lambda o: o.count >= 20000)
         seen = obs.count
         proc.kill()
